@@ -1,0 +1,37 @@
+# hpso-mocap: `make demo` sets up from nothing and fits the bundled sample; `make test` runs the suite.
+PY ?= python3
+VENV := .venv
+PYTHON := $(VENV)/bin/python
+STAMP := $(VENV)/.stamp-$(shell cksum requirements.txt | cut -d' ' -f1)
+BUILD := build
+
+.PHONY: setup demo test lint bench extension gui-test clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.txt
+	$(PY) -m venv $(VENV)
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check --upgrade pip==26.3
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check -r requirements.txt
+	rm -f $(VENV)/.stamp-*
+	touch $@
+
+demo: setup
+	mkdir -p $(BUILD)
+	$(PYTHON) -m engine fit sample_scenes/wave/cloud.npz --subject sample_scenes/wave/subject.json --output $(BUILD)/demo.jsonl
+	$(PYTHON) -m engine evaluate score $(BUILD)/demo.jsonl sample_scenes/wave/truth.npz --out $(BUILD)/demo_score
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+test: setup lint
+	$(PYTHON) -m pytest -q -ra
+
+bench: setup
+	$(PYTHON) bench/run_all.py
+
+extension: setup
+	$(PYTHON) scripts/build_extension.py
+
+clean:
+	rm -rf $(BUILD) dist .pytest_cache .ruff_cache

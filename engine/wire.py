@@ -1,0 +1,149 @@
+"""The JSON Lines protocol between the engine and everything that reads its output.
+
+Standard library only: the Blender add-on imports this module to parse the stream.
+
+One JSON object per line, each with a ``"type"``:
+
+``header`` (first line, exactly one)
+    ``version`` (int, this module's ``VERSION``), ``engine`` (str), ``dofs`` (24 names),
+    ``limits`` ({"lo": [24], "hi": [24]}, metres/degrees), ``joints`` (10 names),
+    ``limbs`` (9 names), ``lengths`` / ``radii`` (limb -> metres, the subject used),
+    ``input`` (str), ``frames_total`` (int, frames this run will attempt), ``fps`` (float
+    or null), ``settings`` (dict of the fit's options), ``subject_source`` (str).
+``frame`` (one per fitted frame, flushed as soon as it is fitted)
+    ``frame`` (int, the sequence's frame number), ``index`` (int, 0-based position in the
+    input), ``joints`` (joint -> [x, y, z] metres), ``params`` (24 floats, metres and
+    degrees), ``cost`` (float, the fit's cost per point), ``iterations`` (int),
+    ``seconds`` (float, that frame's fitting time), ``mode`` ("bootstrap" | "track" |
+    "recover"), optional ``phases`` (list of {"phase", "iterations", "cost"}),
+    optional ``limb_cost`` (limb -> float).
+``skip`` (a bad frame inside a good sequence; the track carries over)
+    ``frame``, ``index``, ``reason`` (str).
+``log`` (progress or a notice)
+    ``message`` (str).
+``error`` (the run failed; lines written before it stay valid)
+    ``message`` (str).
+``end`` (last line of a run that finished)
+    ``frames`` (int fitted), ``skipped`` (int), ``seconds`` (float, wall time).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import IO, Iterator
+
+VERSION = 1
+TYPES = ("header", "frame", "skip", "log", "error", "end")
+
+
+class WireError(ValueError):
+    """A line that is not a valid record of this protocol."""
+
+
+def _finite(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def encode(record: dict) -> str:
+    """One record as one line (no trailing newline); rejects NaN/inf, which JSON lacks."""
+    if record.get("type") not in TYPES:
+        raise WireError(f"unknown record type {record.get('type')!r}")
+    return json.dumps(record, separators=(",", ":"), allow_nan=False)
+
+
+def write(stream: IO[str], record: dict) -> None:
+    """Write one record and flush, so a reader sees each frame as soon as it is done."""
+    stream.write(encode(record) + "\n")
+    stream.flush()
+
+
+def _check_frame(rec: dict) -> None:
+    for key in ("frame", "index", "iterations"):
+        if not isinstance(rec.get(key), int) or isinstance(rec.get(key), bool):
+            raise WireError(f"frame record: '{key}' must be an integer")
+    joints = rec.get("joints")
+    if not isinstance(joints, dict) or not joints:
+        raise WireError("frame record: 'joints' must be an object of name -> [x, y, z]")
+    for name, xyz in joints.items():
+        if not (isinstance(xyz, list) and len(xyz) == 3 and all(map(_finite, xyz))):
+            raise WireError(f"frame record: joint {name!r} must be 3 finite numbers")
+    params = rec.get("params")
+    if not (isinstance(params, list) and all(map(_finite, params))):
+        raise WireError("frame record: 'params' must be a list of finite numbers")
+    for key in ("cost", "seconds"):
+        if not _finite(rec.get(key)):
+            raise WireError(f"frame record: '{key}' must be a finite number")
+
+
+def decode(line: str) -> dict:
+    """Parse and validate one line; raises ``WireError`` naming what is wrong."""
+    try:
+        rec = json.loads(line)
+    except json.JSONDecodeError as exc:
+        raise WireError(f"not JSON: {exc}") from None
+    if not isinstance(rec, dict):
+        raise WireError("a record must be a JSON object")
+    kind = rec.get("type")
+    if kind not in TYPES:
+        raise WireError(f"unknown record type {kind!r}")
+    if kind == "header":
+        if rec.get("version") != VERSION:
+            raise WireError(
+                f"protocol version {rec.get('version')!r}; this reader speaks {VERSION}"
+            )
+        for key in ("dofs", "joints", "limbs", "lengths", "radii"):
+            if key not in rec:
+                raise WireError(f"header: missing '{key}'")
+    elif kind == "frame":
+        _check_frame(rec)
+    elif kind == "skip":
+        if not isinstance(rec.get("reason"), str):
+            raise WireError("skip record: 'reason' must be a string")
+    elif kind in ("log", "error"):
+        if not isinstance(rec.get("message"), str):
+            raise WireError(f"{kind} record: 'message' must be a string")
+    return rec
+
+
+def read(stream: IO[str]) -> Iterator[dict]:
+    """Records of a stream or file, in order; a torn last line (a killed writer) ends it.
+
+    A malformed line anywhere else raises ``WireError`` with its line number.
+    """
+    pending: str | None = None
+    lineno = 0
+    for raw in stream:
+        if pending is not None:
+            yield _decode_at(pending, lineno)
+        lineno += 1
+        pending = raw
+    if pending is not None:
+        if not pending.endswith("\n"):
+            # The writer died mid-line: everything before it is still good.
+            try:
+                yield decode(pending)
+            except WireError:
+                return
+        else:
+            yield _decode_at(pending, lineno)
+
+
+def _decode_at(line: str, lineno: int) -> dict:
+    try:
+        return decode(line)
+    except WireError as exc:
+        raise WireError(f"line {lineno}: {exc}") from None
+
+
+def load(path: str) -> tuple[dict | None, list[dict]]:
+    """Header and frame records of a JSONL file (skips and logs dropped)."""
+    header = None
+    frames = []
+    with open(path, encoding="utf-8") as fh:
+        for rec in read(fh):
+            if rec["type"] == "header":
+                header = rec
+            elif rec["type"] == "frame":
+                frames.append(rec)
+    return header, frames
