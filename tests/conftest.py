@@ -1,0 +1,30 @@
+"""Shared fixtures: the real motion-capture folder beside the repository."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def shared_dir() -> Path:
+    """``../shared/mocap`` beside the repository root, or ``$HPSO_SHARED``."""
+    env = os.environ.get("HPSO_SHARED")
+    return Path(env) if env else ROOT.parent / "shared" / "mocap"
+
+
+@pytest.fixture(scope="session")
+def shared_mocap() -> Path:
+    path = shared_dir()
+    if not path.is_dir():
+        pytest.skip(
+            f"real motion-capture data not found at {path} (set HPSO_SHARED); "
+            "these checks run in CI, where ../shared/mocap is present"
+        )
+    return path
