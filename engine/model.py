@@ -63,7 +63,7 @@ class Subject:
         }
 
     @classmethod
-    def from_mapping(cls, data: object, source: str = "subject") -> "Subject":
+    def from_mapping(cls, data: object, source: str = "subject") -> Subject:
         """Validate a ``{"lengths": {...}, "radii": {...}}`` mapping.
 
         Missing limbs keep their defaults only where a whole section is absent; a limb
@@ -107,7 +107,7 @@ class Subject:
         return cls(lengths=out["lengths"], radii=out["radii"])
 
     @classmethod
-    def load(cls, path: str | Path) -> "Subject":
+    def load(cls, path: str | Path) -> Subject:
         path = Path(path)
         try:
             text = path.read_text(encoding="utf-8")

@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import json
 import math
-from typing import IO, Iterator
+from collections.abc import Iterator
+from typing import IO
 
 VERSION = 1
 TYPES = ("header", "frame", "skip", "log", "error", "end")
