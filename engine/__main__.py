@@ -13,6 +13,7 @@ COMMANDS = {
     "fit": ("engine.cli", "fit the model to a point-cloud sequence, writing JSON Lines"),
     "evaluate": ("engine.evaluate", "synthesise clouds from BVH, score fits, write reports"),
     "calibrate": ("engine.calibrate", "estimate limb lengths and radii from a recording"),
+    "smooth": ("engine.smooth", "smooth a fitted JSON Lines run within the joint limits"),
 }
 
 

@@ -1,0 +1,362 @@
+"""Temporal clean-up of a fitted sequence: smoothing of the 24 parameter curves.
+
+Numpy only (no scipy, no numba), on purpose: the Blender add-on runs this inside
+Blender's own Python, which bundles numpy and nothing else we need.  The Savitzky-Golay
+weights are the textbook least-squares ones; ``tests/test_smooth.py`` checks them against
+``scipy.signal.savgol_filter``.
+
+Two filters, one ``strength`` knob in [0, 1] (0 = off):
+
+* ``"savgol"`` (default, offline): a centred Savitzky-Golay filter of order 2 whose window
+  grows with the strength from 5 to 15 frames.  It keeps peaks (a wave's turn-around) far
+  better than a moving average of the same width.
+* ``"one_euro"`` (causal, for streams): Casiez et al.'s One Euro filter, a low-pass whose
+  cut-off rises with the signal's speed; the strength lowers its minimum cut-off.
+
+Both run on the parameter curves, never on joint positions, so the skeleton stays rigid.
+Angles are unwrapped before filtering (a yaw going 179 -> -179 is a 2 degree step, not a
+358 degree one) and wrapped back afterwards; every result is clipped to the joint limits
+(``engine.model.LO/HI``), so smoothing can never push a dof past its limit.
+
+Runs of consecutive frame numbers are filtered separately: a skipped frame (a gap) is not
+bridged, because what happened inside the gap is unknown.
+
+``error_curve`` gives a per-frame curve to spot bad frames: the fit's cost, how far the
+smoothing moved each frame's joints (a frame the smoother had to move a lot is an outlier
+against its neighbours), and a robust flag on both.
+
+CLI: ``python -m engine smooth IN.jsonl --output OUT.jsonl --strength S
+[--method savgol|one_euro] [--curve CURVE.csv]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import model, wire
+from . import skeleton as sk
+from .errors import EngineError, InputError
+
+METHODS = ("savgol", "one_euro")
+SG_ORDER = 2
+SG_MIN_HALF, SG_MAX_HALF = 2, 7  # windows of 5 .. 15 frames
+# One Euro minimum cut-off (Hz) at strength -> 0 and 1, and its speed coefficient.
+OE_CUTOFF_WEAK, OE_CUTOFF_STRONG = 8.0, 0.4
+OE_BETA = 0.02
+OE_D_CUTOFF = 1.0
+# A dof whose limit range covers a full turn is periodic (the trunk's yaw).
+PERIODIC = model.IS_ANGLE & ((model.HI - model.LO) >= 360.0 - 1e-9)
+
+
+# ---------------------------------------------------------------------------- filters
+
+
+def savgol_weights(window: int, order: int) -> np.ndarray:
+    """Least-squares polynomial smoothing weights, (window, window).
+
+    Row ``i`` gives the value at sample ``i`` of the order-``order`` polynomial fitted
+    to the ``window`` samples; the centre row is the classic Savitzky-Golay kernel and
+    the other rows serve the ends of a signal (scipy's ``mode="interp"``).
+    """
+    if window % 2 != 1 or window <= order:
+        raise ValueError(f"window must be odd and > order (got {window}, {order})")
+    t = np.arange(window, dtype=np.float64) - window // 2
+    vander = np.vander(t, order + 1, increasing=True)  # (window, order+1)
+    return vander @ np.linalg.pinv(vander)  # hat matrix: fitted values from samples
+
+
+def savgol(x: np.ndarray, window: int, order: int = SG_ORDER) -> np.ndarray:
+    """Savitzky-Golay smoothing of ``x`` (F, D) along axis 0, polynomial fit at the ends.
+
+    A signal shorter than the window gets the largest odd window that fits (and is
+    returned unchanged when even that cannot exceed the order).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    n = x.shape[0]
+    if n < window:
+        window = n if n % 2 else n - 1
+    if window <= order:
+        return x.copy()
+    hat = savgol_weights(window, order)
+    half = window // 2
+    out = np.empty_like(x)
+    centre = hat[half]
+    # Interior: a correlation with the centre row, via a sliding window view.
+    view = np.lib.stride_tricks.sliding_window_view(x, window, axis=0)  # (n-w+1, D, w)
+    out[half : n - half] = view @ centre
+    # Ends: the polynomial fitted to the first / last window, evaluated there.
+    out[:half] = hat[:half] @ x[:window]
+    out[n - half :] = hat[half + 1 :] @ x[n - window :]
+    return out
+
+
+def _alpha(cutoff: np.ndarray | float, dt: float) -> np.ndarray:
+    tau = 1.0 / (2.0 * math.pi * np.asarray(cutoff))
+    return 1.0 / (1.0 + tau / dt)
+
+
+def one_euro(
+    x: np.ndarray,
+    fps: float,
+    min_cutoff: float,
+    beta: float = OE_BETA,
+    d_cutoff: float = OE_D_CUTOFF,
+) -> np.ndarray:
+    """The One Euro filter (Casiez, Roussel & Vogel, CHI 2012) along axis 0 of (F, D).
+
+    Causal: each output depends only on that frame and earlier ones.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[0] == 0:
+        return x.copy()
+    dt = 1.0 / fps
+    out = np.empty_like(x)
+    out[0] = x[0]
+    dx_hat = np.zeros(x.shape[1:])
+    a_d = _alpha(d_cutoff, dt)
+    for i in range(1, x.shape[0]):
+        dx = (x[i] - out[i - 1]) / dt
+        dx_hat = a_d * dx + (1.0 - a_d) * dx_hat
+        a = _alpha(min_cutoff + beta * np.abs(dx_hat), dt)
+        out[i] = a * x[i] + (1.0 - a) * out[i - 1]
+    return out
+
+
+# ---------------------------------------------------------------------------- params
+
+
+def _check_strength(strength: float) -> float:
+    if isinstance(strength, bool) or not isinstance(strength, (int, float)):
+        raise ValueError(f"strength must be a number in [0, 1], got {strength!r}")
+    if not 0.0 <= strength <= 1.0:
+        raise ValueError(f"strength must be in [0, 1], got {strength}")
+    return float(strength)
+
+
+def savgol_window(strength: float) -> int:
+    """The Savitzky-Golay window (odd, frames) for a strength in (0, 1]."""
+    half = SG_MIN_HALF + round(strength * (SG_MAX_HALF - SG_MIN_HALF))
+    return 2 * half + 1
+
+
+def one_euro_cutoff(strength: float) -> float:
+    """The One Euro minimum cut-off (Hz) for a strength in (0, 1], log-interpolated."""
+    lw, ls = math.log(OE_CUTOFF_WEAK), math.log(OE_CUTOFF_STRONG)
+    return math.exp(lw + strength * (ls - lw))
+
+
+def runs(frames: np.ndarray) -> list[slice]:
+    """Slices of consecutive frame numbers (a gap starts a new run)."""
+    frames = np.asarray(frames)
+    if frames.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    edges = [0, *breaks.tolist(), frames.size]
+    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def smooth_params(
+    params: np.ndarray,
+    strength: float,
+    *,
+    method: str = "savgol",
+    fps: float | None = None,
+    frames: np.ndarray | None = None,
+) -> np.ndarray:
+    """Smoothed copy of ``params`` (F, 24) in metres/degrees, always within the limits.
+
+    ``frames`` (F,) are the frame numbers (gaps are not bridged; default: consecutive);
+    ``fps`` matters only to ``"one_euro"`` (default 30).
+    """
+    strength = _check_strength(strength)
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    p = np.asarray(params, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != sk.N_DOF:
+        raise ValueError(f"params must be (frames, {sk.N_DOF}), got {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError("params contain NaN or infinity")
+    if frames is None:
+        frames = np.arange(p.shape[0])
+    frames = np.asarray(frames)
+    if frames.shape != (p.shape[0],):
+        raise ValueError(f"frames must be ({p.shape[0]},), got {frames.shape}")
+    if strength == 0.0 or p.shape[0] < 2:
+        return model.clip(p)
+    out = np.empty_like(p)
+    for run in runs(frames):
+        seg = p[run].copy()
+        # Unwrap angles so a crossing of +-180 is a small step, not a full turn.
+        seg[:, model.IS_ANGLE] = np.unwrap(seg[:, model.IS_ANGLE], period=360.0, axis=0)
+        if method == "savgol":
+            seg = savgol(seg, savgol_window(strength))
+        else:
+            seg = one_euro(seg, 30.0 if fps is None else float(fps), one_euro_cutoff(strength))
+        out[run] = seg
+    # Periodic dofs back into their [LO, LO + 360) turn; then every dof into its limits.
+    lo = model.LO[PERIODIC]
+    out[:, PERIODIC] = lo + np.mod(out[:, PERIODIC] - lo, 360.0)
+    return model.clip(out)
+
+
+def jitter(joints: np.ndarray) -> float:
+    """Mean frame-to-frame acceleration of the joints (m/frame^2): |x[t+1] - 2x[t] + x[t-1]|."""
+    joints = np.asarray(joints, dtype=np.float64)
+    if joints.shape[0] < 3:
+        return 0.0
+    acc = joints[2:] - 2.0 * joints[1:-1] + joints[:-2]
+    return float(np.linalg.norm(acc, axis=-1).mean())
+
+
+def robust_flags(values: np.ndarray, k: float = 4.0) -> np.ndarray:
+    """Values more than ``k`` robust deviations (MAD * 1.4826) above the median."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return np.zeros(0, dtype=bool)
+    med = np.median(values)
+    mad = 1.4826 * np.median(np.abs(values - med))
+    if mad <= 1e-12:
+        mad = 1e-12 + 1e-6 * abs(med)
+    return (values - med) > k * mad
+
+
+# ---------------------------------------------------------------------------- records
+
+
+def _subject_of(header: dict | None) -> model.Subject:
+    if header is None:
+        return model.Subject()
+    return model.Subject.from_mapping(
+        {"lengths": header["lengths"], "radii": header["radii"]}, "header"
+    )
+
+
+def smooth_records(
+    header: dict | None,
+    frames: list[dict],
+    strength: float,
+    *,
+    method: str = "savgol",
+) -> list[dict]:
+    """Smoothed copies of frame records: new ``params``, their FK ``joints``, and
+    ``smooth_shift`` (metres, the largest joint displacement the smoothing caused).
+
+    ``cost`` stays the fit's cost of the raw pose (the cloud is not at hand here).
+    """
+    if not frames:
+        return []
+    subject = _subject_of(header)
+    raw = np.array([f["params"] for f in frames], dtype=np.float64)
+    if raw.ndim != 2 or raw.shape[1] != sk.N_DOF:
+        raise ValueError(f"frame records must carry {sk.N_DOF} params each")
+    numbers = np.array([f["frame"] for f in frames])
+    fps = header.get("fps") if header else None
+    new = smooth_params(raw, strength, method=method, fps=fps, frames=numbers)
+    j_raw = model.forward_kinematics(raw, subject)
+    j_new = model.forward_kinematics(new, subject)
+    shift = np.linalg.norm(j_new - j_raw, axis=-1).max(axis=1)
+    out = []
+    for rec, p, j, s in zip(frames, new, j_new, shift):
+        r = dict(rec)
+        r["params"] = [float(v) for v in p]
+        r["joints"] = {name: [float(c) for c in xyz] for name, xyz in zip(sk.JOINTS, j)}
+        r["smooth_shift"] = float(s)
+        out.append(r)
+    return out
+
+
+def error_curve(frames: list[dict], k: float = 4.0) -> dict[str, np.ndarray]:
+    """Per-frame curve: ``frame``, ``cost``, ``shift`` (metres; 0 if not smoothed) and
+    ``bad`` (cost or shift a robust outlier against the whole sequence)."""
+    cost = np.array([f["cost"] for f in frames], dtype=np.float64)
+    shift = np.array([f.get("smooth_shift", 0.0) for f in frames], dtype=np.float64)
+    bad = robust_flags(cost, k)
+    if shift.any():
+        bad |= robust_flags(shift, k)
+    return {
+        "frame": np.array([f["frame"] for f in frames], dtype=np.int64),
+        "cost": cost,
+        "shift": shift,
+        "bad": bad,
+    }
+
+
+def write_curve(path: str | Path, curve: dict[str, np.ndarray]) -> None:
+    """The error curve as CSV: frame, cost, shift_mm, bad (0/1)."""
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame", "cost", "shift_mm", "bad"])
+        for f, c, s, b in zip(curve["frame"], curve["cost"], curve["shift"], curve["bad"]):
+            w.writerow([int(f), f"{c:.6g}", f"{1000.0 * s:.3f}", int(b)])
+
+
+def smooth_file(
+    src: str | Path, dst: str | Path, strength: float, *, method: str = "savgol"
+) -> list[dict]:
+    """Read a JSONL run, write it smoothed (header, skips and end kept, in order)."""
+    src = str(src)
+    try:
+        with open(src, encoding="utf-8") as fh:
+            records = list(wire.read(fh))
+    except FileNotFoundError:
+        raise InputError(src, "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(src, f"cannot read: {exc}") from None
+    except wire.WireError as exc:
+        raise InputError(src, str(exc)) from None
+    header = next((r for r in records if r["type"] == "header"), None)
+    frames = [r for r in records if r["type"] == "frame"]
+    if not frames:
+        raise InputError(src, "no frame records to smooth")
+    try:
+        smoothed = iter(smooth_records(header, frames, strength, method=method))
+    except (ValueError, KeyError) as exc:
+        raise InputError(src, str(exc)) from None
+    out = []
+    for rec in records:
+        if rec["type"] == "frame":
+            rec = next(smoothed)
+        elif rec["type"] == "header":
+            rec = dict(rec)
+            rec["settings"] = dict(rec.get("settings") or {})
+            rec["settings"]["smooth"] = {"strength": strength, "method": method}
+        out.append(rec)
+    with open(dst, "w", encoding="utf-8") as fh:
+        for rec in out:
+            wire.write(fh, rec)
+    return [r for r in out if r["type"] == "frame"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m engine smooth",
+        description="Smooth a fitted JSON Lines run (parameter curves, within joint limits).",
+    )
+    ap.add_argument("input", help="JSON Lines from `python -m engine fit`")
+    ap.add_argument("--output", required=True, help="smoothed JSON Lines to write")
+    ap.add_argument("--strength", type=float, default=0.5, help="0 (off) .. 1 (strongest)")
+    ap.add_argument("--method", choices=METHODS, default="savgol")
+    ap.add_argument("--curve", help="also write the per-frame error curve as CSV")
+    args = ap.parse_args(argv)
+    try:
+        _check_strength(args.strength)
+        frames = smooth_file(args.input, args.output, args.strength, method=args.method)
+        curve = error_curve(frames)
+        if args.curve:
+            write_curve(args.curve, curve)
+    except (EngineError, ValueError, OSError) as exc:
+        print(f"engine smooth: {exc}", file=sys.stderr)
+        return 1
+    bad = curve["frame"][curve["bad"]].tolist()
+    print(
+        f"smoothed {len(frames)} frames (strength {args.strength}, {args.method}); "
+        f"max shift {1000.0 * curve['shift'].max():.1f} mm; "
+        f"flagged frames: {bad if bad else 'none'}"
+    )
+    return 0
