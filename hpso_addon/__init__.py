@@ -1,0 +1,63 @@
+"""HPSO Mocap add-on: import point-cloud sequences, add the 24-dof rig, fit and key.
+
+This file imports nothing from Blender at module level, so the bpy-free modules
+(``client``, ``cloud_io``, ``rig``, ``engine_link``) import in plain Python for tests; the
+Blender classes are imported and registered in ``register()``.
+"""
+
+from __future__ import annotations
+
+
+def _classes() -> tuple:
+    from . import ops_armature, ops_cloud, ops_fit, panel, preferences, properties
+
+    return (
+        preferences.HPSO_AddonPreferences,
+        properties.HPSO_PG_settings,
+        ops_cloud.HPSO_OT_import_cloud,
+        ops_armature.HPSO_OT_add_armature,
+        ops_fit.HPSO_OT_fit_sequence,
+        ops_fit.HPSO_OT_fit_current_frame,
+        ops_fit.HPSO_OT_cancel_fit,
+        ops_fit.HPSO_OT_key_jsonl,
+        ops_fit.HPSO_OT_check_engine,
+        # -- export / retarget classes (helper H6's modules) go here ----------------------
+        panel.HPSO_PT_main,
+        panel.HPSO_PT_subject,
+        panel.HPSO_PT_fit,
+        panel.HPSO_PT_export,
+    )
+
+
+classes: tuple = ()
+
+
+def register() -> None:
+    import bpy
+
+    from . import cloud_import, ops_armature, ops_cloud
+
+    global classes
+    classes = _classes()
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.hpso = bpy.props.PointerProperty(type=classes[1])
+    bpy.types.TOPBAR_MT_file_import.append(ops_cloud.menu_import)
+    bpy.types.VIEW3D_MT_armature_add.append(ops_armature.menu_add)
+    cloud_import.register_handlers()
+
+
+def unregister() -> None:
+    import bpy
+
+    from . import cloud_import, ops_armature, ops_cloud, ops_fit
+
+    session = ops_fit.ACTIVE.get("session")
+    if session is not None:
+        session.cancel()  # never leave an engine running behind a disabled add-on
+    cloud_import.unregister_handlers()
+    bpy.types.VIEW3D_MT_armature_add.remove(ops_armature.menu_add)
+    bpy.types.TOPBAR_MT_file_import.remove(ops_cloud.menu_import)
+    del bpy.types.Scene.hpso
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

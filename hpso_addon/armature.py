@@ -1,0 +1,133 @@
+"""Build the 24-dof rig from the engine's model table (``rig.bone_specs``).
+
+Bones are named for the limbs (by child joint, as the engine names them), each bone's
+``EditBone.matrix`` is the engine's rest frame (limb along +Y) so posing with
+``rotation_euler`` = dof angles reproduces the engine's FK; locked axes, Limit Rotation
+constraints (local space) and IK limits all come from the same table.
+"""
+
+from __future__ import annotations
+
+import json
+
+import bpy
+from mathutils import Matrix
+
+from . import rig
+
+SUBJECT_PROP = "hpso_subject"
+RIG_PROP = "hpso_rig"
+
+
+def _rest_matrix(spec: rig.BoneSpec) -> Matrix:
+    x, y, z = spec.axes
+    h = spec.head
+    return Matrix((
+        (x[0], y[0], z[0], h[0]),
+        (x[1], y[1], z[1], h[1]),
+        (x[2], y[2], z[2], h[2]),
+        (0.0, 0.0, 0.0, 1.0),
+    ))
+
+
+def build_armature(
+    context: bpy.types.Context,
+    subject: dict | None = None,
+    name: str = "HPSO_Armature",
+    *,
+    enforce_limits: bool = False,
+) -> bpy.types.Object:
+    """Create and link the rig; ``subject`` is ``{"lengths": {...}, "radii": {...}}`` or None.
+
+    ``enforce_limits`` turns the Limit Rotation constraints on (see ``set_limits_enabled``).
+    The subject used (defaults filled in) is stored as JSON in the object's
+    ``hpso_subject`` custom property, so fits and exports know the lengths.
+    """
+    specs = rig.bone_specs(subject)
+    stored = {"lengths": {s.name: s.length for s in specs}, "radii": rig.subject_radii(subject)}
+
+    data = bpy.data.armatures.new(name)
+    data.display_type = "STICK"
+    obj = bpy.data.objects.new(name, data)
+    (context.collection or context.scene.collection).objects.link(obj)
+    obj.show_in_front = True
+    obj[RIG_PROP] = 1
+    obj[SUBJECT_PROP] = json.dumps(stored, sort_keys=True)
+
+    view_layer = context.view_layer
+    previous_mode = context.object.mode if context.object else "OBJECT"
+    if previous_mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    for other in context.selected_objects:
+        other.select_set(False)
+    view_layer.objects.active = obj
+    obj.select_set(True)
+
+    bpy.ops.object.mode_set(mode="EDIT")
+    edit_bones = data.edit_bones
+    for spec in specs:
+        eb = edit_bones.new(spec.name)
+        eb.head = (0.0, 0.0, 0.0)
+        eb.tail = (0.0, spec.length, 0.0)
+        eb.matrix = _rest_matrix(spec)
+        if spec.parent is not None:
+            eb.parent = edit_bones[spec.parent]
+            eb.use_connect = True
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+    for spec in specs:
+        pb = obj.pose.bones[spec.name]
+        pb.rotation_mode = spec.order
+        pb.lock_rotation = tuple(i < 0 for i in spec.dof)
+        pb.lock_location = (spec.parent is not None,) * 3
+        pb.lock_scale = (True, True, True)
+        pb.lock_rotation_w = True
+        con = pb.constraints.new("LIMIT_ROTATION")
+        con.name = LIMIT_CONSTRAINT
+        con.owner_space = "LOCAL"
+        con.euler_order = spec.order
+        con.use_transform_limit = True
+        # Off by default: the constraint re-decomposes the evaluated rotation into Euler
+        # angles and, where two decompositions exist (wide shoulder ranges, the trunk near
+        # its 90 degree lean), may pick the out-of-range one and clamp a legal pose.  The
+        # fit's keys are inside the limits by construction; enable for hand posing.
+        con.enabled = enforce_limits
+        for k, axis in enumerate(rig.AXES):
+            setattr(con, f"use_limit_{axis}", True)
+            setattr(con, f"min_{axis}", spec.lo[k])
+            setattr(con, f"max_{axis}", spec.hi[k])
+            locked = spec.dof[k] < 0
+            setattr(pb, f"lock_ik_{axis}", locked)
+            setattr(pb, f"use_ik_limit_{axis}", not locked)
+            setattr(pb, f"ik_min_{axis}", spec.lo[k])
+            setattr(pb, f"ik_max_{axis}", spec.hi[k])
+    return obj
+
+
+def subject_of(obj: bpy.types.Object) -> dict | None:
+    """The subject stored on a rig built by ``build_armature`` (None if absent)."""
+    text = obj.get(SUBJECT_PROP)
+    return json.loads(text) if isinstance(text, str) else None
+
+
+def is_rig(obj: bpy.types.Object | None) -> bool:
+    return obj is not None and obj.type == "ARMATURE" and RIG_PROP in obj
+
+
+LIMIT_CONSTRAINT = "HPSO limits"
+
+
+def set_limits_enabled(obj: bpy.types.Object, enabled: bool) -> None:
+    """Turn the rig's Limit Rotation constraints on or off (IK limits always apply)."""
+    for pb in obj.pose.bones:
+        con = pb.constraints.get(LIMIT_CONSTRAINT)
+        if con is not None:
+            con.enabled = enabled
+
+
+def limits_enabled(obj: bpy.types.Object) -> bool:
+    return any(
+        pb.constraints.get(LIMIT_CONSTRAINT) is not None
+        and pb.constraints[LIMIT_CONSTRAINT].enabled
+        for pb in obj.pose.bones
+    )

@@ -1,0 +1,330 @@
+"""Run the engine as a separate process and stream its JSON Lines back (no bpy).
+
+The engine needs numba; Blender's Python may not have it and must never import it, so the
+add-on only ever starts ``python -m engine fit ...`` (argument lists, never a shell) with
+the extension's own folder on ``PYTHONPATH`` and as ``cwd``, so this copy of ``engine``
+is the one that runs.  A background thread follows the output file as the engine appends
+to it (the same reader replays a file an earlier run wrote) and puts decoded records on a
+queue; another thread collects stderr for error messages.  The main thread (Blender's)
+drains the queue whenever it likes: ``poll()`` never blocks.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .engine_link import ENGINE_ROOT, wire
+
+ENGINE_REQUIREMENTS = "numba==0.68.1 numpy==1.26.4 scipy==1.17.1 plyfile==1.1.3"
+COSTS = ("cylinder", "endpoints")
+
+
+@dataclass
+class FitOptions:
+    """The engine's ``fit`` options (None = the engine's default)."""
+
+    subject: str | None = None
+    particles: int | None = None
+    seed: int | None = None
+    cost: str | None = None
+    flat: bool = False
+    viewpoint: Sequence[float] | None = None
+    threads: int | None = None
+    frames: tuple[int, int] | None = None
+    init: str | None = None
+    extra: list[str] = field(default_factory=list)
+
+    def argv(self) -> list[str]:
+        out: list[str] = []
+        if self.subject:
+            out += ["--subject", str(self.subject)]
+        if self.particles is not None:
+            if self.particles < 1:
+                raise ValueError(f"particles must be at least 1, got {self.particles}")
+            out += ["--particles", str(int(self.particles))]
+        if self.seed is not None:
+            out += ["--seed", str(int(self.seed))]
+        if self.cost is not None:
+            if self.cost not in COSTS:
+                raise ValueError(f"cost must be one of {COSTS}, got {self.cost!r}")
+            out += ["--cost", self.cost]
+        if self.flat:
+            out.append("--flat")
+        if self.viewpoint is not None:
+            if len(self.viewpoint) != 3:
+                raise ValueError("viewpoint must be three numbers x, y, z")
+            out += ["--viewpoint", ",".join(repr(float(v)) for v in self.viewpoint)]
+        if self.threads is not None and self.threads > 0:
+            out += ["--threads", str(int(self.threads))]
+        if self.frames is not None:
+            a, b = self.frames
+            out += ["--frames", f"{int(a)}:{int(b)}"]
+        if self.init:
+            out += ["--init", str(self.init)]
+        return out + list(self.extra)
+
+
+def engine_command(
+    python: str,
+    input_path: str | os.PathLike,
+    output_path: str | os.PathLike,
+    options: FitOptions | None = None,
+    *,
+    ranks: int = 1,
+    mpiexec: str = "mpiexec",
+) -> list[str]:
+    """The argument list that fits ``input_path`` into ``output_path``.
+
+    ``ranks > 1`` runs the engine under ``mpiexec -n ranks`` (the engine's MPI backend).
+    """
+    options = options or FitOptions()
+    cmd = [str(python), "-m", "engine", "fit", str(input_path), "--output", str(output_path)]
+    cmd += options.argv()
+    if ranks > 1:
+        cmd = [str(mpiexec), "-n", str(int(ranks)), *cmd]
+    elif ranks < 1:
+        raise ValueError(f"ranks must be at least 1, got {ranks}")
+    return cmd
+
+
+def engine_env(base: dict | None = None, root: Path = ENGINE_ROOT) -> dict[str, str]:
+    """The environment for the engine: this extension's folder first on PYTHONPATH."""
+    env = dict(os.environ if base is None else base)
+    old = env.get("PYTHONPATH")
+    env["PYTHONPATH"] = str(root) + (os.pathsep + old if old else "")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def check_python(python: str, timeout: float = 60.0) -> str | None:
+    """None if ``python`` can run the engine (numba imports), else a one-line fix."""
+    try:
+        result = subprocess.run(
+            [python, "-c", "import numba, numpy, scipy"],
+            capture_output=True, text=True, timeout=timeout, check=False,
+        )
+    except FileNotFoundError:
+        return f"engine Python {python!r} not found; set it in the add-on's preferences"
+    except subprocess.TimeoutExpired:
+        return f"engine Python {python!r} did not answer within {timeout:.0f} s"
+    except OSError as exc:
+        return f"engine Python {python!r} cannot start: {exc}"
+    if result.returncode == 0:
+        return None
+    last = (result.stderr.strip().splitlines() or ["(no message)"])[-1]
+    return (
+        f"the engine needs numba in {python!r} ({last}); fix: "
+        f'"{python}" -m pip install {ENGINE_REQUIREMENTS}'
+    )
+
+
+class JsonlFollower:
+    """Reads complete lines of a JSON Lines file as another process appends to it.
+
+    A partial last line is held back until its newline arrives; at the end of the stream
+    (``final=True``) a torn last line is dropped, as ``engine.wire.read`` does.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._fh = None
+        self._buffer = ""
+        self.lineno = 0
+
+    def poll(self, final: bool = False) -> list[dict]:
+        if self._fh is None:
+            if not self.path.exists():
+                return []
+            self._fh = open(self.path, encoding="utf-8", newline="")  # noqa: SIM115
+        chunk = self._fh.read()
+        self._buffer += chunk
+        lines = self._buffer.split("\n")
+        self._buffer = lines.pop()  # text after the last newline (maybe empty)
+        records = []
+        for line in lines:
+            self.lineno += 1
+            if not line.strip():
+                continue
+            try:
+                records.append(wire.decode(line))
+            except wire.WireError as exc:
+                records.append({"type": "error", "message": f"{self.path.name} line {self.lineno}: {exc}"})
+        if final and self._buffer.strip():
+            try:
+                records.append(wire.decode(self._buffer))  # complete JSON without newline
+            except wire.WireError:
+                pass  # a writer killed mid-line: everything before it stands
+            self._buffer = ""
+        return records
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """Every record of a finished JSONL file (a torn last line tolerated)."""
+    follower = JsonlFollower(path)
+    try:
+        return follower.poll(final=True)
+    finally:
+        follower.close()
+
+
+class EngineRun:
+    """One engine process: start, ``poll()`` records, ``cancel()``; or replay a file.
+
+    ``argv`` None replays ``output_path`` (an earlier run's JSONL) through the same queue.
+    """
+
+    POLL_SECONDS = 0.05
+
+    def __init__(
+        self,
+        argv: list[str] | None,
+        output_path: str | os.PathLike,
+        *,
+        cwd: str | os.PathLike = ENGINE_ROOT,
+        env: dict | None = None,
+    ):
+        self.argv = argv
+        self.output_path = Path(output_path)
+        self.cwd = Path(cwd)
+        self.env = engine_env() if env is None else env
+        self.process: subprocess.Popen | None = None
+        self._queue: queue.Queue[dict] = queue.Queue()
+        self._stderr: deque[str] = deque(maxlen=200)
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self._done = threading.Event()
+        self.cancelled = False
+        self.started_at = 0.0
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def start(self) -> EngineRun:
+        self.started_at = time.monotonic()
+        if self.argv is not None:
+            if self.output_path.exists():
+                self.output_path.unlink()  # never mistake an old run's lines for this one's
+            self.output_path.parent.mkdir(parents=True, exist_ok=True)
+            kwargs: dict = {}
+            if os.name == "posix":
+                kwargs["start_new_session"] = True  # its own group: cancel reaches mpi ranks
+            else:
+                kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
+            self.process = subprocess.Popen(
+                self.argv, cwd=self.cwd, env=self.env, stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                encoding="utf-8", errors="replace", **kwargs,
+            )
+            t = threading.Thread(target=self._drain_stderr, name="hpso-stderr", daemon=True)
+            t.start()
+            self._threads.append(t)
+        t = threading.Thread(target=self._follow, name="hpso-jsonl", daemon=True)
+        t.start()
+        self._threads.append(t)
+        return self
+
+    def _drain_stderr(self) -> None:
+        assert self.process is not None and self.process.stderr is not None
+        for line in self.process.stderr:
+            self._stderr.append(line.rstrip("\n"))
+
+    def _follow(self) -> None:
+        follower = JsonlFollower(self.output_path)
+        try:
+            while not self._stop.is_set():
+                exited = self.process is None or self.process.poll() is not None
+                for rec in follower.poll(final=False):
+                    self._queue.put(rec)
+                if exited:
+                    break
+                time.sleep(self.POLL_SECONDS)
+            for rec in follower.poll(final=True):
+                self._queue.put(rec)
+        finally:
+            follower.close()
+            self._done.set()
+
+    # -- state ---------------------------------------------------------------------------
+    @property
+    def is_running(self) -> bool:
+        """True until the process has exited and every line it wrote is on the queue."""
+        return not self._done.is_set()
+
+    @property
+    def returncode(self) -> int | None:
+        if self.process is None:
+            return 0 if self._done.is_set() else None
+        return self.process.poll()
+
+    @property
+    def stderr_text(self) -> str:
+        return "\n".join(self._stderr)
+
+    def error_message(self) -> str:
+        """The most useful one line about a failed run: the engine's own last stderr line."""
+        lines = [ln for ln in self._stderr if ln.strip()]
+        if lines:
+            return lines[-1].strip()
+        return f"engine exited with status {self.returncode}"
+
+    def poll(self, limit: int | None = None) -> list[dict]:
+        """Records that arrived since the last call (never blocks)."""
+        out = []
+        while limit is None or len(out) < limit:
+            try:
+                out.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        return out
+
+    def pending(self) -> int:
+        """Records queued and not yet polled."""
+        return self._queue.qsize()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the run has finished and its lines are queued; False on timeout."""
+        return self._done.wait(timeout)
+
+    def cancel(self, grace: float = 3.0) -> None:
+        """Stop the engine: terminate, then kill after ``grace`` seconds; keeps the lines
+        already written (they are still delivered by ``poll``)."""
+        self.cancelled = True
+        proc = self.process
+        if proc is not None and proc.poll() is None:
+            self._signal(proc, signal.SIGTERM)
+            try:
+                proc.wait(timeout=grace)
+            except subprocess.TimeoutExpired:
+                self._signal(proc, signal.SIGKILL if os.name == "posix" else signal.SIGTERM)
+                proc.wait(timeout=grace)
+        self._done.wait(grace)
+
+    @staticmethod
+    def _signal(proc: subprocess.Popen, sig: int) -> None:
+        try:
+            if os.name == "posix":
+                os.killpg(proc.pid, sig)
+            elif sig == signal.SIGTERM:
+                proc.terminate()
+            else:
+                proc.kill()
+        except (ProcessLookupError, PermissionError):
+            pass  # already gone
+
+
+def default_python() -> str:
+    """The Python this process runs (Blender's own, inside Blender)."""
+    return sys.executable

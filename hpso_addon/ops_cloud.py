@@ -1,0 +1,58 @@
+"""File > Import > Point Cloud Sequence: a thin operator over ``cloud_import.load``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+from bpy.props import BoolProperty, FloatProperty, StringProperty
+from bpy_extras.io_utils import ImportHelper
+
+
+class HPSO_OT_import_cloud(bpy.types.Operator, ImportHelper):
+    """Import a point-cloud sequence (.npz, or a folder of .ply/.pcd/.xyz/.npy frames) as
+    one object whose points follow the timeline"""
+
+    bl_idname = "hpso.import_cloud"
+    bl_label = "Import Point Cloud Sequence"
+    bl_options = {"REGISTER", "UNDO", "PRESET"}
+
+    filename_ext = ".npz"
+    filter_glob: StringProperty(default="*.npz;*.ply;*.pcd;*.xyz;*.npy", options={"HIDDEN"})
+    whole_folder: BoolProperty(
+        name="Whole Folder",
+        description="For a single-frame file, import every frame file in its folder as the sequence",
+        default=True,
+    )
+    set_scene_range: BoolProperty(
+        name="Set Scene Range and FPS",
+        description="Set the scene's frame range (and fps, where the file has it) to the sequence's",
+        default=True,
+    )
+    point_radius: FloatProperty(name="Point Radius", default=0.006, min=0.0005, max=0.1,
+                                unit="LENGTH", description="Display radius of each point")
+
+    def execute(self, context):
+        from . import cloud_import, cloud_io
+
+        path = Path(self.filepath)
+        if path.suffix.lower() != ".npz" and path.is_file() and self.whole_folder:
+            path = path.parent
+        try:
+            obj = cloud_import.load(
+                context, str(path), set_scene_range=self.set_scene_range,
+                point_radius=self.point_radius, report=self.report,
+            )
+        except cloud_io.InputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        context.scene.hpso.cloud = obj
+        subject = (path if path.is_dir() else path.parent) / "subject.json"
+        if not context.scene.hpso.subject_path and subject.exists():
+            context.scene.hpso.subject_path = str(subject)
+        return {"FINISHED"}
+
+
+def menu_import(self, context):
+    self.layout.operator(HPSO_OT_import_cloud.bl_idname,
+                         text="Point Cloud Sequence (.npz, .ply, .pcd, .xyz)")

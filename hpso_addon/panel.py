@@ -1,0 +1,130 @@
+"""The "Mocap" tab in the 3D viewport's sidebar."""
+
+from __future__ import annotations
+
+import bpy
+
+# H6's export/retarget operators: drawn only when registered.
+EXPORT_OPERATORS = (
+    ("HPSO_OT_export_bvh", "hpso.export_bvh", "Export BVH", "EXPORT"),
+    ("HPSO_OT_export_fbx", "hpso.export_fbx", "Export FBX", "EXPORT"),
+    ("HPSO_OT_retarget", "hpso.retarget", "Retarget", "ARMATURE_DATA"),
+)
+
+
+class _MocapPanel:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Mocap"
+
+
+class HPSO_PT_main(_MocapPanel, bpy.types.Panel):
+    bl_label = "HPSO Mocap"
+    bl_idname = "HPSO_PT_main"
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.hpso
+        col = layout.column(align=True)
+        col.operator("hpso.import_cloud", text="Import Cloud Sequence", icon="IMPORT")
+        col.prop(s, "cloud")
+        if s.cloud is not None:
+            first, last = s.cloud.get("hpso_cloud_first"), s.cloud.get("hpso_cloud_last")
+            col.label(text=f"{s.cloud.get('hpso_cloud_count', '?')} frames ({first}..{last}), "
+                           f"{len(s.cloud.data.vertices)} points now")
+
+
+class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
+    bl_label = "Subject"
+    bl_parent_id = "HPSO_PT_main"
+
+    def draw(self, context):
+        from .armature import is_rig, subject_of
+
+        layout = self.layout
+        s = context.scene.hpso
+        layout.prop(s, "subject_path")
+        layout.operator("hpso.add_armature", icon="ARMATURE_DATA")
+        layout.prop(s, "armature")
+        layout.prop(s, "enforce_limits")
+        if is_rig(s.armature):
+            subject = subject_of(s.armature) or {}
+            lengths, radii = subject.get("lengths", {}), subject.get("radii", {})
+            grid = layout.grid_flow(columns=3, align=True)
+            for name in lengths:
+                grid.label(text=name)
+                grid.label(text=f"L {lengths[name] * 100:.1f} cm")
+                grid.label(text=f"r {radii.get(name, 0.0) * 100:.1f} cm")
+
+
+class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
+    bl_label = "Fit"
+    bl_parent_id = "HPSO_PT_main"
+
+    def draw(self, context):
+        from . import keying
+        from .armature import is_rig
+
+        layout = self.layout
+        s = context.scene.hpso
+        col = layout.column()
+        col.enabled = not s.is_running
+        col.prop(s, "particles")
+        col.prop(s, "method", expand=True)
+        col.prop(s, "cost")
+        col.prop(s, "seed")
+        row = col.row(align=True)
+        row.prop(s, "ranks")
+        row.prop(s, "threads")
+        col.prop(s, "use_viewpoint")
+        if s.use_viewpoint:
+            col.prop(s, "viewpoint", text="")
+        col.prop(s, "use_scene_range")
+        col.prop(s, "output_path")
+
+        row = layout.row(align=True)
+        row.scale_y = 1.4
+        if s.is_running:
+            row.operator("hpso.cancel_fit", icon="CANCEL")
+            layout.progress(
+                factor=s.progress_done / s.progress_total if s.progress_total else 0.0,
+                type="BAR", text=f"{s.progress_done}/{s.progress_total or '?'} frames",
+            )
+            layout.label(text=f"{s.progress_fps:.2f} frames/s, error {s.progress_cost:.4g}")
+        else:
+            row.operator("hpso.fit_sequence", icon="PLAY")
+            row.operator("hpso.fit_current_frame", icon="KEYFRAME")
+            layout.operator("hpso.key_jsonl", icon="FILE")
+        if s.status:
+            layout.label(text=s.status)
+
+        if is_rig(s.armature):
+            costs = keying.keyed_costs(s.armature)
+            if costs:
+                box = layout.box()
+                values = [c for _, c in costs]
+                box.label(text=f"{len(costs)} frames keyed: mean error {sum(values) / len(values):.4g}, "
+                               f"worst {max(values):.4g}")
+                current = dict(costs).get(context.scene.frame_current)
+                if current is not None:
+                    box.label(text=f"frame {context.scene.frame_current}: error {current:.4g}")
+                worst = sorted(costs, key=lambda fc: -fc[1])[:5]
+                flow = box.grid_flow(columns=2, align=True)
+                for frame, cost in worst:
+                    flow.label(text=f"frame {frame}")
+                    flow.label(text=f"{cost:.4g}")
+
+
+class HPSO_PT_export(_MocapPanel, bpy.types.Panel):
+    bl_label = "Export"
+    bl_parent_id = "HPSO_PT_main"
+
+    def draw(self, context):
+        layout = self.layout
+        shown = 0
+        for cls_name, op_id, text, icon in EXPORT_OPERATORS:
+            if hasattr(bpy.types, cls_name):
+                layout.operator(op_id, text=text, icon=icon)
+                shown += 1
+        if not shown:
+            layout.label(text="No exporters registered")
