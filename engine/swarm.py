@@ -1,0 +1,245 @@
+"""Particle swarm state and the stateless operators that move it.
+
+The swarm is a plain record of arrays; every operator takes arrays and returns arrays (or
+fills the record in place where saying so), so the tracker, the MPI split and the tests
+all drive the same few functions.
+
+Shapes (``P`` = particles held by this process, ``D`` = 24 dofs; metres and degrees):
+
+* ``x``       (P, D) float64  positions (full pose vectors; inactive dofs held fixed)
+* ``v``       (P, D) float64  velocities (zero on inactive dofs)
+* ``f``       (P,)   float64  cost of ``x`` on the current frame (lower is better)
+* ``pbest_x`` (P, D) float64  personal best positions
+* ``pbest_f`` (P,)   float64  their costs on the current frame
+* ``pid``     (P,)   int64    each particle's GLOBAL index in the whole swarm (random
+  streams and the ring neighbourhood are keyed to it, so a split over MPI ranks changes
+  nothing)
+
+The update is the paper's (Robertson & Trucco 2006, eq. 3-4; Kennedy & Eberhart)::
+
+    v <- K * (w v + c1 r1 (pbest - x) + c2 r2 (nbest - x))      (r1, r2 ~ U[0,1) per dof)
+    x <- x + v
+
+with either Clerc's constriction (K = chi = 0.7298, w = 1, c1 = c2 = 2.05, "Clerc &
+Kennedy 2002") or a plain inertia weight (K = 1, w decreasing linearly from ``w_start``
+to ``w_end`` over the phase).  The velocity is clamped to ``vmax_frac`` of each dof's
+range, and the limits are hard constraints: a coordinate that leaves its box is put back
+on the boundary and that velocity component is zeroed ("absorbing walls"), so every
+particle is always a legal pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import ndtri
+
+TOPOLOGIES = ("global", "ring")
+
+
+@dataclass
+class SwarmState:
+    """One process's share of the swarm (shapes in the module docstring)."""
+
+    x: np.ndarray
+    v: np.ndarray
+    f: np.ndarray
+    pbest_x: np.ndarray
+    pbest_f: np.ndarray
+    pid: np.ndarray
+
+    @classmethod
+    def create(cls, x: np.ndarray, pid: np.ndarray) -> SwarmState:
+        """A swarm at positions ``x`` (P, D) with zero velocity and unknown costs."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        n = x.shape[0]
+        inf = np.full(n, np.inf)
+        return cls(x=x, v=np.zeros_like(x), f=inf.copy(), pbest_x=x.copy(),
+                   pbest_f=inf, pid=np.asarray(pid, dtype=np.int64))
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[0]
+
+
+@dataclass(frozen=True)
+class PSOParams:
+    """Coefficients of the velocity update (see the module docstring)."""
+
+    kind: str = "constriction"  # or "inertia"
+    chi: float = 0.7298
+    c1: float = 2.05
+    c2: float = 2.05
+    w_start: float = 0.9
+    w_end: float = 0.4
+    vmax_frac: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("constriction", "inertia"):
+            raise ValueError(f"PSO kind must be 'constriction' or 'inertia', not {self.kind!r}")
+
+    def coefficients(self, progress: float) -> tuple[float, float, float, float]:
+        """(K, w, c1, c2) at ``progress`` in [0, 1] through a phase."""
+        if self.kind == "constriction":
+            return self.chi, 1.0, self.c1, self.c2
+        w = self.w_start + (self.w_end - self.w_start) * min(max(progress, 0.0), 1.0)
+        return 1.0, w, 1.49445, 1.49445
+
+
+@dataclass
+class Bounds:
+    """Box constraints (D,) each, and the velocity clamp derived from them."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    vmax: np.ndarray = field(init=False)
+    vmax_frac: float = 0.25
+
+    def __post_init__(self) -> None:
+        self.lo = np.asarray(self.lo, dtype=np.float64)
+        self.hi = np.asarray(self.hi, dtype=np.float64)
+        if self.lo.shape != self.hi.shape or np.any(self.lo > self.hi):
+            raise ValueError("bounds: lo and hi must have one shape with lo <= hi")
+        self.vmax = self.vmax_frac * (self.hi - self.lo)
+
+
+def enforce_limits(x: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """In place: clip ``x`` into [lo, hi] and zero the velocity that pushed it out."""
+    out = (x < lo) | (x > hi)
+    if out.any():
+        np.clip(x, lo, hi, out=x)
+        v[out] = 0.0
+
+
+def update(
+    state: SwarmState,
+    nbest: np.ndarray,
+    r1: np.ndarray,
+    r2: np.ndarray,
+    active: np.ndarray,
+    bounds: Bounds,
+    params: PSOParams,
+    progress: float = 0.0,
+) -> None:
+    """One velocity and position step of every particle, in place.
+
+    ``nbest`` (P, D) is each particle's neighbourhood best position (``neighbour_best``),
+    ``r1``/``r2`` (P, D) uniform [0, 1) draws from the particles' own streams, ``active``
+    (D,) bool marks the dofs this phase moves; inactive dofs keep position and zero
+    velocity.
+    """
+    k, w, c1, c2 = params.coefficients(progress)
+    x, v = state.x, state.v
+    v *= w
+    v += c1 * r1 * (state.pbest_x - x)
+    v += c2 * r2 * (nbest - x)
+    v *= k
+    np.clip(v, -bounds.vmax, bounds.vmax, out=v)
+    v[:, ~active] = 0.0
+    x += v
+    enforce_limits(x, v, bounds.lo, bounds.hi)
+
+
+def update_bests(state: SwarmState) -> None:
+    """In place: where the new cost ``f`` beats the personal best, adopt ``x``."""
+    better = state.f < state.pbest_f
+    if better.any():
+        state.pbest_f[better] = state.f[better]
+        state.pbest_x[better] = state.x[better]
+
+
+def ring_best(
+    pbest_x: np.ndarray, pbest_f: np.ndarray, radius: int = 1
+) -> np.ndarray:
+    """Ring neighbourhood: for particle i (global order), the best of i-r..i+r (wrapping).
+
+    ``pbest_x`` (N, D) and ``pbest_f`` (N,) are the WHOLE swarm in global-index order;
+    returns (N, D).  Ties go to the lower offset so the answer never depends on a split.
+    """
+    n = pbest_f.shape[0]
+    idx = np.arange(n)
+    best = idx.copy()
+    best_f = pbest_f.copy()
+    for off in range(1, radius + 1):
+        for cand in ((idx - off) % n, (idx + off) % n):
+            cf = pbest_f[cand]
+            take = cf < best_f
+            best[take] = cand[take]
+            best_f[take] = cf[take]
+    return pbest_x[best]
+
+
+def local_best(pbest_f: np.ndarray) -> int:
+    """Index of this process's best personal best (first on ties)."""
+    return int(np.argmin(pbest_f))
+
+
+class ParticleStreams:
+    """One numpy Generator per particle, keyed to the particle's GLOBAL index.
+
+    Particle ``pid``'s generator is PCG64 seeded with ``SeedSequence([seed, pid])``; the
+    draws for frame ``frame``, attempt ``attempt`` come from its own non-overlapping
+    sub-stream, the base state advanced by ``(frame * 64 + attempt) * 2**64`` steps
+    (PCG64's ``advance``, the documented way to jump).  So a particle's numbers depend only
+    on (seed, frame, attempt, pid): not on its rank, its position in a local array, or
+    what ran before (``--frames`` resumes and ``--chunks`` reproduce the same numbers, and
+    one seed gives the same swarm on any number of MPI ranks).  The generators are built
+    once per run; per frame each particle draws one block up front, so the hot loop makes
+    no per-particle Python calls.
+    """
+
+    MAX_ATTEMPTS = 64
+
+    def __init__(self, seed: int, pid: np.ndarray, dim: int = 24, block: int = 40):
+        self.pid = np.asarray(pid, dtype=np.int64)
+        self.gens = [
+            np.random.Generator(np.random.PCG64(np.random.SeedSequence(
+                [int(seed) & 0xFFFFFFFFFFFFFFFF, int(p)])))
+            for p in self.pid
+        ]
+        self._base = [g.bit_generator.state for g in self.gens]
+        self.dim = dim
+        self.block = block
+        self.start(0, 0)
+
+    def start(self, frame: int, attempt: int = 0, init_rows: int = 12) -> None:
+        """Position every stream at (frame, attempt) and draw that frame's first blocks."""
+        if not 0 <= attempt < self.MAX_ATTEMPTS or frame < 0:
+            raise ValueError("stream key: frame >= 0 and 0 <= attempt < 64")
+        jump = (int(frame) * self.MAX_ATTEMPTS + int(attempt)) << 64
+        for g, base in zip(self.gens, self._base):
+            g.bit_generator.state = base
+            g.bit_generator.advance(jump)
+        self._init = self._draw(init_rows)
+        self._ti = 0
+        self._pso = self._draw(2 * self.block).reshape(len(self.gens), self.block, 2, self.dim)
+        self._tp = 0
+
+    def _draw(self, rows: int) -> np.ndarray:
+        if not self.gens:
+            return np.empty((0, rows, self.dim))
+        return np.stack([g.random((rows, self.dim)) for g in self.gens])
+
+    def uniform(self) -> np.ndarray:
+        """The next (P, D) uniform [0, 1) row, one from each particle's stream."""
+        if self._ti >= self._init.shape[1]:
+            self._init = self._draw(self._init.shape[1] or 1)
+            self._ti = 0
+        row = self._init[:, self._ti]
+        self._ti += 1
+        return row
+
+    def normal(self) -> np.ndarray:
+        """The next (P, D) standard-normal row (inverse CDF of a uniform row)."""
+        return ndtri(np.clip(self.uniform(), 1e-12, 1.0 - 1e-12))
+
+    def pso(self) -> tuple[np.ndarray, np.ndarray]:
+        """The next iteration's (r1, r2), each (P, D)."""
+        if self._tp >= self.block:
+            self._pso = self._draw(2 * self.block).reshape(
+                len(self.gens), self.block, 2, self.dim)
+            self._tp = 0
+        t = self._tp
+        self._tp += 1
+        return self._pso[:, t, 0], self._pso[:, t, 1]

@@ -1,0 +1,444 @@
+"""Frame-by-frame fitting: bootstrap or warm start, the phases, recovery of lost limbs.
+
+Per frame (DESIGN.md, "Tracking loop"):
+
+1. ``prepare_frame`` (engine.cost) turns the points into the kernels' arrays; a frame with
+   fewer than ``min_points`` points is a skip (the track carries over it).
+2. Bootstrap (first frame, or when the track is lost): the root translation's limits are
+   narrowed to the cloud's bounding box (plus a margin), the yaw is given a
+   sensor-facing prior (the subject faces the sensor: yaw limited to the prior +- a
+   window, which is what tells front from back on a one-sided cloud), and ``starts``
+   independent hierarchical runs are made, keeping the best.
+3. Otherwise a warm start: particle 0 is the last best, particle 1 its constant-velocity
+   prediction, a ``warm_fraction`` of the swarm is spread tightly around the last best and
+   the rest explores with a wider spread; the previous frame's personal bests are
+   re-evaluated on the new frame and kept where they still beat the new positions.
+4. The phases in order (``engine.hierarchy``), each ending on the error-derivative test or
+   its cap.  Inactive dofs keep the canonical pose (bootstrap) or the last estimate.
+5. Optional compass local search on the best (the paper's memetic suggestion).
+6. Lost-limb detection: a limb whose cost is far above its recent median has its dofs
+   re-explored (an arm's collar/shoulder/elbow, or the neck); a trunk or a whole-body
+   cost far above its recent level re-bootstraps.  A recovery is kept only if it lowers
+   the cost.
+
+Everything that decides the control flow (global bests, phase ends, lost flags) is the
+same number on every MPI rank, so the ranks walk the same path; particle randomness is
+keyed to global particle indices (``engine.swarm.ParticleStreams``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from types import ModuleType
+
+import numpy as np
+
+from . import model
+from . import skeleton as sk
+from .comm import SerialComm, split
+from .hierarchy import Phase, PhaseMonitor, StopRule, phases
+from .swarm import Bounds, ParticleStreams, PSOParams, SwarmState, ring_best, update, update_bests
+
+D = sk.N_DOF
+YAW = sk.dof_index("root_ry")
+
+
+def _spread() -> np.ndarray:
+    """Per-dof spread (m / deg) of a warm start around the last pose."""
+    s = np.empty(D)
+    for i, d in enumerate(sk.DOFS):
+        if d["kind"] == "t":
+            s[i] = 0.03
+        elif d["bone"] == "clavicle":
+            s[i] = 4.0
+        elif d["bone"] in ("neck_top", "head"):
+            s[i] = 5.0
+        elif d["name"].endswith("elbow_rx"):
+            s[i] = 12.0
+        else:
+            s[i] = 9.0
+    return s
+
+
+SPREAD = _spread()
+
+# Dofs re-explored when a limb is lost (None: the trunk itself -> re-bootstrap).
+_ARM = {side: np.array([i for i, d in enumerate(sk.DOFS)
+                        if d["bone"] in (f"{side}_shoulder", f"{side}_elbow", f"{side}_wrist")])
+        for side in "lr"}
+_NECK = np.array([i for i, d in enumerate(sk.DOFS) if d["bone"] in ("neck_top", "head")])
+LIMB_GROUP: dict[str, np.ndarray | None] = {
+    "clavicle": None, "neck_top": _NECK, "head": _NECK,
+    "l_shoulder": _ARM["l"], "l_elbow": _ARM["l"], "l_wrist": _ARM["l"],
+    "r_shoulder": _ARM["r"], "r_elbow": _ARM["r"], "r_wrist": _ARM["r"],
+}
+GROUP_NAME = {sk.DOF_NAMES[_ARM["l"][0]]: "left arm", sk.DOF_NAMES[_ARM["r"][0]]: "right arm",
+              sk.DOF_NAMES[_NECK[0]]: "neck"}
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Every knob of the fit (written into the output header)."""
+
+    particles: int = 100
+    seed: int = 0
+    topology: str = "global"
+    flat: bool = False
+    pso: PSOParams = field(default_factory=PSOParams)
+    bootstrap_stop: StopRule = field(
+        default_factory=lambda: StopRule(window=8, rel_slope=1e-3, min_iter=10, cap=60))
+    track_stop: StopRule = field(
+        default_factory=lambda: StopRule(window=3, rel_slope=2e-3, min_iter=4, cap=25))
+    starts: int = 3
+    warm_fraction: float = 0.6
+    explore_scale: float = 3.0
+    local_search: int = 0
+    min_points: int = 30
+    max_points: int = 1500
+    lost_factor: float = 3.0
+    lost_floor: float = 0.1
+    lost_window: int = 10
+    root_margin: float = 0.35
+    yaw_window: float = 75.0
+    viewpoint: tuple[float, float, float] | None = None
+    cost: object = None  # engine.cost.CostSettings; None = its defaults
+
+    def __post_init__(self) -> None:
+        if self.particles < 2:
+            raise ValueError("need at least 2 particles")
+        if self.topology not in ("global", "ring"):
+            raise ValueError(f"topology must be 'global' or 'ring', not {self.topology!r}")
+        if self.starts < 1 or self.starts > 8:
+            raise ValueError("starts must be 1..8")
+        if not 0.0 <= self.warm_fraction <= 1.0:
+            raise ValueError("warm_fraction must be in [0, 1]")
+
+    def to_json(self) -> dict:
+        """Plain JSON-able settings (the cost's own settings included)."""
+        out = asdict(self)
+        out["cost"] = asdict(self.cost) if _is_dc(self.cost) else None
+        if self.viewpoint is not None:
+            out["viewpoint"] = list(self.viewpoint)
+        return out
+
+
+def _is_dc(obj: object) -> bool:
+    return hasattr(obj, "__dataclass_fields__")
+
+
+@dataclass
+class FrameFit:
+    """One fitted frame (what the ``frame`` record carries)."""
+
+    params: np.ndarray  # (24,)
+    joints: np.ndarray  # (10, 3)
+    cost: float
+    iterations: int
+    seconds: float
+    mode: str
+    phases: list[dict]
+    limb_cost: np.ndarray  # (9,)
+
+
+@dataclass
+class FrameSkip:
+    reason: str
+
+
+def yaw_facing(direction: np.ndarray) -> float:
+    """The root yaw (degrees) that turns the subject's front towards ``direction``.
+
+    At yaw 0 the subject faces -Y; the trunk's local Y is world up and its local Z the
+    facing direction, so yaw theta faces (sin theta, -cos theta, 0).
+    """
+    return math.degrees(math.atan2(float(direction[0]), -float(direction[1])))
+
+
+def facing(params: np.ndarray) -> np.ndarray:
+    """World facing direction(s) of the trunk, (P, 3): its local +Z axis."""
+    rot, _ = model.bone_frames(params, model.Subject())
+    return rot[:, 0, :, 2]
+
+
+class Tracker:
+    """Fits frames in order, keeping the track between them (one per process)."""
+
+    def __init__(self, subject: model.Subject, settings: FitSettings,
+                 comm: SerialComm | None = None, cost: ModuleType | None = None,
+                 viewpoints: np.ndarray | None = None):
+        self.subject = subject
+        self.s = settings
+        self.comm = comm or SerialComm()
+        self.cost = cost or importlib.import_module("engine.cost")
+        self.cost_settings = settings.cost if settings.cost is not None \
+            else self.cost.CostSettings()
+        if settings.viewpoint is not None:
+            viewpoints = np.asarray([settings.viewpoint], dtype=np.float64)
+        self.viewpoints = None if viewpoints is None else np.asarray(viewpoints, np.float64)
+        n = settings.particles
+        if self.comm.size > n:
+            raise ValueError(f"{self.comm.size} ranks for {n} particles: need one each")
+        self.start, self.stop = split(n, self.comm.size, self.comm.rank)
+        self.pid = np.arange(self.start, self.stop, dtype=np.int64)
+        self.streams = ParticleStreams(settings.seed, self.pid, D)
+        n_warm = int(round(settings.warm_fraction * n))
+        self.is_warm = self.pid < max(n_warm, 2)
+        self.phase_list = phases(settings.flat)
+        self.last: np.ndarray | None = None
+        self.prev: np.ndarray | None = None
+        self.state: SwarmState | None = None
+        self.limb_hist: deque = deque(maxlen=settings.lost_window)
+        self.cost_hist: deque = deque(maxlen=settings.lost_window)
+        self.evaluations = 0
+        self._fd = None
+        self._index = 0
+
+    # -- the track --------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the track: the next frame bootstraps."""
+        self.last = self.prev = None
+        self.state = None
+        self.limb_hist.clear()
+        self.cost_hist.clear()
+
+    def set_pose(self, params: np.ndarray) -> None:
+        """Warm-start the next frame from ``params`` (24,) instead of bootstrapping."""
+        self.reset()
+        self.last = model.clip(np.asarray(params, dtype=np.float64).reshape(D))
+
+    def skip(self) -> None:
+        """A frame was skipped: keep the pose, drop the velocity prediction."""
+        self.prev = None
+
+    # -- one frame --------------------------------------------------------------------
+    def fit(self, points: np.ndarray, index: int) -> FrameFit | FrameSkip:
+        """Fit one frame's points (N,3) float32; ``index`` keys the random streams."""
+        t0 = time.perf_counter()
+        n_points = int(points.shape[0])
+        if n_points < self.s.min_points:
+            self.skip()
+            return FrameSkip(f"{n_points} point(s); need at least {self.s.min_points}")
+        self._fd = self.cost.prepare_frame(points, self.viewpoints,
+                                           max_points=self.s.max_points,
+                                           seed=self.s.seed + index)
+        self._index = index
+        bounds = self._bounds()
+        if self.last is None:
+            x, f, log = self._bootstrap(bounds, attempt0=0)
+            mode = "bootstrap"
+        else:
+            x, f, log = self._track(bounds)
+            mode = "track"
+        if self.s.local_search > 0:
+            x, f, n = self._local_search(x, f, bounds, self.s.local_search)
+            log.append({"phase": "local", "iterations": n, "cost": f})
+        limb = self._limb_cost(x)
+        if mode == "track":
+            x2, f2, limb2, log2 = self._recover(x, f, limb, bounds)
+            if log2:
+                log += log2
+                if f2 < f:
+                    x, f, limb, mode = x2, f2, limb2, "recover"
+        self.limb_hist.append(limb)
+        self.cost_hist.append(f)
+        self.prev, self.last = self.last, x.copy()
+        joints = model.forward_kinematics(x, self.subject)[0]
+        iters = int(sum(p["iterations"] for p in log))
+        return FrameFit(params=x, joints=joints, cost=float(f), iterations=iters,
+                        seconds=time.perf_counter() - t0, mode=mode, phases=log,
+                        limb_cost=limb)
+
+    # -- pieces -----------------------------------------------------------------------
+    def _bounds(self) -> Bounds:
+        lo, hi = model.LO.copy(), model.HI.copy()
+        m = self.s.root_margin
+        lo[:3] = np.maximum(lo[:3], np.asarray(self._fd.lo, np.float64) - m)
+        hi[:3] = np.minimum(hi[:3], np.asarray(self._fd.hi, np.float64) + m)
+        return Bounds(lo, hi, vmax_frac=self.s.pso.vmax_frac)
+
+    def _eval(self, x: np.ndarray) -> np.ndarray:
+        if x.shape[0] == 0:
+            return np.empty(0)
+        self.evaluations += x.shape[0]
+        return np.asarray(self.cost.evaluate(x, self.subject, self._fd, self.cost_settings),
+                          dtype=np.float64)
+
+    def _limb_cost(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(self.cost.evaluate_limbs(
+            x[None], self.subject, self._fd, self.cost_settings), np.float64)[0]
+
+    def _gbest(self, st: SwarmState) -> tuple[float, np.ndarray]:
+        if st.n:
+            i = int(np.argmin(st.pbest_f))
+            f, pid, x = st.pbest_f[i], st.pid[i], st.pbest_x[i]
+        else:
+            f, pid, x = np.inf, self.s.particles, np.zeros(D)
+        f, _, x = self.comm.global_best(f, pid, x, self.s.particles)
+        return f, np.array(x, dtype=np.float64)
+
+    def _yaw_prior(self) -> float | None:
+        if self.viewpoints is None or len(self.viewpoints) == 0:
+            return None
+        d = self.viewpoints.mean(axis=0) - np.asarray(self._fd.centroid, np.float64)
+        if math.hypot(d[0], d[1]) < 1e-6:
+            return None
+        return yaw_facing(d)
+
+    def _bootstrap(self, bounds: Bounds, attempt0: int) -> tuple[np.ndarray, float, list]:
+        prior = self._yaw_prior()
+        c = np.asarray(self._fd.centroid, np.float64)
+        best_x, best_f, logs = None, np.inf, []
+        for a in range(self.s.starts):
+            b = Bounds(bounds.lo.copy(), bounds.hi.copy(), vmax_frac=self.s.pso.vmax_frac)
+            centre = model.CANONICAL.copy()
+            centre[:3] = np.clip([c[0], c[1], c[2] - 0.3], b.lo[:3], b.hi[:3])
+            if prior is not None:
+                # Faces the sensor: yaw kept within the window around the prior.
+                yaw = prior + (0.0, 25.0, -25.0, 50.0, -50.0, 12.0, -12.0, 37.0)[a]
+                b.lo[YAW] = max(model.LO[YAW], prior - self.s.yaw_window)
+                b.hi[YAW] = min(model.HI[YAW], prior + self.s.yaw_window)
+            else:
+                yaw = -180.0 + 360.0 * (a + 0.5) / self.s.starts
+            b.vmax = self.s.pso.vmax_frac * (b.hi - b.lo)
+            centre[YAW] = np.clip(yaw, b.lo[YAW], b.hi[YAW])
+            self.streams.start(self._index, attempt0 + a)
+            x, f, log = self._run(b, self.phase_list, centre, bootstrap=True,
+                                  rule=self.s.bootstrap_stop, yaw_centre=centre[YAW])
+            logs += [dict(p, start=a) for p in log]
+            if f < best_f:
+                best_x, best_f = x, f
+        # The log keeps every start's phases: their iterations were all spent.
+        return best_x, best_f, logs
+
+    def _track(self, bounds: Bounds) -> tuple[np.ndarray, float, list]:
+        self.streams.start(self._index, 0)
+        phase_list = self.phase_list
+        return self._run(bounds, phase_list, self.last, bootstrap=False,
+                         rule=self.s.track_stop)
+
+    def _init_positions(self, centre: np.ndarray, phase: Phase, bounds: Bounds,
+                        bootstrap: bool, first: bool) -> np.ndarray:
+        """Particle positions (P_local, D) at the start of a phase."""
+        u = self.streams.uniform()
+        z = self.streams.normal()
+        x = np.tile(centre, (self.pid.size, 1))
+        act = phase.active
+        if bootstrap:
+            new = phase.new
+            span = bounds.hi - bounds.lo
+            x[:, new] = (bounds.lo + u * span)[:, new]
+            old = act & ~new
+            x[:, old] += (0.5 * SPREAD * z)[:, old]
+        else:
+            scale = np.where(self.is_warm, 1.0, self.s.explore_scale)[:, None]
+            x[:, act] += (scale * SPREAD * z)[:, act]
+            if first and self.prev is not None:
+                pred = self.last + (self.last - self.prev)
+                x[self.pid == 1] = pred
+        x[self.pid == 0] = centre  # elitism: the phase never starts worse than its centre
+        return np.clip(x, bounds.lo, bounds.hi)
+
+    def _run(self, bounds: Bounds, phase_list: list[Phase], centre: np.ndarray,
+             bootstrap: bool, rule: StopRule, yaw_centre: float | None = None,
+             ) -> tuple[np.ndarray, float, list]:
+        """The given phases in order from ``centre``: (best pose, its cost, phase log)."""
+        centre = np.clip(centre, bounds.lo, bounds.hi)
+        log = []
+        best_x, best_f = centre, np.inf
+        for k, phase in enumerate(phase_list):
+            x = self._init_positions(best_x if k else centre, phase, bounds, bootstrap,
+                                     first=(k == 0))
+            st = SwarmState.create(x, self.pid)
+            st.f = self._eval(st.x)
+            st.pbest_f = st.f.copy()
+            if k == 0 and not bootstrap and self.state is not None \
+                    and self.state.pbest_x.shape == st.x.shape:
+                # Last frame's personal bests, re-evaluated on this frame, where better.
+                old = np.clip(self.state.pbest_x, bounds.lo, bounds.hi)
+                old_f = self._eval(old)
+                keep = old_f < st.pbest_f
+                st.pbest_x[keep] = old[keep]
+                st.pbest_f[keep] = old_f[keep]
+            best_f, best_x = self._gbest(st)
+            mon = PhaseMonitor(rule)
+            while True:
+                if self.s.topology == "ring":
+                    allx = self.comm.allgather_rows(st.pbest_x)
+                    allf = self.comm.allgather_rows(st.pbest_f)
+                    nbest = ring_best(allx, allf)[self.start:self.stop]
+                else:
+                    nbest = best_x
+                r1, r2 = self.streams.pso()
+                update(st, nbest, r1, r2, phase.active, bounds, self.s.pso,
+                       progress=mon.iterations / rule.cap)
+                st.f = self._eval(st.x)
+                update_bests(st)
+                best_f, best_x = self._gbest(st)
+                if self.comm.decide(mon.record(best_f)):
+                    break
+            log.append({"phase": phase.number, "iterations": mon.iterations,
+                        "cost": float(best_f)})
+        self.state = st
+        return best_x, float(best_f), log
+
+    def _local_search(self, x: np.ndarray, f: float, bounds: Bounds,
+                      iters: int) -> tuple[np.ndarray, float, int]:
+        """Batched compass search: try +-step on every dof at once, halve on failure.
+
+        Every rank evaluates the same 48 candidates (no split), so the result is the
+        same on any number of ranks.
+        """
+        step = 0.25 * SPREAD
+        eye = np.eye(D)
+        for _ in range(iters):
+            cand = np.concatenate([x + eye * step, x - eye * step])
+            cand = np.clip(cand, bounds.lo, bounds.hi)
+            self.evaluations += cand.shape[0]
+            fc = np.asarray(self.cost.evaluate(cand, self.subject, self._fd,
+                                               self.cost_settings), np.float64)
+            i = int(np.argmin(fc))
+            if fc[i] < f:
+                x, f = cand[i].copy(), float(fc[i])
+            else:
+                step = step * 0.5
+        return x, f, iters
+
+    def _recover(self, x: np.ndarray, f: float, limb: np.ndarray,
+                 bounds: Bounds) -> tuple[np.ndarray, float, np.ndarray, list]:
+        """Re-explore lost limbs (or re-bootstrap a lost trunk); empty log if none."""
+        if len(self.limb_hist) < 3:
+            return x, f, limb, []
+        med = np.median(np.array(self.limb_hist), axis=0)
+        med_total = float(np.median(self.cost_hist))
+        floor = self.s.lost_floor * med_total
+        lost = limb > self.s.lost_factor * med + floor
+        log: list[dict] = []
+        if lost[0] or f > self.s.lost_factor * med_total + floor:
+            x2, f2, log2 = self._bootstrap(bounds, attempt0=16)
+            log += [dict(p, recover="bootstrap") for p in log2]
+            if f2 < f:
+                x, f = x2, f2
+                limb = self._limb_cost(x)
+            return x, f, limb, log
+        groups: list[np.ndarray] = []
+        for j in np.flatnonzero(lost):
+            g = LIMB_GROUP[sk.LIMBS[j]]
+            if g is not None and not any(np.array_equal(g, h) for h in groups):
+                groups.append(g)
+        for k, g in enumerate(groups):
+            active = np.zeros(D, dtype=bool)
+            active[g] = True
+            phase = Phase(-1, "recover", active, active.copy())
+            self.streams.start(self._index, 8 + k)
+            x2, f2, log2 = self._run(bounds, [phase], x, bootstrap=True,
+                                     rule=self.s.bootstrap_stop)
+            log += [dict(p, recover=GROUP_NAME[sk.DOF_NAMES[g[0]]]) for p in log2]
+            if f2 < f:
+                x, f = x2, f2
+        if groups:
+            limb = self._limb_cost(x)
+        return x, f, limb, log

@@ -1,0 +1,74 @@
+"""Test clouds with known truth: points sampled on the model's own cylinders at a pose.
+
+Used by the tracker and CLI tests (no dependence on the BVH synthesiser): a clean frame
+is the model's surface at a known pose, optionally only the half facing a sensor, with
+Gaussian noise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from engine import model
+from engine import skeleton as sk
+
+
+def sample_surface(params: np.ndarray, subject: model.Subject, n: int, seed: int = 0,
+                   noise: float = 0.0, viewpoint: np.ndarray | None = None) -> np.ndarray:
+    """``n`` points (float32 (n,3)) on the limb cylinders of pose ``params`` (24,).
+
+    Points are spread over limbs in proportion to their side area; with a ``viewpoint``
+    only surface facing it is kept (a single-sensor cloud).
+    """
+    rng = np.random.default_rng(seed)
+    rot, head = model.bone_frames(np.asarray(params, dtype=np.float64), subject)
+    rot, head = rot[0], head[0]
+    area = subject.lengths * subject.radii
+    out = []
+    while sum(len(o) for o in out) < n:
+        m = 4 * n
+        limb = rng.choice(len(sk.LIMBS), size=m, p=area / area.sum())
+        t = rng.random(m) * subject.lengths[limb]
+        ang = rng.random(m) * 2 * np.pi
+        local = np.stack([np.cos(ang) * subject.radii[limb], t,
+                          np.sin(ang) * subject.radii[limb]], axis=1)
+        normal_local = np.stack([np.cos(ang), np.zeros(m), np.sin(ang)], axis=1)
+        pts = head[limb] + np.einsum("mij,mj->mi", rot[limb], local)
+        nrm = np.einsum("mij,mj->mi", rot[limb], normal_local)
+        if viewpoint is not None:
+            keep = np.einsum("mi,mi->m", nrm, np.asarray(viewpoint) - pts) > 0
+            pts = pts[keep]
+        out.append(pts)
+    pts = np.concatenate(out)[:n]
+    if noise:
+        pts = pts + rng.normal(0.0, noise, pts.shape)
+    return np.ascontiguousarray(pts, dtype=np.float32)
+
+
+def test_pose(seed: int = 1) -> np.ndarray:
+    """A plausible non-trivial pose (24,) well inside the limits."""
+    rng = np.random.default_rng(seed)
+    p = model.CANONICAL.copy()
+    p[:3] = [0.1, 0.2, 0.9]
+    span = model.HI - model.LO
+    mid = (model.HI + model.LO) / 2
+    p[3:] = np.clip(model.CANONICAL[3:] + rng.normal(0, 0.12, 21) * span[3:],
+                    mid[3:] - 0.35 * span[3:], mid[3:] + 0.35 * span[3:])
+    p[4] = rng.uniform(-20, 20)  # yaw near facing the sensor at -Y
+    return p
+
+
+def wave_sequence(n_frames: int, seed: int = 0) -> np.ndarray:
+    """(F, 24) a smooth waving motion: the right arm raises and the elbow swings."""
+    f = np.arange(n_frames)
+    base = model.CANONICAL.copy()
+    base[:3] = [0.0, 0.0, 0.9]
+    poses = np.tile(base, (n_frames, 1))
+    poses[:, sk.dof_index("r_shoulder_rz")] = 70 - 60 * np.sin(f / 12.0)
+    poses[:, sk.dof_index("r_elbow_rx")] = 40 + 35 * np.sin(f / 5.0)
+    poses[:, sk.dof_index("root_ry")] = 8 * np.sin(f / 20.0)
+    poses[:, 0] = 0.01 * f
+    return poses
+
+
+VIEW = np.array([0.0, -2.5, 1.3])
