@@ -50,7 +50,10 @@ def encode(record: dict) -> str:
     """One record as one line (no trailing newline); rejects NaN/inf, which JSON lacks."""
     if record.get("type") not in TYPES:
         raise WireError(f"unknown record type {record.get('type')!r}")
-    return json.dumps(record, separators=(",", ":"), allow_nan=False)
+    try:
+        return json.dumps(record, separators=(",", ":"), allow_nan=False)
+    except ValueError as exc:  # NaN/inf somewhere in the record
+        raise WireError(f"{record['type']} record: {exc}") from None
 
 
 def write(stream: IO[str], record: dict) -> None:
@@ -77,10 +80,15 @@ def _check_frame(rec: dict) -> None:
             raise WireError(f"frame record: '{key}' must be a finite number")
 
 
+def _refuse_constant(token: str) -> float:
+    # Python's json reads NaN/Infinity, which JSON lacks; the protocol refuses them.
+    raise WireError(f"non-JSON number {token!r} (NaN/inf are not allowed)")
+
+
 def decode(line: str) -> dict:
     """Parse and validate one line; raises ``WireError`` naming what is wrong."""
     try:
-        rec = json.loads(line)
+        rec = json.loads(line, parse_constant=_refuse_constant)
     except json.JSONDecodeError as exc:
         raise WireError(f"not JSON: {exc}") from None
     if not isinstance(rec, dict):
