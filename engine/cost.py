@@ -1,0 +1,467 @@
+"""The fitting cost: how badly a pose explains one frame's point cloud (lower is better).
+
+``E(pose) = mean_points min(min_limbs D(point, limb), tau)
+            + model_weight * mean_samples penalty(model surface sample)``
+
+* data -> model (the paper's term, robust): every cloud point is explained by its nearest
+  limb; the per-point term is truncated at ``tau`` so outliers (background, other people,
+  sensor noise) cost at most ``tau`` each.  ``kind`` picks D:
+
+  - ``"cylinder"``: distance to the limb's surface, ``| |p - segment| - r |`` (the limb is
+    a capsule of radius r around its bone).
+  - ``"endpoints"``: the paper's cheap ``|p - a| + |p - b|``, offset to be zero on the prolate
+    spheroid with foci a, b and equatorial radius r and halved:
+    ``| |p-a| + |p-b| - sqrt(L^2 + 4 r^2) | / 2`` (without the offset, truncation would cut
+    every point of a long limb).
+
+* model -> data (ours; the paper's cost only pulls the model towards the data):
+  ``samples_per_limb`` points on each limb's side (cylinder, or the spheroid for
+  ``endpoints``) (a golden-angle spiral, fixed) are
+  checked against a per-view depth buffer of the cloud.  A sample that faces a sensor and
+  lies in front of the data (free space), or projects onto an empty pixel, pays up to
+  ``tau``; a sample behind the data (occluded, or inside the body) pays nothing.  The term
+  is the mean over limbs x samples x views (samples facing away count as 0), so it lies in
+  ``[0, tau]`` like the data term; a limb in free space costs about ``tau / 2`` per sample.
+
+Sensors: ``FrameData.viewpoints`` (C,3) are the sensor positions.  Without them a virtual
+viewpoint is used: 2.5 m out from the centroid along the cloud's least-variance principal
+axis, on the side towards which the surface is convex (a body seen by one sensor bulges
+towards it: limbs and trunk are convex; we vote with the median of local quadratic-fit
+curvatures of the depth along that axis).  Deterministic for a given cloud.
+
+Cost scale: both terms are in metres, each in [0, tau]; a perfect fit of clean data is
+~0, noise of sigma adds ~0.8 sigma to the data term.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from . import kernels as K
+from . import model
+from .fk_kernel import TABLES
+from .model import Subject
+
+KINDS = {"cylinder": K.KIND_CYLINDER, "endpoints": K.KIND_ENDPOINTS}
+VIRTUAL_DISTANCE = 2.5  # metres from the centroid to the virtual sensor
+MAX_IMAGE = 256  # depth buffers are at most this many pixels a side
+GOLDEN = np.pi * (3.0 - np.sqrt(5.0))  # golden angle, radians
+
+
+@dataclass(frozen=True)
+class CostSettings:
+    """How the cost is computed; see the module docstring.
+
+    kind: "cylinder" (distance to the limb's surface) or "endpoints" (the paper's D).
+    tau: truncation in metres of every per-point and per-sample term (recommended 0.05-0.10;
+    smaller is more robust to outliers but gives a flatter landscape far from the pose).
+    model_weight: weight of the model->data term (0 disables it: the paper's cost).
+    samples_per_limb: surface samples per limb for the model->data term.
+    """
+
+    kind: str = "cylinder"
+    tau: float = 0.10
+    model_weight: float = 1.0
+    samples_per_limb: int = 24
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"cost kind must be one of {sorted(KINDS)}; got {self.kind!r}")
+        if not (np.isfinite(self.tau) and self.tau > 0):
+            raise ValueError(f"tau must be a positive number of metres; got {self.tau!r}")
+        if not (np.isfinite(self.model_weight) and self.model_weight >= 0):
+            raise ValueError(f"model_weight must be >= 0; got {self.model_weight!r}")
+        if int(self.samples_per_limb) != self.samples_per_limb or self.samples_per_limb < 1:
+            raise ValueError(f"samples_per_limb must be a positive integer; got {self.samples_per_limb!r}")
+
+
+@dataclass
+class FrameData:
+    """One frame, prepared once and used for every evaluation in that frame.
+
+    px, py, pz: the (downsampled) cloud, float32 C-contiguous (N,).
+    viewpoints: (C,3) float64 sensor positions as given, or None.
+    centroid, lo, hi: (3,) float64 mean and bounding box of the prepared cloud.
+    sensors: (C',3) float64 positions the model->data term uses (the viewpoints, or the one
+    virtual viewpoint).
+    cams: (C',16) float64 per view: origin(3), right u(3), down v(3), forward w(3), focal f
+    (pixels per unit of x/z), u0, v0 (pixel offsets), pixel size at the centroid (metres).
+    depth: (C',H,W) float32 depth (along w) of the nearest point per pixel, -1 where empty.
+    spacing: median nearest-neighbour distance of the prepared cloud (metres).
+    """
+
+    px: np.ndarray
+    py: np.ndarray
+    pz: np.ndarray
+    viewpoints: np.ndarray | None
+    centroid: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    sensors: np.ndarray = field(repr=False, default=None)
+    cams: np.ndarray = field(repr=False, default=None)
+    depth: np.ndarray = field(repr=False, default=None)
+    spacing: float = 0.0
+
+    @property
+    def n(self) -> int:
+        return int(self.px.shape[0])
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N,3) float32 copy of the prepared cloud."""
+        return np.stack([self.px, self.py, self.pz], axis=1)
+
+
+# --------------------------------------------------------------------------- frames
+def _check_points(points: object, name: str = "points") -> np.ndarray:
+    if not isinstance(points, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array of shape (N, 3); got {type(points).__name__}")
+    if points.dtype not in (np.float32, np.float64):
+        raise ValueError(f"{name} must be float32 or float64; got {points.dtype}")
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3); got {points.shape}")
+    if points.shape[0] < 1:
+        raise ValueError(f"{name} is empty (0 points)")
+    if not np.isfinite(points).all():
+        bad = int((~np.isfinite(points)).any(axis=1).sum())
+        raise ValueError(f"{name} has {bad} point(s) with NaN or infinite coordinates")
+    return points
+
+
+def _camera(origin: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Orthonormal pinhole axes (u right, v down, w forward) looking from origin at target."""
+    w = target - origin
+    norm = np.linalg.norm(w)
+    if norm < 1e-6:
+        raise ValueError(f"viewpoint {origin.tolist()} coincides with the cloud's centroid")
+    w = w / norm
+    up = np.array([0.0, 0.0, 1.0]) if abs(w[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(w, up)
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    return np.stack([u, v, w])
+
+
+def _depth_buffer(pts: np.ndarray, origin: np.ndarray, centroid: np.ndarray, spacing: float):
+    """One view's camera record (16,) and depth image (H,W) float32 (-1 = empty)."""
+    axes = _camera(origin, centroid)
+    rel = pts - origin
+    cam = rel @ axes.T  # (N,3): x right, y down, z forward
+    front = cam[:, 2] > 1e-3
+    cam = cam[front]
+    zc = float(np.linalg.norm(centroid - origin))
+    pixel = max(2.0 * spacing, 1e-3)  # 2x the NN spacing + one dilation bridges the gaps
+    f = zc / pixel
+    if cam.shape[0] == 0:
+        rec = np.zeros(16)
+        rec[:3], rec[3:12], rec[12], rec[15] = origin, axes.ravel(), f, pixel
+        return rec, np.full((1, 1), K.EMPTY, np.float32)
+    uv = cam[:, :2] / cam[:, 2:3]
+    lo = uv.min(axis=0)
+    span = uv.max(axis=0) - lo
+    # Cap the image size: coarser pixels for a huge or very sparse cloud.
+    f = min(f, (MAX_IMAGE - 5) / max(float(span.max()), 1e-9))
+    u0, v0 = f * lo[0] - 2.0, f * lo[1] - 2.0
+    w = int(np.floor(f * span[0])) + 5
+    h = int(np.floor(f * span[1])) + 5
+    cols = np.floor(f * uv[:, 0] - u0).astype(np.int64)
+    rows = np.floor(f * uv[:, 1] - v0).astype(np.int64)
+    buf = np.full((h, w), np.inf)
+    np.minimum.at(buf, (rows, cols), cam[:, 2])
+    # Bridge sparse sampling: an empty pixel takes the nearest depth among its 3x3
+    # neighbours (filled pixels keep their own value, so edges do not grow twice).
+    filled = ndimage.minimum_filter(buf, size=3, mode="constant", cval=np.inf)
+    buf = np.where(np.isinf(buf), filled, buf)
+    depth = np.where(np.isinf(buf), K.EMPTY, buf).astype(np.float32)
+    rec = np.zeros(16)
+    rec[:3] = origin
+    rec[3:12] = axes.ravel()
+    rec[12], rec[13], rec[14], rec[15] = f, u0, v0, zc / f
+    return rec, depth
+
+
+def virtual_viewpoint(pts: np.ndarray, centroid: np.ndarray | None = None) -> np.ndarray:
+    """A sensor position for a cloud without one (see the module docstring), (3,) float64.
+
+    Along the least-variance principal axis e (sign fixed: largest component positive), the
+    visible surface of a body is convex towards the sensor; each point's neighbourhood (its
+    k nearest neighbours in the plane across e) is fitted with a quadratic height
+    ``s = c + b.x + x^T A x`` and the median of trace(A) votes: negative (bulging towards
+    +e) puts the sensor at +e.
+    """
+    pts = np.asarray(pts, dtype=np.float64)
+    c = pts.mean(axis=0) if centroid is None else np.asarray(centroid, dtype=np.float64)
+    rel = pts - c
+    if pts.shape[0] < 3:
+        return c + VIRTUAL_DISTANCE * np.array([0.0, -1.0, 0.0])
+    _, vecs = np.linalg.eigh(rel.T @ rel)
+    e = vecs[:, 0]
+    if e[np.argmax(np.abs(e))] < 0:
+        e = -e
+    side = 1.0
+    k = min(24, pts.shape[0])
+    if k >= 8:
+        s = rel @ e
+        xy = rel @ vecs[:, 1:]
+        _, nb = cKDTree(xy).query(xy, k=k)
+        dx = xy[nb] - xy[:, None, :]  # (N,k,2)
+        ds = s[nb] - s[:, None]
+        x, y = dx[..., 0], dx[..., 1]
+        design = np.stack([x, y, x * x, x * y, y * y], axis=-1)  # (N,k,5)
+        ata = np.einsum("nki,nkj->nij", design, design)
+        scale = np.trace(ata, axis1=1, axis2=2)[:, None, None] * 1e-9 + 1e-18
+        atb = np.einsum("nki,nk->ni", design, ds)
+        coef = np.linalg.solve(ata + scale * np.eye(5), atb[..., None])[..., 0]
+        curvature = coef[:, 2] + coef[:, 4]
+        if np.median(curvature) > 0:
+            side = -1.0
+    return c + side * VIRTUAL_DISTANCE * e
+
+
+def prepare_frame(
+    points: np.ndarray,
+    viewpoints: np.ndarray | None = None,
+    *,
+    max_points: int = 1500,
+    seed: int = 0,
+) -> FrameData:
+    """Validate and downsample one frame's cloud and build its depth buffers.
+
+    ``points`` (N,3) float32/float64, finite, metres.  At most ``max_points`` are kept: a
+    seeded uniform choice without replacement (kept in input order), so the evaluation cost
+    does not grow with the sensor's resolution and a given (cloud, seed) always gives the
+    same frame.  ``viewpoints`` (C,3) sensor positions, or None for the virtual viewpoint.
+    Raises ValueError with a one-line reason on bad input.
+    """
+    points = _check_points(points)
+    if isinstance(max_points, bool) or int(max_points) != max_points or max_points < 1:
+        raise ValueError(f"max_points must be a positive integer; got {max_points!r}")
+    if viewpoints is not None:
+        viewpoints = np.asarray(viewpoints)
+        if viewpoints.dtype.kind not in "fiu":
+            raise ValueError(f"viewpoints must be numeric; got {viewpoints.dtype}")
+        viewpoints = np.atleast_2d(viewpoints.astype(np.float64))
+        if viewpoints.ndim != 2 or viewpoints.shape[1] != 3 or viewpoints.shape[0] < 1:
+            raise ValueError(f"viewpoints must have shape (C, 3); got {viewpoints.shape}")
+        if not np.isfinite(viewpoints).all():
+            raise ValueError("viewpoints has NaN or infinite coordinates")
+    n = points.shape[0]
+    if n > max_points:
+        idx = np.sort(np.random.default_rng(seed).choice(n, size=int(max_points), replace=False))
+        points = points[idx]
+    pts = points.astype(np.float64)
+    centroid = pts.mean(axis=0)
+    if pts.shape[0] >= 2:
+        dist, _ = cKDTree(pts).query(pts, k=2)
+        spacing = float(np.median(dist[:, 1]))
+    else:
+        spacing = 0.0
+    spacing = max(spacing, 1e-3)
+    sensors = viewpoints if viewpoints is not None else virtual_viewpoint(pts, centroid)[None]
+    recs, bufs = zip(*(_depth_buffer(pts, o, centroid, spacing) for o in sensors))
+    h = max(b.shape[0] for b in bufs)
+    w = max(b.shape[1] for b in bufs)
+    depth = np.full((len(bufs), h, w), K.EMPTY, np.float32)
+    for i, b in enumerate(bufs):
+        depth[i, : b.shape[0], : b.shape[1]] = b
+    p32 = np.ascontiguousarray(points, dtype=np.float32)
+    return FrameData(
+        px=np.ascontiguousarray(p32[:, 0]),
+        py=np.ascontiguousarray(p32[:, 1]),
+        pz=np.ascontiguousarray(p32[:, 2]),
+        viewpoints=viewpoints,
+        centroid=centroid,
+        lo=pts.min(axis=0),
+        hi=pts.max(axis=0),
+        sensors=np.ascontiguousarray(sensors, dtype=np.float64),
+        cams=np.ascontiguousarray(np.stack(recs), dtype=np.float64),
+        depth=depth,
+        spacing=spacing,
+    )
+
+
+# --------------------------------------------------------------------------- samples
+_SAMPLES: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def limb_samples(count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fixed surface samples of a limb: fraction along it, cos and sin of the angle (count,).
+
+    A golden-angle spiral: sample k at fraction (k + 0.5) / count along the bone and angle
+    k * golden angle around it, measured from the bone's local X towards local Z.
+    """
+    count = int(count)
+    if count not in _SAMPLES:
+        k = np.arange(count, dtype=np.float64)
+        ang = k * GOLDEN
+        _SAMPLES[count] = ((k + 0.5) / count, np.cos(ang), np.sin(ang))
+    return _SAMPLES[count]
+
+
+# --------------------------------------------------------------------------- checks
+def _check_params(params: object) -> np.ndarray:
+    arr = np.asarray(params)
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"params must be numeric; got {arr.dtype}")
+    arr = np.atleast_2d(arr.astype(np.float64, copy=False))
+    if arr.ndim != 2 or arr.shape[1] != model.N_DOF:
+        raise ValueError(f"params must have shape (P, {model.N_DOF}); got {np.shape(params)}")
+    if not np.isfinite(arr).all():
+        raise ValueError("params has NaN or infinite values")
+    return np.ascontiguousarray(arr)
+
+
+def _check_frame(frame: object) -> FrameData:
+    if not isinstance(frame, FrameData):
+        raise ValueError(f"frame must be a FrameData from prepare_frame(); got {type(frame).__name__}")
+    for name in ("px", "py", "pz"):
+        a = getattr(frame, name)
+        if not (isinstance(a, np.ndarray) and a.dtype == np.float32 and a.ndim == 1
+                and a.flags.c_contiguous and a.shape[0] == frame.px.shape[0] and a.shape[0] > 0):
+            raise ValueError(f"frame.{name} must be a non-empty C-contiguous float32 (N,) array")
+    return frame
+
+
+def _check_subject(subject: object) -> Subject:
+    if not isinstance(subject, Subject):
+        raise ValueError(f"subject must be an engine.model.Subject; got {type(subject).__name__}")
+    return subject
+
+
+def _args(params, subject, frame, settings):
+    params = _check_params(params)
+    subject = _check_subject(subject)
+    frame = _check_frame(frame)
+    if not isinstance(settings, CostSettings):
+        raise ValueError(f"settings must be a CostSettings; got {type(settings).__name__}")
+    st, sc, ss = limb_samples(settings.samples_per_limb)
+    return (
+        params,
+        np.ascontiguousarray(subject.lengths, dtype=np.float64),
+        np.ascontiguousarray(subject.radii, dtype=np.float64),
+        *TABLES,
+        frame.px, frame.py, frame.pz,
+        KINDS[settings.kind],
+        float(settings.tau),
+        float(settings.model_weight),
+        st, sc, ss,
+        frame.cams,
+        frame.depth,
+    )
+
+
+# --------------------------------------------------------------------------- public
+def evaluate(
+    params: np.ndarray,
+    subject: Subject,
+    frame: FrameData,
+    settings: CostSettings = CostSettings(),
+) -> np.ndarray:
+    """Cost of every pose: params (P,24) or (24,) metres/degrees -> (P,) float64."""
+    args = _args(params, subject, frame, settings)
+    out = np.empty(args[0].shape[0])
+    K.evaluate_batch(*args, out)
+    return out
+
+
+def evaluate_limbs(
+    params: np.ndarray,
+    subject: Subject,
+    frame: FrameData,
+    settings: CostSettings = CostSettings(),
+) -> np.ndarray:
+    """Each limb's share of the cost, (P,9) float64; rows sum to ``evaluate``.
+
+    A limb's share is the truncated distances of the points whose nearest limb it is
+    (divided by N) plus ``model_weight`` times its own model->data penalties (divided by
+    the same L*S*C as the total).  Compare a limb with its own recent values to detect a
+    lost limb: a limb hanging in free space has a large model->data share, a limb whose
+    data went unexplained shows up in the data share of whatever limb took its points.
+    """
+    args = _args(params, subject, frame, settings)
+    out = np.empty((args[0].shape[0], model.N_LIMB))
+    K.evaluate_limbs_batch(*args, out)
+    return out
+
+
+def _f32(name: str, a: object, shape: tuple) -> np.ndarray:
+    if not isinstance(a, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array; got {type(a).__name__}")
+    if a.dtype != np.float32:
+        raise ValueError(f"{name} must be float32; got {a.dtype}")
+    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}; got {a.shape}")
+    if not a.flags.c_contiguous:
+        raise ValueError(f"{name} must be C-contiguous")
+    return a
+
+
+def kernel_data_to_model(
+    a: np.ndarray,
+    b: np.ndarray,
+    radii: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
+    pz: np.ndarray,
+    *,
+    kind: str = "cylinder",
+    tau: float = 0.10,
+) -> np.ndarray:
+    """The raw data->model kernel: mean over points of min(min_limbs D, tau), (P,) float64.
+
+    a, b: limb heads and tails (P,L,3) float32 C-contiguous; radii (L,) float32; px, py, pz
+    (N,) float32 C-contiguous.  Strict: no conversions, ValueError on anything else.
+    """
+    a = _f32("a", a, (None, None, 3))
+    b = _f32("b", b, a.shape)
+    radii = _f32("radii", radii, (a.shape[1],))
+    px = _f32("px", px, (None,))
+    py = _f32("py", py, px.shape)
+    pz = _f32("pz", pz, px.shape)
+    if px.shape[0] == 0:
+        raise ValueError("no points")
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {sorted(KINDS)}; got {kind!r}")
+    if not (np.isfinite(tau) and tau > 0):
+        raise ValueError(f"tau must be positive; got {tau!r}")
+    out = np.empty(a.shape[0])
+    K.d2m_batch(a, b, radii, px, py, pz, KINDS[kind], np.float32(tau), out)
+    return out
+
+
+def kernel_model_to_data(
+    rot: np.ndarray,
+    head: np.ndarray,
+    subject: Subject,
+    frame: FrameData,
+    *,
+    samples_per_limb: int = 24,
+    tau: float = 0.10,
+    kind: str = "cylinder",
+) -> np.ndarray:
+    """The raw model->data kernel on given bone frames: mean penalty per particle, (P,).
+
+    rot (P,9,3,3), head (P,9,3) float64 as from ``model.bone_frames``.
+    """
+    if not (isinstance(rot, np.ndarray) and rot.dtype == np.float64 and rot.ndim == 4
+            and rot.shape[1:] == (model.N_LIMB, 3, 3)):
+        raise ValueError(f"rot must be float64 (P, {model.N_LIMB}, 3, 3)")
+    if not (isinstance(head, np.ndarray) and head.dtype == np.float64
+            and head.shape == rot.shape[:2] + (3,)):
+        raise ValueError(f"head must be float64 (P, {model.N_LIMB}, 3) matching rot")
+    subject = _check_subject(subject)
+    frame = _check_frame(frame)
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {sorted(KINDS)}; got {kind!r}")
+    st, sc, ss = limb_samples(samples_per_limb)
+    out = np.empty(rot.shape[0])
+    K.m2d_batch(np.ascontiguousarray(rot), np.ascontiguousarray(head),
+                np.ascontiguousarray(subject.lengths, dtype=np.float64),
+                np.ascontiguousarray(subject.radii, dtype=np.float64),
+                KINDS[kind], st, sc, ss, frame.cams, frame.depth, float(tau), out)
+    return out

@@ -1,0 +1,179 @@
+"""Plain-numpy references that the numba kernels are tested against (obviously correct,
+slow).  Other helpers may append their own references at the end of this file.
+
+Everything here is float64 broadcasting over (particles, points, limbs); no tricks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from engine import model
+
+# ------------------------------------------------------------------ cost (engine.cost)
+
+
+def data_to_model(a, b, radii, points, kind="cylinder", tau=0.10):
+    """Mean over points of min(min_limbs D, tau): a, b (P,L,3), radii (L,), points (N,3)."""
+    d = limb_distances(a, b, radii, points, kind)  # (P,N,L)
+    return np.minimum(d.min(axis=2), tau).mean(axis=1)
+
+
+def limb_distances(a, b, radii, points, kind="cylinder"):
+    """D(point, limb) for every particle, point and limb: (P,N,L) float64."""
+    a = np.asarray(a, np.float64)[:, None, :, :]  # (P,1,L,3)
+    b = np.asarray(b, np.float64)[:, None, :, :]
+    p = np.asarray(points, np.float64)[None, :, None, :]  # (1,N,1,3)
+    r = np.asarray(radii, np.float64)[None, None, :]
+    if kind == "cylinder":
+        ab = b - a
+        l2 = (ab * ab).sum(-1)
+        t = np.clip(((p - a) * ab).sum(-1) / np.where(l2 > 0, l2, 1.0), 0.0, 1.0)
+        closest = a + t[..., None] * ab
+        return np.abs(np.linalg.norm(p - closest, axis=-1) - r)
+    if kind == "endpoints":
+        length = np.linalg.norm(b - a, axis=-1)
+        s = np.sqrt(length**2 + 4.0 * r**2)
+        return np.abs(np.linalg.norm(p - a, axis=-1) + np.linalg.norm(p - b, axis=-1) - s) / 2.0
+    raise ValueError(kind)
+
+
+def golden_samples(count):
+    """Sample k: fraction (k + 1/2)/count along the limb, angle k * golden angle."""
+    k = np.arange(count)
+    ang = k * np.pi * (3.0 - np.sqrt(5.0))
+    return (k + 0.5) / count, np.cos(ang), np.sin(ang)
+
+
+def model_to_data_samples(rot, head, subject, frame, count, tau, kind="cylinder"):
+    """Per-sample, per-view penalties (P,L,S,C) of the model->data term (see engine.cost)."""
+    t, c, s = golden_samples(count)
+    length, r = subject.lengths[:, None], subject.radii[:, None]  # (L,1)
+    if kind == "cylinder":
+        rho = np.broadcast_to(r, (length.shape[0], count))
+    else:  # the spheroid with foci at the limb's ends and equatorial radius r
+        semi = np.sqrt(length**2 + 4 * r**2) / 2
+        x = (t[None, :] - 0.5) * length
+        rho = r * np.sqrt(np.clip(1 - (x / semi) ** 2, 0, None))
+    x, y, z = rot[..., :, 0], rot[..., :, 1], rot[..., :, 2]  # (P,L,3) bone axes in world
+    normal = c[None, None, :, None] * x[:, :, None, :] + s[None, None, :, None] * z[:, :, None, :]
+    q = (head[:, :, None, :] + (t[None, None, :] * subject.lengths[None, :, None])[..., None]
+         * y[:, :, None, :] + rho[None, :, :, None] * normal)  # (P,L,S,3)
+    out = np.zeros(q.shape[:3] + (frame.cams.shape[0],))
+    h, w = frame.depth.shape[1:]
+    for ci, cam in enumerate(frame.cams):
+        o, u, v, fwd = cam[0:3], cam[3:6], cam[6:9], cam[9:12]
+        f, u0, v0 = cam[12], cam[13], cam[14]
+        rel = q - o
+        facing = (normal * (o - q)).sum(-1) > 0
+        zc = rel @ fwd
+        with np.errstate(divide="ignore", invalid="ignore"):
+            col = f * (rel @ u) / zc - u0
+            row = f * (rel @ v) / zc - v0
+        pen = np.full(zc.shape, float(tau))
+        inside = (zc > 1e-6) & (col >= 0) & (row >= 0) & (col < w) & (row < h)
+        zb = np.full(zc.shape, -1.0)
+        zb[inside] = frame.depth[ci][row[inside].astype(int), col[inside].astype(int)]
+        hit = inside & (zb > 0)
+        pen[hit] = np.clip(zb[hit] - zc[hit], 0.0, tau)
+        out[..., ci] = np.where(facing, pen, 0.0)
+    return out
+
+
+def model_to_data(rot, head, subject, frame, count=24, tau=0.10, kind="cylinder"):
+    """Mean model->data penalty per particle (P,)."""
+    return model_to_data_samples(rot, head, subject, frame, count, tau, kind).mean(axis=(1, 2, 3))
+
+
+def evaluate(params, subject, frame, settings):
+    """The whole cost (P,) from numpy FK, the references above and the frame's buffers."""
+    params = np.atleast_2d(params)
+    a, b = model.segments(params, subject)
+    pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
+    cost = data_to_model(a, b, subject.radii, pts, settings.kind, settings.tau)
+    if settings.model_weight:
+        rot, head = model.bone_frames(params, subject)
+        cost = cost + settings.model_weight * model_to_data(
+            rot, head, subject, frame, settings.samples_per_limb, settings.tau, settings.kind)
+    return cost
+
+
+def evaluate_limbs(params, subject, frame, settings):
+    """Per-limb shares (P,L): a point's truncated D goes to its nearest limb."""
+    params = np.atleast_2d(params)
+    a, b = model.segments(params, subject)
+    pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
+    d = limb_distances(a, b, subject.radii, pts, settings.kind)  # (P,N,L)
+    owner = d.argmin(axis=2)
+    term = np.minimum(d.min(axis=2), settings.tau) / pts.shape[0]
+    out = np.zeros((params.shape[0], model.N_LIMB))
+    for p in range(params.shape[0]):
+        np.add.at(out[p], owner[p], term[p])
+    if settings.model_weight:
+        rot, head = model.bone_frames(params, subject)
+        pen = model_to_data_samples(rot, head, subject, frame, settings.samples_per_limb,
+                                    settings.tau, settings.kind)
+        out += settings.model_weight * pen.sum(axis=(2, 3)) / (pen[0].size)
+    return out
+
+
+def render_model_cloud(params, subject, viewpoint, n=1500, rng=None, noise=0.0, pixel=0.004,
+                       shape="capsule"):
+    """A single-sensor cloud of the model's limbs as seen from ``viewpoint``.
+
+    ``shape`` "capsule" (the cylinder cost's limb) or "spheroid" (the endpoints cost's).
+    Dense random samples on every limb surface, z-buffered
+    in a pinhole image of ``pixel`` metres at 2 m (only the nearest sample per pixel
+    survives: the visible surface), then ``n`` of them chosen, plus Gaussian noise.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    a, b = model.segments(np.atleast_2d(params), subject)
+    a, b = a[0], b[0]
+    pts = []
+    for li in range(a.shape[0]):
+        r = subject.radii[li]
+        axis = b[li] - a[li]
+        length = np.linalg.norm(axis)
+        area_side = 2 * np.pi * r * length
+        area_caps = 4 * np.pi * r * r
+        m = int(4e5 * (area_side + area_caps)) + 200
+        # uniform on the capsule surface: sphere points, split at the equator, shifted
+        d = rng.normal(size=(m, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        e = axis / length
+        along = d @ e
+        side = rng.random(m) < area_side / (area_side + area_caps)
+        radial = d - along[:, None] * e
+        radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-12)
+        t = rng.random(m)
+        p_side = a[li] + t[:, None] * axis + r * radial
+        p_cap = np.where(along[:, None] > 0, b[li], a[li]) + r * d
+        if shape == "capsule":
+            pts.append(np.where(side[:, None], p_side, p_cap))
+        else:  # unit sphere stretched to semi-axes (s/2, r, r) about the midpoint
+            semi = np.sqrt(length**2 + 4 * r**2) / 2
+            pts.append((a[li] + b[li]) / 2 + along[:, None] * semi * e + r * (d - along[:, None] * e))
+    pts = np.concatenate(pts)
+    viewpoint = np.asarray(viewpoint, np.float64)
+    centre = pts.mean(axis=0)
+    w = centre - viewpoint
+    w /= np.linalg.norm(w)
+    up = np.array([0.0, 0.0, 1.0]) if abs(w[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(w, up)
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    rel = pts - viewpoint
+    z = rel @ w
+    f = 2.0 / pixel
+    col = np.floor(f * (rel @ u) / z).astype(np.int64)
+    row = np.floor(f * (rel @ v) / z).astype(np.int64)
+    key = (row - row.min()) * (col.max() - col.min() + 1) + (col - col.min())
+    order = np.lexsort((z, key))
+    first = np.ones(order.size, bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    visible = pts[order[first]]
+    keep = rng.choice(visible.shape[0], size=min(n, visible.shape[0]), replace=False)
+    out = visible[np.sort(keep)]
+    if noise:
+        out = out + rng.normal(0.0, noise, out.shape)
+    return out

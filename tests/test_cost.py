@@ -1,0 +1,257 @@
+"""The cost kernels against their numpy references (tests/naive.py), and the cost's
+behaviour on clouds rendered from the model itself."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from engine import cost, fk_kernel, model
+from engine import skeleton as sk
+from tests import naive
+
+S = model.Subject()
+KINDS = ("cylinder", "endpoints")
+VIEW = np.array([0.3, -2.6, 1.3])  # a sensor in front of the subject (who faces -Y)
+
+
+def random_pose(rng, spread=0.6):
+    """A plausible pose: canonical plus a random fraction of each dof's range."""
+    p = model.CANONICAL.copy()
+    p[:3] = rng.normal(0.0, 0.05, 3) + [0.0, 0.0, 0.9]
+    span = (model.HI - model.LO)[3:]
+    p[3:] += rng.uniform(-0.5, 0.5, 21) * spread * np.minimum(span, 120.0)
+    p[sk.dof_index("root_ry")] = rng.uniform(-60, 60)  # roughly facing the sensor
+    for side in ("l", "r"):  # flex the elbows so the forearm twist is observable
+        p[sk.dof_index(f"{side}_elbow_rx")] = rng.uniform(25, 110)
+    return model.clip(p)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(7)
+    p = random_pose(rng)
+    pts = naive.render_model_cloud(p, S, VIEW, 1500, rng)
+    return p, pts, cost.prepare_frame(pts, VIEW[None])
+
+
+# ----------------------------------------------------------------- kernels vs numpy
+def test_fk_kernel_matches_model():
+    rng = np.random.default_rng(0)
+    params = model.LO + rng.random((64, model.N_DOF)) * (model.HI - model.LO)
+    params[:, :3] = rng.normal(0, 1, (64, 3))
+    rot, head = fk_kernel.bone_frames(params, S.lengths)
+    rot_ref, head_ref = model.bone_frames(params, S)
+    np.testing.assert_allclose(rot, rot_ref, atol=1e-12)
+    np.testing.assert_allclose(head, head_ref, atol=1e-12)
+    a, b = fk_kernel.segments(params, S.lengths)
+    a_ref, b_ref = model.segments(params, S)
+    np.testing.assert_allclose(b, b_ref, atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 300), p=st.integers(1, 7),
+       kind=st.sampled_from(KINDS), tau=st.floats(0.01, 2.0))
+def test_data_to_model_kernel_matches_numpy(seed, n, p, kind, tau):
+    rng = np.random.default_rng(seed)
+    a = rng.normal(0, 0.5, (p, 9, 3)).astype(np.float32)
+    b = (a + rng.normal(0, 0.3, (p, 9, 3))).astype(np.float32)
+    if seed % 5 == 0:
+        b[:, 0] = a[:, 0]  # a degenerate (zero-length) limb
+    radii = rng.uniform(0.01, 0.2, 9).astype(np.float32)
+    pts = rng.normal(0, 0.7, (n, 3)).astype(np.float32)
+    got = cost.kernel_data_to_model(a, b, radii, *(np.ascontiguousarray(pts[:, i]) for i in range(3)),
+                                    kind=kind, tau=tau)
+    want = naive.data_to_model(a, b, radii, pts, kind, tau)
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-6)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(KINDS),
+       weight=st.sampled_from([0.0, 1.0, 2.5]), samples=st.integers(1, 40),
+       views=st.integers(0, 3), n=st.integers(2, 800))
+def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n):
+    rng = np.random.default_rng(seed)
+    truth = random_pose(rng)
+    a, b = model.segments(truth[None], S)
+    # a rough cloud around the true limbs plus clutter (cheaper than rendering)
+    t = rng.random((n, 1))
+    limb = rng.integers(0, 9, n)
+    pts = a[0, limb] + t * (b[0, limb] - a[0, limb]) + rng.normal(0, 0.06, (n, 3))
+    pts[: n // 10] = rng.uniform(-1.5, 1.5, (n // 10, 3)) + [0, 0, 1]
+    vps = None if views == 0 else rng.normal(0, 1, (views, 3)) * [1, 0.3, 0.3] + [0, -2.5, 1.2]
+    frame = cost.prepare_frame(pts.astype(np.float32), vps, max_points=500, seed=seed % 97)
+    s = cost.CostSettings(kind=kind, tau=0.08, model_weight=weight, samples_per_limb=samples)
+    params = np.stack([truth] + [random_pose(rng) for _ in range(5)])
+    got = cost.evaluate(params, S, frame, s)
+    np.testing.assert_allclose(got, naive.evaluate(params, S, frame, s), rtol=1e-4, atol=1e-6)
+    limbs = cost.evaluate_limbs(params, S, frame, s)
+    # a point whose two nearest limbs are equally near (to float32 precision) may go to
+    # either: compare per limb only the particles without such ties
+    a, b = model.segments(params, S)
+    d = np.sort(naive.limb_distances(a, b, S.radii, frame.points, kind), axis=2)
+    clear = ((d[:, :, 1] - d[:, :, 0]) > 1e-5 * (1 + d[:, :, 0])).all(axis=1)
+    np.testing.assert_allclose(limbs[clear], naive.evaluate_limbs(params, S, frame, s)[clear],
+                               rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(limbs.sum(axis=1), got, rtol=1e-9, atol=1e-12)
+
+
+def test_model_to_data_kernel_matches_numpy(scene):
+    rng = np.random.default_rng(3)
+    _, _, frame = scene
+    params = np.stack([random_pose(rng) for _ in range(16)])
+    rot, head = model.bone_frames(params, S)
+    for count, tau in ((24, 0.1), (7, 0.03)):
+        for kind in KINDS:
+            got = cost.kernel_model_to_data(rot, head, S, frame, samples_per_limb=count, tau=tau,
+                                            kind=kind)
+            np.testing.assert_allclose(got, naive.model_to_data(rot, head, S, frame, count, tau, kind),
+                                       rtol=1e-9, atol=1e-12)
+
+
+# ----------------------------------------------------------------- behaviour
+def test_truncation_caps_outliers():
+    rng = np.random.default_rng(1)
+    a = rng.normal(0, 0.1, (1, 9, 3)).astype(np.float32)
+    b = (a + 0.2).astype(np.float32)
+    radii = np.full(9, 0.05, np.float32)
+    far = np.full(50, 100.0, np.float32)
+    for kind in KINDS:
+        got = cost.kernel_data_to_model(a, b, radii, far, far.copy(), far.copy(), kind=kind, tau=0.1)
+        assert got[0] == pytest.approx(0.1, rel=1e-6)
+    # an outlier moves the cost by at most tau / N
+    p = naive.render_model_cloud(model.CANONICAL, S, VIEW, 400, rng)
+    base = cost.prepare_frame(p.astype(np.float32), VIEW[None])
+    bad = cost.prepare_frame(np.vstack([p, [[50.0, 50.0, 50.0]]]).astype(np.float32), VIEW[None])
+    s = cost.CostSettings(model_weight=0.0)
+    d = cost.evaluate(model.CANONICAL, S, bad, s)[0] - cost.evaluate(model.CANONICAL, S, base, s)[0] * 400 / 401
+    assert 0 < d <= 0.1 / 401 + 1e-7
+
+
+def test_model_to_data_small_on_own_surface_and_grows_off_data(scene):
+    p, pts, frame = scene
+    s = cost.CostSettings()
+    rot, head = model.bone_frames(p[None], S)
+    own = cost.kernel_model_to_data(rot, head, S, frame)[0]
+    assert own < 0.02 * s.tau
+    moved = p.copy()
+    moved[sk.dof_index("l_shoulder_rz")] = 80.0 if p[sk.dof_index("l_shoulder_rz")] < 20 else -80.0
+    rot, head = model.bone_frames(moved[None], S)
+    off = cost.kernel_model_to_data(rot, head, S, frame)[0]
+    assert off > own + 0.005  # two limbs of nine in free space: ~ (2/9) * tau / 2
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("weight", [0.0, 1.0])
+def test_true_pose_beats_perturbations(kind, weight):
+    rng = np.random.default_rng(11)
+    s = cost.CostSettings(kind=kind, model_weight=weight)
+    for _ in range(3):
+        p = random_pose(rng)
+        shape = "capsule" if kind == "cylinder" else "spheroid"  # each kind's own limb shape
+        pts = naive.render_model_cloud(p, S, VIEW, 1500, rng, noise=0.005, shape=shape)
+        frame = cost.prepare_frame(pts, VIEW[None])
+        perturbed = []
+        for i in range(model.N_DOF):
+            for sign in (-1, 1):
+                q = p.copy()
+                q[i] += sign * (0.04 if i < 3 else 12.0)
+                perturbed.append(q)
+        perturbed = np.array(perturbed)
+        c0 = cost.evaluate(p, S, frame, s)[0]
+        c = cost.evaluate(perturbed, S, frame, s)
+        # a perturbation clipped back by a limit is not a perturbation; others must cost more,
+        # except the twists of the neck and head: axially symmetric limbs whose only child
+        # is coaxial cannot see them
+        moved = np.abs(model.clip(perturbed) - p).max(axis=1) > 1e-9
+        moved[[2 * sk.dof_index(n) + k for n in ("clavicle_ry", "neck_ry") for k in (0, 1)]] = False
+        # the model->data term is quantised (fixed samples, depth-buffer pixels): with it, a
+        # perturbation may win by at most 2% of the cost; the data term alone, never
+        slack = 0.0 if weight == 0 else 0.02 * c0
+        worse = c > c0 - slack
+        assert worse[moved].all(), [sk.DOF_NAMES[i // 2] for i in np.flatnonzero(moved & ~worse)]
+        assert (c[moved] > c0).mean() > 0.9
+
+
+def test_virtual_viewpoint_is_on_the_sensor_side():
+    rng = np.random.default_rng(5)
+    for trial in range(6):
+        p = random_pose(rng)
+        yaw = rng.uniform(0, 2 * np.pi)
+        vp = np.array([2.5 * np.sin(yaw), -2.5 * np.cos(yaw), 1.2 + rng.normal(0, 0.3)])
+        pts = naive.render_model_cloud(p, S, vp, 1500, rng, noise=0.008 * (trial % 2))
+        frame = cost.prepare_frame(pts, None)
+        assert frame.viewpoints is None and frame.sensors.shape == (1, 3)
+        toward = (frame.sensors[0] - frame.centroid) @ (vp - frame.centroid)
+        assert toward > 0
+        again = cost.prepare_frame(pts, None)
+        np.testing.assert_array_equal(again.sensors, frame.sensors)
+
+
+def test_prepare_frame_downsamples_deterministically():
+    rng = np.random.default_rng(2)
+    pts = rng.normal(0, 0.3, (50_000, 3))
+    a = cost.prepare_frame(pts, max_points=1500, seed=4)
+    b = cost.prepare_frame(pts, max_points=1500, seed=4)
+    c = cost.prepare_frame(pts, max_points=1500, seed=5)
+    assert a.n == 1500 and a.px.dtype == np.float32 and a.px.flags.c_contiguous
+    np.testing.assert_array_equal(a.points, b.points)
+    assert not np.array_equal(a.points, c.points)
+    # every kept point is an input point; small clouds are kept whole
+    assert np.isin(a.px, pts[:, 0].astype(np.float32)).all()
+    assert cost.prepare_frame(pts[:10]).n == 10
+    np.testing.assert_allclose(a.lo, a.points.min(axis=0), atol=1e-6)
+    np.testing.assert_allclose(a.centroid, a.points.astype(np.float64).mean(axis=0), atol=1e-6)
+
+
+def test_depth_buffer_holds_every_point():
+    rng = np.random.default_rng(4)
+    pts = naive.render_model_cloud(random_pose(rng), S, VIEW, 1200, rng)
+    frame = cost.prepare_frame(pts, VIEW[None])
+    cam = frame.cams[0]
+    rel = pts - cam[:3]
+    z = rel @ cam[9:12]
+    col = (cam[12] * (rel @ cam[3:6]) / z - cam[13]).astype(int)
+    row = (cam[12] * (rel @ cam[6:9]) / z - cam[14]).astype(int)
+    zb = frame.depth[0][row, col]
+    assert (zb > 0).all() and (zb <= z + 1e-4).all()
+
+
+# ----------------------------------------------------------------- validation
+@pytest.mark.parametrize("bad, msg", [
+    (np.zeros((10, 2)), "shape"),
+    (np.zeros((10, 3), np.int32), "float32 or float64"),
+    (np.zeros((0, 3)), "empty"),
+    (np.array([[0.0, np.nan, 0.0]] * 3), "NaN"),
+    ([[0.0, 0.0, 0.0]], "numpy array"),
+])
+def test_prepare_frame_rejects(bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        cost.prepare_frame(bad)
+
+
+def test_bad_arguments_rejected(scene):
+    _, _, frame = scene
+    with pytest.raises(ValueError, match="shape"):
+        cost.prepare_frame(np.zeros((5, 3)), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match=r"\(P, 24\)"):
+        cost.evaluate(np.zeros((3, 23)), S, frame)
+    with pytest.raises(ValueError, match="NaN"):
+        cost.evaluate(np.full(24, np.nan), S, frame)
+    with pytest.raises(ValueError, match="kind"):
+        cost.CostSettings(kind="sphere")
+    with pytest.raises(ValueError, match="tau"):
+        cost.CostSettings(tau=0.0)
+    a = np.zeros((2, 9, 3), np.float32)
+    x = np.zeros(5, np.float32)
+    r = np.full(9, 0.05, np.float32)
+    with pytest.raises(ValueError, match="float32"):
+        cost.kernel_data_to_model(a.astype(np.float64), a, r, x, x, x)
+    with pytest.raises(ValueError, match="shape"):
+        cost.kernel_data_to_model(a, a[:1], r, x, x, x)
+    with pytest.raises(ValueError, match="contiguous"):
+        cost.kernel_data_to_model(a, a, r, np.zeros(10, np.float32)[::2], x, x)
+    with pytest.raises(ValueError, match="shape"):
+        cost.kernel_data_to_model(a, a, r[:8], x, x, x)
