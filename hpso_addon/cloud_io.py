@@ -11,6 +11,11 @@ so a reader must fetch frame *i* without loading the rest:
 * a folder of per-frame ``.ply`` / ``.pcd`` / ``.xyz`` / ``.npy`` files ordered by the last
   number in each name, or one such file.
 
+The engine's own reader (``engine.io``: every format variant, unit checks, lazy npz frames)
+is used whenever it imports; it needs ``plyfile``, which Blender's bundled Python may lack,
+and then this module's own reader takes over for ``.npz`` / ``.xyz`` / ``.npy`` and a
+``.ply`` / ``.pcd`` gives a one-line message with the install command.
+
 Errors are ``InputError``: one line naming the file (and frame) and the problem.
 """
 
@@ -222,9 +227,49 @@ def _read_with_engine(path: Path) -> np.ndarray:
     return result[0] if isinstance(result, tuple) else result
 
 
-def open_sequence(path: str | Path) -> CloudSequence:
-    """Open a packed ``.npz``, a folder of frame files, or one frame file."""
+class EngineSequence(CloudSequence):
+    """``engine.io.Sequence`` seen through this module's interface."""
+
+    def __init__(self, seq):
+        self.path = Path(seq.source)
+        self._seq = seq
+        self._set_frames([int(f) for f in seq.frames])
+        self.fps = seq.fps
+        vp = seq.viewpoints
+        self.viewpoints = (np.zeros((0, 3), np.float32) if vp is None
+                           else np.asarray(vp, dtype=np.float32).reshape(-1, 3))
+
+    def read(self, index: int) -> np.ndarray:
+        return self._seq.read(index).points
+
+
+_ENGINE_IO: list = []
+
+
+def engine_io():
+    """``engine.io`` if it imports here, else None (only a missing ``plyfile`` is tolerated:
+    any other import failure is a real bug and raises)."""
+    if not _ENGINE_IO:
+        from .engine_link import engine_module
+
+        try:
+            _ENGINE_IO.append(engine_module("io"))
+        except ModuleNotFoundError as exc:
+            if exc.name != "plyfile":
+                raise
+            _ENGINE_IO.append(None)
+    return _ENGINE_IO[0]
+
+
+def open_sequence(path: str | Path, *, use_engine: bool = True) -> CloudSequence:
+    """Open a packed ``.npz``, a folder of frame files, or one frame file.
+
+    ``use_engine=False`` forces this module's own reader (what Blender without plyfile uses).
+    """
     path = Path(path)
+    io = engine_io() if use_engine else None
+    if io is not None:
+        return EngineSequence(io.open_sequence(path))
     if path.suffix.lower() == ".npz":
         return NpzSequence(path)
     if path.is_dir() or path.suffix.lower() in FRAME_SUFFIXES:

@@ -224,9 +224,15 @@ def key_jsonl(arm_obj: bpy.types.Object, jsonl_path: str | os.PathLike) -> list[
 
 
 def write_init_pose(path: str | os.PathLike, params: list[float], frame: int) -> Path:
-    """A warm-start pose file for ``--init`` (params in skeleton.DOF_NAMES order)."""
+    """A warm-start pose file for ``--init`` (params in skeleton.DOF_NAMES order).
+
+    Values read back from F-curves are float32: clip them into the limits the engine
+    checks, so a key sitting on a limit is not refused for a rounding error.
+    """
     from .engine_link import skeleton
 
+    lo, hi = skeleton.limits()
+    params = [min(max(float(v), a), b) for v, a, b in zip(params, lo, hi)]
     path = Path(path)
     path.write_text(json.dumps({
         "type": "frame", "frame": int(frame), "dofs": list(skeleton.DOF_NAMES),

@@ -27,7 +27,7 @@ def _settings_options(context, frames=None, init=None):
     prefs = addon_preferences(context)
     threads = s.threads or (prefs.default_threads if prefs else 0)
     if frames is None and s.use_scene_range:
-        frames = (context.scene.frame_start, context.scene.frame_end)
+        frames = (context.scene.frame_start, context.scene.frame_end + 1)  # B exclusive
     options = client.FitOptions(
         particles=s.particles or None, seed=s.seed,
         cost=None if s.cost == "DEFAULT" else s.cost, flat=s.method == "FLAT",
@@ -201,7 +201,7 @@ class HPSO_OT_fit_current_frame(_FitBase, bpy.types.Operator):
             init = fit.write_init_pose(
                 Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, frame - 1
             )
-        return _settings_options(context, frames=(frame, frame), init=str(init) if init else None)
+        return _settings_options(context, frames=(frame, frame + 1), init=str(init) if init else None)
 
 
 class HPSO_OT_cancel_fit(bpy.types.Operator):

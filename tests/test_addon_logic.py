@@ -1,0 +1,355 @@
+"""The add-on's bpy-free logic: engine argument lists, the JSONL stream reader, the engine
+process wrapper (with a fake engine), the rig's data against the engine's FK, cloud reading."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from engine import model, wire
+from engine import skeleton as sk
+from hpso_addon import client, cloud_io, rig
+from hpso_addon.engine_link import ENGINE_ROOT
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# -- argument lists ------------------------------------------------------------------------
+def test_engine_command_minimal():
+    cmd = client.engine_command("/py", "in.npz", "out.jsonl")
+    assert cmd == ["/py", "-m", "engine", "fit", "in.npz", "--output", "out.jsonl"]
+
+
+def test_engine_command_every_option_and_mpi():
+    opts = client.FitOptions(subject="s.json", particles=40, seed=7, cost="endpoints", flat=True,
+                             viewpoint=(0, -2.5, 1.25), threads=2, frames=(3, 9), init="p.json")
+    cmd = client.engine_command("/py", Path("a b/in.npz"), "o.jsonl", opts, ranks=4,
+                                mpiexec="/bin/mpiexec")
+    assert cmd[:3] == ["/bin/mpiexec", "-n", "4"]
+    assert cmd[3:9] == ["/py", "-m", "engine", "fit", "a b/in.npz", "--output"]
+    tail = cmd[10:]
+    assert tail == ["--subject", "s.json", "--particles", "40", "--seed", "7", "--cost",
+                    "endpoints", "--flat", "--viewpoint", "0.0,-2.5,1.25", "--threads", "2",
+                    "--frames", "3:9", "--init", "p.json"]
+    assert all(isinstance(a, str) for a in cmd)  # an argument list, never a shell string
+
+
+@pytest.mark.parametrize("kwargs", [{"cost": "nearest"}, {"particles": 0},
+                                    {"viewpoint": (1.0, 2.0)}])
+def test_engine_command_rejects_bad_options(kwargs):
+    with pytest.raises(ValueError):
+        client.engine_command("/py", "i", "o", client.FitOptions(**kwargs))
+
+
+def test_engine_env_puts_this_engine_first():
+    env = client.engine_env({"PYTHONPATH": "/elsewhere"})
+    assert env["PYTHONPATH"].split(":")[0] == str(ENGINE_ROOT)
+    assert (ENGINE_ROOT / "engine" / "skeleton.py").exists()
+
+
+def test_bpy_free_modules_import_without_bpy():
+    code = ("import sys; sys.modules['bpy'] = None; sys.modules['mathutils'] = None; "
+            "import hpso_addon, hpso_addon.client, hpso_addon.cloud_io, hpso_addon.rig; "
+            "assert 'numba' not in sys.modules, 'numba leaked into the add-on'")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+
+
+def test_check_python(tmp_path):
+    assert client.check_python(sys.executable) is None  # numba is in the venv
+    assert "not found" in client.check_python(str(tmp_path / "no-python"))
+    # A Python where numba does not import gets the one-line fix with the pinned install.
+    fake = tmp_path / "python-without-numba"
+    fake.write_text(f"#!{sys.executable}\nimport sys\nsys.modules['numba'] = None\n"
+                    "exec(sys.argv[2])\n")
+    fake.chmod(0o755)
+    msg = client.check_python(str(fake))
+    assert msg is not None and "\n" not in msg
+    assert f'"{fake}" -m pip install numba==0.68.1' in msg
+
+
+# -- the JSONL follower --------------------------------------------------------------------
+def _frame(n: int) -> dict:
+    return {"type": "frame", "frame": n, "index": n, "joints": {"root": [0.0, 0.0, float(n)]},
+            "params": [0.0] * 24, "cost": 0.5, "iterations": 3, "seconds": 0.01}
+
+
+def test_follower_holds_partial_lines_and_drops_a_torn_end(tmp_path):
+    path = tmp_path / "o.jsonl"
+    f = client.JsonlFollower(path)
+    assert f.poll() == []  # not created yet
+    line = wire.encode(_frame(1)) + "\n"
+    with open(path, "w") as fh:
+        fh.write(line[:20])
+        fh.flush()
+        assert f.poll() == []  # half a line: wait for the rest
+        fh.write(line[20:] + wire.encode(_frame(2))[:15])
+        fh.flush()
+        got = f.poll()
+        assert [r["frame"] for r in got] == [1]
+    assert f.poll(final=True) == []  # the writer died mid-line: dropped, not an error
+    f.close()
+
+
+def test_follower_reports_a_bad_middle_line(tmp_path):
+    path = tmp_path / "o.jsonl"
+    path.write_text(wire.encode(_frame(1)) + "\n{oops\n" + wire.encode(_frame(3)) + "\n")
+    recs = client.read_jsonl(path)
+    assert [r["type"] for r in recs] == ["frame", "error", "frame"]
+    assert "line 2" in recs[1]["message"]
+
+
+# -- the process wrapper, with a fake engine -----------------------------------------------
+FAKE = textwrap.dedent("""
+    import json, sys, time
+    out, n, delay, mode = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+    sys.path.insert(0, {root!r})
+    from engine import wire
+    with open(out, "w") as fh:
+        wire.write(fh, {{"type": "header", "version": 1, "dofs": [], "joints": [], "limbs": [],
+                        "lengths": {{}}, "radii": {{}}, "frames_total": n}})
+        for i in range(n):
+            time.sleep(delay)
+            wire.write(fh, {{"type": "frame", "frame": i + 1, "index": i,
+                             "joints": {{"root": [0, 0, i]}}, "params": [0] * 24,
+                             "cost": 0.1 * i, "iterations": 5, "seconds": delay}})
+            if mode == "fail" and i == 1:
+                print("progress line", file=sys.stderr)
+                print("seq.npz, frame 3: all points are NaN", file=sys.stderr)
+                sys.exit(3)
+            if mode == "torn" and i == 1:
+                fh.write('{{"type": "frame", "fr'); fh.flush(); sys.exit(1)
+""")
+
+
+@pytest.fixture
+def fake_engine(tmp_path):
+    script = tmp_path / "fake_engine.py"
+    script.write_text(FAKE.format(root=str(ROOT)))
+
+    def make(n, delay, mode="ok"):
+        out = tmp_path / "out.jsonl"
+        return client.EngineRun([sys.executable, str(script), str(out), str(n), str(delay), mode],
+                                out).start()
+    return make
+
+
+def test_records_stream_while_the_engine_runs(fake_engine):
+    run = fake_engine(5, 0.25)
+    seen, first_at = [], None
+    t0 = time.monotonic()
+    while run.is_running or run.pending():
+        for rec in run.poll():
+            if rec["type"] == "frame" and first_at is None:
+                first_at = time.monotonic() - t0
+            seen.append(rec)
+        time.sleep(0.02)
+    assert [r["type"] for r in seen] == ["header"] + ["frame"] * 5
+    assert first_at is not None and first_at < 1.0  # the first frame came long before the end
+    assert run.returncode == 0
+
+
+def test_cancel_kills_the_engine_and_keeps_lines(fake_engine):
+    run = fake_engine(100, 0.1)
+    frames = []
+    while len(frames) < 3:
+        frames += [r for r in run.poll() if r["type"] == "frame"]
+        time.sleep(0.02)
+    pid = run.process.pid
+    t0 = time.monotonic()
+    run.cancel()
+    assert time.monotonic() - t0 < 5
+    assert not run.is_running and run.returncode is not None and run.returncode != 0
+    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    frames += [r for r in run.poll() if r["type"] == "frame"]
+    assert 3 <= len(frames) < 100 and [r["frame"] for r in frames] == list(range(1, len(frames) + 1))
+
+
+def test_failure_message_is_the_engine_stderr_line(fake_engine):
+    run = fake_engine(5, 0.01, "fail")
+    assert run.wait(10)
+    frames = [r for r in run.poll() if r["type"] == "frame"]
+    assert len(frames) == 2
+    assert run.returncode == 3
+    assert run.error_message() == "seq.npz, frame 3: all points are NaN"
+
+
+def test_torn_last_line_is_tolerated(fake_engine):
+    run = fake_engine(5, 0.01, "torn")
+    assert run.wait(10)
+    recs = run.poll()
+    assert [r["type"] for r in recs] == ["header", "frame", "frame"]
+
+
+def test_replay_of_an_earlier_file(tmp_path):
+    path = tmp_path / "old.jsonl"
+    path.write_text("".join(wire.encode(_frame(i)) + "\n" for i in range(4)))
+    run = client.EngineRun(None, path).start()
+    assert run.wait(5)
+    assert [r["frame"] for r in run.poll()] == [0, 1, 2, 3]
+    assert path.exists()  # replay never deletes the file it reads
+
+
+# -- the rig's data against the engine's FK ------------------------------------------------
+def _mat(spec: rig.BoneSpec) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = np.array(spec.axes).T
+    m[:3, 3] = spec.head
+    return m
+
+
+def _euler(angles, order):
+    return model.euler_matrix(np.array([angles]), order)[0]
+
+
+def _blender_pose(params, specs):
+    """Blender's pose composition, written out: M = M_parent @ REST_parent^-1 @ REST @
+    T(location) @ R(euler); returns armature-space heads and tails."""
+    ch = rig.pose_channels(list(params), specs)
+    world, heads, tails = {}, {}, {}
+    for s in specs:
+        basis = np.eye(4)
+        basis[:3, :3] = _euler(ch[s.name]["rotation"], s.order)
+        if ch[s.name]["location"] is not None:
+            basis[:3, 3] = ch[s.name]["location"]
+        rest = _mat(s)
+        if s.parent is None:
+            m = rest @ basis
+        else:
+            m = world[s.parent] @ np.linalg.inv(_mat(next(p for p in specs if p.name == s.parent))) @ rest @ basis
+        world[s.name] = m
+        heads[s.name] = m[:3, 3]
+        tails[s.name] = (m @ np.array([0, s.length, 0, 1]))[:3]
+    return heads, tails
+
+
+@pytest.mark.parametrize("subject", [None, {"lengths": {**sk.DEFAULT_LENGTHS, "l_elbow": 0.33,
+                                                        "clavicle": 0.45}}])
+def test_rig_reproduces_engine_fk(subject):
+    specs = rig.bone_specs(subject)
+    subj = model.Subject() if subject is None else model.Subject.from_mapping(subject)
+    rng = np.random.default_rng(3)
+    params = rng.uniform(model.LO, model.HI, size=(200, 24))
+    params[:, :3] = rng.uniform(-2, 2, size=(200, 3))
+    joints = model.forward_kinematics(params, subj)
+    for p, j in zip(params, joints):
+        heads, tails = _blender_pose(p, specs)
+        got = {"root": heads[rig.ROOT_BONE], **tails}
+        for k, name in enumerate(sk.JOINTS):
+            np.testing.assert_allclose(got[name], j[k], atol=1e-9)
+
+
+def test_rig_rest_is_engine_tpose_and_channels_round_trip():
+    specs = rig.bone_specs()
+    zero = model.forward_kinematics(np.zeros(24), model.Subject())[0]
+    for s in specs:
+        np.testing.assert_allclose(s.tail, zero[sk.JOINTS.index(s.name)], atol=1e-12)
+        assert s.order == sk.bone(s.name)["order"]
+        for k, i in enumerate(s.dof):
+            if i >= 0:
+                assert np.isclose(np.degrees(s.lo[k]), sk.DOFS[i]["lo"])
+                assert np.isclose(np.degrees(s.hi[k]), sk.DOFS[i]["hi"])
+    assert sum(i >= 0 for s in specs for i in s.dof) == 21  # + 3 root translations = 24
+    p = np.random.default_rng(0).uniform(model.LO, model.HI)
+    back = rig.params_from_channels(rig.pose_channels(list(p), specs), specs)
+    np.testing.assert_allclose(back, p, atol=1e-9)
+
+
+def test_rig_rejects_bad_subjects():
+    with pytest.raises(ValueError, match="l_elbow"):
+        rig.bone_specs({"lengths": {"l_elbow": -0.3}})
+    with pytest.raises(ValueError, match="unknown"):
+        rig.bone_specs({"lengths": {"tail": 0.3}})
+
+
+# -- clouds --------------------------------------------------------------------------------
+def _write_npz(path, clouds, compressed=False, **extra):
+    offsets = np.concatenate([[0], np.cumsum([len(c) for c in clouds])]).astype(np.int64)
+    save = np.savez_compressed if compressed else np.savez
+    save(path, points=np.concatenate(clouds).astype(np.float32), offsets=offsets, **extra)
+
+
+@pytest.mark.parametrize("use_engine", [True, False])
+@pytest.mark.parametrize("compressed", [False, True])
+def test_npz_frames_read_lazily(tmp_path, use_engine, compressed):
+    rng = np.random.default_rng(0)
+    clouds = [(rng.normal(0, 0.3, (n, 3)) + [0, 0, 1]).astype(np.float32) for n in (50, 80, 30)]
+    path = tmp_path / "s.npz"
+    _write_npz(path, clouds, compressed, frames=np.array([10, 11, 13]), fps=np.float64(30.0),
+               viewpoints=np.array([[0.0, -2.0, 1.0]]))
+    seq = cloud_io.open_sequence(path, use_engine=use_engine)
+    assert seq.frames == [10, 11, 13] and seq.fps == 30.0
+    np.testing.assert_allclose(seq.viewpoints, [[0, -2, 1]])
+    assert seq.index_of(12) is None and seq.index_of(13) == 2
+    for i in (2, 0, 1):
+        np.testing.assert_array_equal(seq.read(i), clouds[i])
+
+
+@pytest.mark.parametrize("use_engine", [True, False])
+def test_folder_of_frames(tmp_path, use_engine):
+    rng = np.random.default_rng(1)
+    for n in (3, 1, 2):
+        np.savetxt(tmp_path / f"take_{n:03d}.xyz", rng.normal(0, 0.3, (20, 3)) + [0, 0, 1])
+    seq = cloud_io.open_sequence(tmp_path, use_engine=use_engine)
+    assert seq.frames == [1, 2, 3]
+    assert seq.read(0).shape == (20, 3) and seq.read(0).dtype == np.float32
+
+
+@pytest.mark.parametrize("use_engine", [True, False])
+def test_bad_clouds_give_one_line_errors(tmp_path, use_engine):
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, points=np.zeros((4, 3), np.float32))
+    with pytest.raises(cloud_io.InputError, match="offsets"):
+        cloud_io.open_sequence(bad, use_engine=use_engine)
+    obj = tmp_path / "obj.npz"
+    np.savez(obj, points=np.array([None, 1], dtype=object), offsets=np.array([0, 2]))
+    with pytest.raises(cloud_io.InputError) as info:
+        cloud_io.open_sequence(obj, use_engine=use_engine)
+    assert "obj.npz" in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(cloud_io.InputError, match="no such"):
+        cloud_io.open_sequence(tmp_path / "missing.npz", use_engine=use_engine)
+    torn = tmp_path / "torn.npz"
+    _write_npz(torn, [np.ones((10, 3))])
+    torn.write_bytes(torn.read_bytes()[:200])
+    with pytest.raises(cloud_io.InputError):
+        cloud_io.open_sequence(torn, use_engine=use_engine)
+
+
+def test_frame_cache_is_bounded(tmp_path):
+    clouds = [np.full((5, 3), i, np.float32) + [0, 0, 1] for i in range(40)]
+    path = tmp_path / "long.npz"
+    _write_npz(path, clouds)
+    cache = cloud_io.FrameCache(capacity=4)
+    for f in range(40):
+        pts = cache.points(str(path), f)
+        assert pts[0, 0] == f
+        assert len(cache) <= 4
+    assert cache.points(str(path), 99) is None
+
+
+def test_stored_npz_member_is_sliced_not_loaded(tmp_path):
+    """The own reader seeks into points.npy: reading a frame reads only its bytes."""
+    clouds = [np.full((1000, 3), i, np.float32) for i in range(50)]
+    path = tmp_path / "big.npz"
+    _write_npz(path, clouds)
+    with zipfile.ZipFile(path) as zf:
+        assert zf.getinfo("points.npy").compress_type == zipfile.ZIP_STORED
+    seq = cloud_io.open_sequence(path, use_engine=False)
+    assert isinstance(seq, cloud_io.NpzSequence)
+    np.testing.assert_array_equal(seq.read(37), clouds[37])
+
+
+def test_subject_json_from_engine_round_trips(tmp_path):
+    subject = model.Subject().to_json()
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps(subject))
+    specs = rig.bone_specs(json.loads(p.read_text()))
+    assert [s.length for s in specs] == [sk.DEFAULT_LENGTHS[s.name] for s in specs]
