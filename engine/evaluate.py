@@ -1,0 +1,255 @@
+"""``python -m engine evaluate {synth,score,report,depth}``: the fitter's yardstick.
+
+synth   BVH -> DIR/cloud.npz (engine input), DIR/subject.json, DIR/truth.npz
+score   FIT.jsonl TRUTH.npz -> table on stdout, DIR/per_frame.csv, errors.png, summary.json
+report  every BVH in a folder, clean/noisy x 1/2 sensors, plus the paper's Table 3 and
+        Figure 6, accuracy against particles and noise -> DIR/report.md and plots
+depth   a real depth frame (.npy mm / .mat m) with intrinsics -> a cloud (.npz)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from . import skeleton as sk
+from .errors import EngineError, InputError
+
+
+def parse_frames(text: str | None, n: int, source: str = "--frames") -> np.ndarray:
+    """'A:B' (half-open, like Python; either end may be empty) -> frame numbers."""
+    if text is None:
+        return np.arange(n)
+    a, sep, b = text.partition(":")
+    try:
+        lo = int(a) if a.strip() else 0
+        hi = int(b) if b.strip() else n
+        if not sep:
+            hi = lo + 1
+    except ValueError:
+        raise InputError(source, f"{text!r} is not A:B (frame numbers)") from None
+    lo, hi = max(lo, 0), min(hi, n)
+    if lo >= hi:
+        raise InputError(source, f"{text!r} selects no frame of 0..{n - 1}")
+    return np.arange(lo, hi)
+
+
+def synth_bvh(bvh_path: str | Path, out: str | Path, *, frames: str | None = None,
+              stride: int = 1, sensors: int = 1, faults=None, seed: int = 0,
+              points: int = 1000, legs: bool = False, units: str | None = None,
+              distance: float = 2.0) -> dict:
+    """Make ``out``/{cloud.npz, subject.json, truth.npz} from one BVH file."""
+    from . import body, bvh, io, roles, synth
+
+    motion = bvh.load(bvh_path)
+    rmap = roles.map_roles(motion, units)
+    if stride < 1:
+        raise InputError("--stride", f"{stride} must be at least 1")
+    sel = parse_frames(frames, motion.n_frames)[::stride]
+    posed = roles.pose(motion, rmap, sel)
+    dims = body.dimensions(posed.joints)
+    opts = synth.Options(synth.default_sensors(sensors, distance=distance),
+                         synth.Faults() if faults is None else faults, seed, points, legs)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    fps = motion.fps / stride
+    counts: list[int] = []
+
+    def clouds():
+        for c in synth.synthesise(posed, dims, opts):
+            counts.append(len(c))
+            yield c
+
+    io.save_npz(out / "cloud.npz", clouds(), frames=posed.frames, fps=fps,
+                viewpoints=np.array([s.position for s in opts.sensors]))
+    subject = {"lengths": roles.limb_lengths(posed.joints), "radii": dims.radii(),
+               "source": f"measured from {Path(bvh_path).name} (evaluate synth)"}
+    (out / "subject.json").write_text(json.dumps(subject, indent=2) + "\n", encoding="utf-8")
+    save_truth(out / "truth.npz", posed, source=str(bvh_path), extra={
+        "units": rmap.units, "scale": rmap.scale, "head_mode": rmap.head_mode,
+        "roles": json.dumps(rmap.names), "settings": json.dumps(_settings(opts, stride)),
+    })
+    return {"frames": int(len(sel)), "points_mean": float(np.mean(counts)),
+            "units": rmap.units, "head": rmap.head_mode, "roles": rmap.names, "fps": fps}
+
+
+def _settings(opts, stride: int) -> dict:
+    from dataclasses import asdict
+    return {"faults": asdict(opts.faults), "seed": opts.seed, "points": opts.points,
+            "legs": opts.legs, "stride": stride,
+            "sensors": [asdict(s) for s in opts.sensors]}
+
+
+def save_truth(path: str | Path, posed, source: str, extra: dict | None = None) -> None:
+    """Truth joints (F,10,3) m with frame numbers, names and the BVH->world transform."""
+    data = {
+        "joints": posed.joints.astype(np.float64), "frames": posed.frames.astype(np.int64),
+        "names": np.array(sk.JOINTS, dtype=str), "fps": np.array(float(posed.fps)),
+        "transform": posed.transform, "source": np.array(source, dtype=str),
+    }
+    for k, v in (extra or {}).items():
+        data[k] = np.array(v) if not isinstance(v, str) else np.array(v, dtype=str)
+    np.savez(path, **data)
+
+
+def _faults_from(args) -> object:
+    from .synth import Faults
+
+    f = Faults() if args.noise else Faults.clean()
+    upd = {k: getattr(args, k) for k in ("depth", "dropout", "holes", "hole_radius",
+                                          "flying", "outliers") if getattr(args, k) is not None}
+    f = replace(f, **upd)
+    if args.level is not None:
+        f = f.scaled(args.level)
+    return f
+
+
+def _add_synth(sub) -> None:
+    p = sub.add_parser(
+        "synth", help="render a BVH file as depth-sensor clouds with ground truth",
+        description="Render BVH motion as the engine's input: DIR/cloud.npz (packed "
+        "points, offsets, frames, fps, viewpoints), DIR/subject.json (limb lengths "
+        "measured from the mapped joints, radii of the synthetic body) and "
+        "DIR/truth.npz (joints (F,10,3) m, frames, names, transform). The body is not "
+        "the fitter's cylinders (elliptic torso, head, tapered arms, hands); nothing "
+        "below the hips unless --legs. Default: one sensor 2 m in front, mild Kinect "
+        "faults, 1000 points per frame.")
+    p.add_argument("bvh", help="BVH file (any skeleton family; joints mapped by role)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--frames", help="BVH frames A:B (0-based, B excluded)")
+    p.add_argument("--stride", type=int, default=1, help="keep every K-th frame")
+    p.add_argument("--sensors", type=int, choices=(1, 2), default=1,
+                   help="1: in front; 2: plus one 60 deg to the subject's left")
+    p.add_argument("--distance", type=float, default=2.0, help="sensor distance, m")
+    p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
+                   help="all sensor faults at their defaults (--no-noise: clean render)")
+    p.add_argument("--level", type=float, help="scale every fault by this factor")
+    p.add_argument("--depth", type=float, help="depth noise, x Kinect sigma(z) (default 1)")
+    p.add_argument("--dropout", type=float, help="per-pixel loss probability (0.02)")
+    p.add_argument("--holes", type=int, help="missing discs per frame per sensor (2)")
+    p.add_argument("--hole-radius", dest="hole_radius", type=float, help="pixels (6)")
+    p.add_argument("--flying", type=float, help="flying-pixel probability at edges (0.2)")
+    p.add_argument("--outliers", type=float, help="outlier fraction of the points (0.005)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--points", type=int, default=1000,
+                   help="points per frame over all sensors (0: every visible pixel)")
+    p.add_argument("--legs", action="store_true", help="render legs (default: seated, none)")
+    p.add_argument("--units", help="force BVH units: m, dm, cm, mm, inch, cmu (else guessed)")
+
+
+def _cmd_synth(args) -> int:
+    info = synth_bvh(args.bvh, args.out, frames=args.frames, stride=args.stride,
+                     sensors=args.sensors, faults=_faults_from(args), seed=args.seed,
+                     points=args.points, legs=args.legs, units=args.units,
+                     distance=args.distance)
+    print(f"{args.out}: {info['frames']} frames, {info['points_mean']:.0f} points/frame, "
+          f"units {info['units']}, head {info['head']}")
+    print("roles: " + ", ".join(f"{k}={v}" for k, v in info["roles"].items()))
+    return 0
+
+
+def _add_score(sub) -> None:
+    p = sub.add_parser("score", help="score a fit's JSONL against a truth file",
+                       description="Per-joint position error (mean, median, worst frame), "
+                       "PCK@50/100 mm and frames/s; writes DIR/per_frame.csv, "
+                       "DIR/errors.png, DIR/summary.json.")
+    p.add_argument("fit", help="the fit's JSON Lines output")
+    p.add_argument("truth", help="truth.npz from 'evaluate synth'")
+    p.add_argument("--out", help="output folder (omit to print only)")
+
+
+def _cmd_score(args) -> int:
+    from . import score
+
+    summ = score.run(args.fit, args.truth, args.out)
+    print(score.table(summ))
+    return 0
+
+
+def _add_depth(sub) -> None:
+    p = sub.add_parser("depth", help="convert a real depth frame to a cloud",
+                       description="Back-project a depth image with pinhole intrinsics "
+                       "into our world (metres, Z up, the camera looking along +Y from "
+                       "--height) and write a packed .npz the fitter reads.")
+    p.add_argument("frame", help=".npy (ITOP, mm) or .mat (CMU Panoptic, m) depth image")
+    p.add_argument("--config", required=True,
+                   help="JSON with 'matrix_calibration' (3x3 intrinsics)")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--units", choices=("mm", "m"), help="depth units (default by file type)")
+    p.add_argument("--near", type=float, default=0.5, help="drop depths nearer, m")
+    p.add_argument("--far", type=float, default=4.5, help="drop depths farther, m")
+    p.add_argument("--height", type=float, default=1.0, help="camera height in the world, m")
+    p.add_argument("--stride", type=int, default=1, help="use every K-th pixel")
+
+
+def _cmd_depth(args) -> int:
+    from . import depth, io
+
+    pts, info = depth.convert(args.frame, args.config, units=args.units, near=args.near,
+                              far=args.far, height=args.height, stride=args.stride)
+    io.save_npz(args.out, [pts], frames=[0], viewpoints=np.array([info["viewpoint"]]))
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    print(f"{args.out}: {len(pts)} points from {info['valid']} valid pixels of "
+          f"{info['shape'][1]}x{info['shape'][0]}; bounds x {lo[0]:.2f}..{hi[0]:.2f} "
+          f"y {lo[1]:.2f}..{hi[1]:.2f} z {lo[2]:.2f}..{hi[2]:.2f} m")
+    return 0
+
+
+def _add_report(sub) -> None:
+    p = sub.add_parser(
+        "report", help="run the benchmark suite and write a Markdown report with plots",
+        description="For every BVH in FOLDER (recursively): synthesise clean and noisy "
+        "clouds from one and two sensors, fit each with 'python -m engine fit' (a "
+        "subprocess), score it. Then on the first file: the paper's Table 3 (particles "
+        "25/50/100/200 against iterations and seconds), its Figure 6 (hierarchical "
+        "against flat, cost against iteration with phase changes marked, from the fit's "
+        "per-phase records), accuracy against particles and against noise level. "
+        "Writes OUT/report.md, OUT/*.png, OUT/results.json.")
+    p.add_argument("folder", help="folder of BVH files (e.g. ../shared/mocap)")
+    p.add_argument("--out", default="build/report", help="output folder (build/report)")
+    p.add_argument("--frames", help="BVH frames A:B of every file (default: all)")
+    p.add_argument("--stride", type=int, default=1, help="keep every K-th frame")
+    p.add_argument("--particles", type=int, default=100, help="swarm size of the suite")
+    p.add_argument("--points", type=int, default=1000, help="points per frame")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, help="passed to the fit")
+    p.add_argument("--quick", action="store_true",
+                   help="a few minutes on 2 cores: --frames 0:60 --stride 6 unless given, "
+                   "clean+noisy one sensor only for all but the first file")
+    p.add_argument("--skip-extras", action="store_true",
+                   help="only the accuracy table (no Table 3, Figure 6, sweeps)")
+    p.add_argument("--timeout", type=float, default=1800, help="seconds per fit")
+    p.add_argument("--fit-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument passed to every fit (repeatable)")
+
+
+def _cmd_report(args) -> int:
+    from . import report
+
+    return report.main(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m engine evaluate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    _add_synth(sub)
+    _add_score(sub)
+    _add_report(sub)
+    _add_depth(sub)
+    args = ap.parse_args(argv)
+    try:
+        return {"synth": _cmd_synth, "score": _cmd_score, "report": _cmd_report,
+                "depth": _cmd_depth}[args.cmd](args)
+    except EngineError as exc:
+        print(f"evaluate {args.cmd}: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
