@@ -9,7 +9,7 @@ from __future__ import annotations
 
 
 def _classes() -> tuple:
-    from . import ops_armature, ops_cloud, ops_fit, panel, preferences, properties
+    from . import export_ops, ops_armature, ops_cloud, ops_fit, panel, preferences, properties
 
     return (
         preferences.HPSO_AddonPreferences,
@@ -22,6 +22,7 @@ def _classes() -> tuple:
         ops_fit.HPSO_OT_key_jsonl,
         ops_fit.HPSO_OT_check_engine,
         # -- export / retarget classes (helper H6's modules) go here ----------------------
+        *export_ops.CLASSES,
         panel.HPSO_PT_main,
         panel.HPSO_PT_subject,
         panel.HPSO_PT_fit,

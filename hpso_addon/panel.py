@@ -9,6 +9,7 @@ EXPORT_OPERATORS = (
     ("HPSO_OT_export_bvh", "hpso.export_bvh", "Export BVH", "EXPORT"),
     ("HPSO_OT_export_fbx", "hpso.export_fbx", "Export FBX", "EXPORT"),
     ("HPSO_OT_retarget", "hpso.retarget", "Retarget", "ARMATURE_DATA"),
+    ("HPSO_OT_smooth", "hpso.smooth", "Smooth Fit", "MOD_SMOOTH"),
 )
 
 
