@@ -109,18 +109,22 @@ class _FitBase:
             self.report({"ERROR"}, problem)
             return {"CANCELLED"}
         try:
-            self.session = self._session(context).start()
+            self.begin(context)
         except (OSError, ValueError) as exc:
             self.report({"ERROR"}, f"cannot start the engine: {exc}")
             return {"CANCELLED"}
-        ACTIVE.update(session=self.session, cancel=False)
-        s = context.scene.hpso
-        s.is_running, s.progress_done, s.progress_total = True, 0, 0
-        s.status = "starting the engine..."
         wm = context.window_manager
         self.timer = wm.event_timer_add(0.1, window=context.window)
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
+
+    def begin(self, context) -> None:
+        """Start the engine and mark the fit as running (the modal part of ``invoke``)."""
+        self.session = self._session(context).start()
+        ACTIVE.update(session=self.session, cancel=False)
+        s = context.scene.hpso
+        s.is_running, s.progress_done, s.progress_total = True, 0, 0
+        s.status = "starting the engine..."
 
     def modal(self, context, event):
         session = self.session

@@ -1,0 +1,303 @@
+"""Drive the installed extension inside Blender (the ``bpy`` module) and print JSON results.
+
+Run by ``tests/test_addon_blender.py`` in a subprocess whose BLENDER_USER_* variables point
+at a temporary folder, so the zip is installed exactly as a user installs it (they must be
+set before ``bpy`` is imported, hence the separate process).  This script measures; the test
+asserts.
+
+    python tests/blender_driver.py --zip dist/hpso_mocap-0.1.0.zip --cloud SEQ.npz \
+        [--subject S.json] --work DIR --out RESULT.json [--particles N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import bpy
+import numpy as np
+import psutil
+
+RESULT: dict = {"steps": []}
+
+
+def step(name: str, **data) -> None:
+    RESULT["steps"].append(name)
+    RESULT.update(data)
+
+
+class RecordingLayout:
+    """Stands in for ``UILayout``: records operators and checks every property drawn."""
+
+    def __init__(self, log: dict):
+        self.log = log
+
+    def _child(self, *args, **kwargs):
+        return RecordingLayout(self.log)
+
+    row = column = box = split = grid_flow = column_flow = _child
+
+    def operator(self, idname, **kwargs):
+        self.log["operators"].append(idname)
+        return RecordingLayout(self.log)
+
+    def prop(self, data, name, **kwargs):
+        if name not in data.bl_rna.properties:
+            self.log["bad_props"].append(f"{type(data).__name__}.{name}")
+
+    def label(self, **kwargs):
+        self.log["labels"].append(kwargs.get("text", ""))
+
+    def progress(self, **kwargs):
+        self.log["progress"].append(kwargs.get("text", ""))
+
+    def separator(self, **kwargs):
+        pass
+
+
+def draw_panels(context) -> dict:
+    log = {"operators": [], "bad_props": [], "labels": [], "progress": [], "panels": []}
+    for name in ("HPSO_PT_main", "HPSO_PT_subject", "HPSO_PT_fit", "HPSO_PT_export"):
+        cls = getattr(bpy.types, name)
+        fake = type("FakePanel", (), {"layout": RecordingLayout(log)})()
+        cls.draw(fake, context)
+        log["panels"].append(name)
+    missing = []
+    for idname in log["operators"]:
+        module, op = idname.split(".")
+        try:
+            getattr(getattr(bpy.ops, module), op).get_rna_type()
+        except (AttributeError, KeyError):
+            missing.append(idname)
+    log["missing_operators"] = missing
+    return log
+
+
+def joint_positions(arm) -> dict[str, np.ndarray]:
+    """Armature-space joints of the evaluated pose (object at the origin, identity)."""
+    ev = arm.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    mw = np.array(ev.matrix_world)
+    out = {}
+    for pb in ev.pose.bones:
+        if pb.parent is None:
+            out["root"] = (mw @ np.append(np.array(pb.head), 1.0))[:3]
+        out[pb.name] = (mw @ np.append(np.array(pb.tail), 1.0))[:3]
+    return out
+
+
+def keyed_limit_violations(arm, pkg) -> list[str]:
+    """Every keyed rotation value outside its dof's limits (float32 slack 1e-4 degrees)."""
+    rig, keying = pkg.rig, pkg.keying
+    specs = {s.name: s for s in rig.bone_specs(pkg.armature.subject_of(arm))}
+    bad, checked = [], 0
+    for fc in keying._fcurves(arm):
+        if not fc.data_path.endswith(".rotation_euler"):
+            continue
+        bone = fc.data_path.split('"')[1]
+        s = specs[bone]
+        lo, hi = math.degrees(s.lo[fc.array_index]), math.degrees(s.hi[fc.array_index])
+        if s.dof[fc.array_index] < 0:
+            bad.append(f"{bone}[{fc.array_index}] keyed but locked")
+        for kp in fc.keyframe_points:
+            checked += 1
+            v = math.degrees(kp.co[1])
+            if not lo - 1e-4 <= v <= hi + 1e-4:
+                bad.append(f"{bone}[{fc.array_index}] frame {kp.co[0]:.0f}: {v:.3f} not in {lo}..{hi}")
+    RESULT["keys_checked"] = checked
+    return bad
+
+
+def engine_children() -> list[str]:
+    return [" ".join(p.cmdline()[:6]) for p in psutil.Process().children(recursive=True)
+            if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+
+class FakeEvent:
+    def __init__(self, kind):
+        self.type = kind
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--zip", required=True)
+    ap.add_argument("--cloud", required=True)
+    ap.add_argument("--subject")
+    ap.add_argument("--work", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--particles", type=int, default=30)
+    args = ap.parse_args()
+    work = Path(args.work)
+    ctx = bpy.context
+
+    # -- install as a user does ------------------------------------------------------------
+    res = bpy.ops.extensions.package_install_files(filepath=args.zip, repo="user_default",
+                                                   enable_on_install=True)
+    pkg_name = "bl_ext.user_default.hpso_mocap"
+    enabled = pkg_name in ctx.preferences.addons
+    step("install", install_result=sorted(res), enabled=enabled)
+    pkg = sys.modules[pkg_name + ".hpso_addon"]
+    for mod in ("armature", "keying", "rig", "fit", "cloud_import", "ops_fit", "engine_link"):
+        __import__(f"{pkg_name}.hpso_addon.{mod}")
+    RESULT["engine_root"] = str(pkg.engine_link.ENGINE_ROOT)
+    RESULT["prefs_found"] = ctx.preferences.addons[pkg_name].preferences is not None
+    RESULT["panel_before"] = draw_panels(ctx)
+
+    # -- import the cloud ------------------------------------------------------------------
+    res = bpy.ops.hpso.import_cloud(filepath=args.cloud)
+    s = ctx.scene.hpso
+    cloud = s.cloud
+    seq = pkg.cloud_import.CACHE.sequence(pkg.cloud_import.resolved_path(cloud))
+    frames = list(seq.frames)
+    shown = {}
+    for f in frames:
+        ctx.scene.frame_set(f)
+        shown[f] = [len(cloud.data.vertices), len(seq.read(seq.index_of(f)))]
+    step("import", import_result=sorted(res), frame_range=[ctx.scene.frame_start, ctx.scene.frame_end],
+         fps=ctx.scene.render.fps / ctx.scene.render.fps_base, frames=frames,
+         shown_points=shown, cache_len=len(pkg.cloud_import.CACHE),
+         cache_capacity=pkg.cloud_import.CACHE.capacity,
+         sensors=[o.name for o in bpy.data.objects if "hpso_sensor" in o])
+
+    # -- the rig ---------------------------------------------------------------------------
+    res = bpy.ops.hpso.add_armature(subject_path=args.subject or "")
+    arm = s.armature
+    con = arm.pose.bones["l_wrist"].constraints["HPSO limits"]
+    pb = arm.pose.bones["l_wrist"]
+    step("armature", armature_result=sorted(res), bones=[b.name for b in arm.data.bones],
+         rotation_modes={b.name: b.rotation_mode for b in arm.pose.bones},
+         locks={b.name: list(b.lock_rotation) for b in arm.pose.bones},
+         elbow_limit_deg=[math.degrees(con.min_x), math.degrees(con.max_x)],
+         elbow_ik_deg=[math.degrees(pb.ik_min_x), math.degrees(pb.ik_max_x), pb.use_ik_limit_x,
+                       pb.lock_ik_y],
+         constraint_space=con.owner_space,
+         subject_prop=json.loads(arm["hpso_subject"]))
+
+    # -- fit the whole sequence (execute: the synchronous path, as under --background) ------
+    s.particles = args.particles
+    s.threads = 1
+    s.output_path = str(work / "fit.jsonl")
+    t0 = time.monotonic()
+    res = bpy.ops.hpso.fit_sequence()
+    fit_seconds = time.monotonic() - t0
+    recs = [json.loads(line) for line in open(work / "fit.jsonl") if line.strip()]
+    frame_recs = [r for r in recs if r["type"] == "frame"]
+    errors = {}
+    for rec in frame_recs:
+        ctx.scene.frame_set(rec["frame"])
+        pos = joint_positions(arm)
+        errors[rec["frame"]] = max(float(np.linalg.norm(pos[j] - np.array(xyz)))
+                                   for j, xyz in rec["joints"].items())
+    step("fit", fit_result=sorted(res), fit_seconds=fit_seconds, n_frames=len(frame_recs),
+         joint_error_max_m=errors, limit_violations=keyed_limit_violations(arm, pkg),
+         costs_keyed=len(pkg.keying.keyed_costs(arm)), status=s.status,
+         children_after_fit=engine_children())
+    RESULT["panel_after"] = draw_panels(ctx)
+
+    # -- fit current frame (warm start from the previous frame's keys) ----------------------
+    target = frames[len(frames) // 2]
+    ctx.scene.frame_set(target)
+    s.output_path = str(work / "one.jsonl")
+    res = bpy.ops.hpso.fit_current_frame()
+    one = [json.loads(line) for line in open(work / "one.jsonl") if line.strip()]
+    header = next(r for r in one if r["type"] == "header")
+    one_frames = [r for r in one if r["type"] == "frame"]
+    ctx.scene.frame_set(target)
+    pos = joint_positions(arm)
+    step("fit_current", current_result=sorted(res), current_frames=[r["frame"] for r in one_frames],
+         current_modes=[r.get("mode") for r in one_frames],
+         current_init=header.get("settings", {}).get("init"),
+         current_error_m=max(float(np.linalg.norm(pos[j] - np.array(xyz)))
+                             for j, xyz in one_frames[0]["joints"].items()) if one_frames else None)
+
+    # -- cancel half way through the modal path -------------------------------------------
+    arm2 = pkg.armature.build_armature(ctx, pkg.armature.subject_of(arm), name="HPSO_Cancel")
+    s.armature = arm2
+    s.output_path = str(work / "cancel.jsonl")
+    s.particles = max(args.particles, 60)
+    log = []
+
+    class FakeOperator(pkg.ops_fit._FitBase):
+        def report(self, level, message):
+            log.append((sorted(level), message))
+
+    op = FakeOperator()
+    op.begin(ctx)  # invoke() minus the window's modal handler, which needs a screen
+    op.timer = ctx.window_manager.event_timer_add(0.1, window=None)
+    pid = op.session.run.process.pid
+    result = None
+    deadline = time.monotonic() + 120
+    want = max(2, len(frames) // 2)
+    growth = []
+    while time.monotonic() < deadline:
+        result = op.modal(ctx, FakeEvent("TIMER"))
+        if not growth or growth[-1] != op.session.done:
+            growth.append(op.session.done)
+        if "PASS_THROUGH" not in result or op.session.done >= want:
+            break
+        time.sleep(0.05)
+    RESULT["panel_running"] = draw_panels(ctx)
+    ops_seen = RESULT["panel_running"]["operators"]
+    cancel_poll = bpy.ops.hpso.cancel_fit.poll()
+    bpy.ops.hpso.cancel_fit()  # what the panel's Cancel button does; Esc does the same
+    while "PASS_THROUGH" in (result or {"PASS_THROUGH"}) and time.monotonic() < deadline:
+        result = op.modal(ctx, FakeEvent("TIMER"))
+        time.sleep(0.02)
+    keyed = [f for f, _ in pkg.keying.keyed_costs(arm2)]
+    written = [json.loads(line)["frame"] for line in open(work / "cancel.jsonl")
+               if line.strip().endswith("}") and '"type":"frame"' in line]
+    step("cancel", cancel_result=sorted(result), cancel_done=op.session.done,
+         cancel_keyed=keyed, cancel_written=written, cancel_pid_alive=psutil.pid_exists(pid)
+         and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE,
+         cancel_log=log, cancel_poll=cancel_poll, cancel_growth=growth,
+         cancel_total=op.session.total, running_status=RESULT["panel_running"]["progress"], running_ops=ops_seen,
+         children_after_cancel=engine_children(), active_after=pkg.ops_fit.ACTIVE["session"] is None)
+
+    # -- an engine failure keeps its keys and reports the message -------------------------
+    bad = work / "bad.npz"
+    np.savez(bad, points=np.zeros((3, 3), np.float32), offsets=np.array([0, 5]))
+    arm3 = pkg.armature.build_armature(ctx, None, name="HPSO_Fail")
+    fail_message = None
+    try:
+        pkg.fit.run_fit(ctx, arm3, bad, particles=10)
+    except pkg.fit.FitError as exc:
+        fail_message = str(exc)
+    step("failure", fail_message=fail_message)
+
+    # -- save, reopen: the cloud still follows the timeline -------------------------------
+    s.armature = arm
+    blend = work / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    ctx = bpy.context
+    cloud = ctx.scene.hpso.cloud
+    reopened = {}
+    for f in (frames[-1], frames[0], frames[len(frames) // 3]):
+        ctx.scene.frame_set(f)
+        reopened[f] = [len(cloud.data.vertices), shown[f][1]]
+    step("reopen", reopened=reopened, blend_bytes=blend.stat().st_size,
+         arm_keyed_after_reopen=len(pkg.keying.keyed_costs(ctx.scene.hpso.armature)))
+
+    bpy.ops.preferences.addon_disable(module=pkg_name)
+    step("disable", hpso_types_left=[n for n in dir(bpy.types) if n.startswith("HPSO_")],
+         children_at_end=engine_children())
+
+
+if __name__ == "__main__":
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    sys.argv = [sys.argv[0], *argv]
+    out = None
+    try:
+        out = Path(argv[argv.index("--out") + 1])
+        main()
+        RESULT["ok"] = True
+    except Exception:
+        RESULT["ok"] = False
+        RESULT["traceback"] = traceback.format_exc()
+    if out is not None:
+        out.write_text(json.dumps(RESULT, indent=1, default=str))
+    print(json.dumps({"ok": RESULT.get("ok"), "steps": RESULT["steps"]}))
