@@ -47,7 +47,7 @@ class RecordingLayout:
         return RecordingLayout(self.log)
 
     def prop(self, data, name, **kwargs):
-        if name not in data.bl_rna.properties:
+        if name not in data.bl_rna.properties:  # a typo in draw() would raise in Blender
             self.log["bad_props"].append(f"{type(data).__name__}.{name}")
 
     def label(self, **kwargs):
@@ -146,6 +146,34 @@ def main() -> None:
     RESULT["engine_root"] = str(pkg.engine_link.ENGINE_ROOT)
     RESULT["prefs_found"] = ctx.preferences.addons[pkg_name].preferences is not None
     RESULT["panel_before"] = draw_panels(ctx)
+    prefs = ctx.preferences.addons[pkg_name].preferences
+    check = bpy.ops.hpso.check_engine()  # numba imports in this venv's Python
+
+    class FakePrefs:
+        def __init__(self, log):
+            self.layout = RecordingLayout(log)
+
+        def __getattr__(self, name):
+            return getattr(prefs, name)
+
+    plog = {"operators": [], "bad_props": [], "labels": [], "progress": []}
+    type(prefs).draw(FakePrefs(plog), ctx)
+    step("prefs", check_result=sorted(check), prefs_operators=plog["operators"],
+         prefs_bad_props=plog["bad_props"], prefs_labels=plog["labels"])
+
+    # -- a folder of per-frame files, picked by one of its files ---------------------------
+    folder = work / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for n in (7, 5, 6):
+        np.savetxt(folder / f"take_{n:04d}.xyz", rng.normal(0, 0.2, (40 + n, 3)) + [0, 0, 1])
+    res = bpy.ops.hpso.import_cloud(filepath=str(folder / "take_0005.xyz"), set_scene_range=True)
+    fcloud = ctx.scene.hpso.cloud
+    ctx.scene.frame_set(6)
+    step("import_folder", folder_result=sorted(res),
+         folder_range=[fcloud["hpso_cloud_first"], fcloud["hpso_cloud_last"]],
+         folder_points_on_6=len(fcloud.data.vertices))
+    bpy.data.objects.remove(fcloud)
 
     # -- import the cloud ------------------------------------------------------------------
     res = bpy.ops.hpso.import_cloud(filepath=args.cloud)

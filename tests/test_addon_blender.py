@@ -80,6 +80,18 @@ def test_installed_like_a_user(session):
     assert session["engine_root"].startswith(session["user_dir"])
 
 
+def test_preferences_check_the_engine_python(session):
+    assert session["check_result"] == ["FINISHED"]
+    assert session["prefs_operators"] == ["hpso.check_engine"] and session["prefs_bad_props"] == []
+    assert any(label.startswith("Engine ready") for label in session["prefs_labels"])
+
+
+def test_import_a_folder_of_frame_files(session):
+    assert session["folder_result"] == ["FINISHED"]
+    assert session["folder_range"] == [5, 7]
+    assert session["folder_points_on_6"] == 46
+
+
 def test_import_follows_the_timeline(session):
     assert session["import_result"] == ["FINISHED"]
     frames = session["frames"]

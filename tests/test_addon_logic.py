@@ -353,3 +353,34 @@ def test_subject_json_from_engine_round_trips(tmp_path):
     p.write_text(json.dumps(subject))
     specs = rig.bone_specs(json.loads(p.read_text()))
     assert [s.length for s in specs] == [sk.DEFAULT_LENGTHS[s.name] for s in specs]
+
+
+# -- the real engine under mpiexec: cancel reaches every rank ------------------------------
+@pytest.mark.mpi
+def test_cancel_under_mpiexec_leaves_no_rank_behind(tmp_path):
+    mpiexec = Path(sys.executable).with_name("mpiexec")
+    if not mpiexec.exists():
+        pytest.skip(f"no mpiexec beside {sys.executable} (the mpich wheel installs it)")
+    cloud = ROOT / "sample_scenes" / "wave" / "cloud.npz"
+    if not cloud.exists():
+        import addon_scenes
+
+        cloud = tmp_path / "seq.npz"
+        addon_scenes.make_sequence(cloud, n_frames=40, n_points=600)
+    out = tmp_path / "mpi.jsonl"
+    cmd = client.engine_command(sys.executable, cloud, out,
+                                client.FitOptions(particles=40, threads=1), ranks=2,
+                                mpiexec=str(mpiexec))
+    run = client.EngineRun(cmd, out).start()
+    frames, deadline = [], time.monotonic() + 180
+    while len(frames) < 3 and run.is_running and time.monotonic() < deadline:
+        frames += [r for r in run.poll() if r["type"] == "frame"]
+        time.sleep(0.05)
+    assert len(frames) >= 3, run.stderr_text[-2000:]
+    procs = psutil.Process().children(recursive=True)
+    assert len(procs) >= 3  # mpiexec, its proxy, two ranks
+    run.cancel()
+    alive = [p for p in procs if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+    assert alive == []
+    frames += [r for r in run.poll() if r["type"] == "frame"]
+    assert [r["frame"] for r in frames] == sorted({r["frame"] for r in frames})
