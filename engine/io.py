@@ -63,7 +63,10 @@ import os
 import re
 import struct
 import tempfile
+import tokenize
+import warnings
 import zipfile
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -191,9 +194,11 @@ def validate_points(
     if n == 0:
         raise InputError(source, "no points", frame=number)
     # float64 for the checks: float32 would turn 1e39 into inf and hide how big it was.
-    pts = pts.astype(np.float64, copy=False)
-    if scale != 1.0:
-        pts = pts * scale
+    # (Signalling NaNs and overflow raise FP flags on the way; they are handled below.)
+    with np.errstate(invalid="ignore", over="ignore"):
+        pts = pts.astype(np.float64, copy=False)
+        if scale != 1.0:
+            pts = pts * scale
     good = np.isfinite(pts).all(axis=1)
     notes = []
     kept = int(good.sum())
@@ -203,7 +208,8 @@ def validate_points(
         pts = pts[good]
         notes.append(f"dropped {n - kept} non-finite points")
     check_units(pts, source, number)
-    out = np.ascontiguousarray(pts, dtype=np.float32)
+    with np.errstate(invalid="ignore", over="ignore"):
+        out = np.ascontiguousarray(pts, dtype=np.float32)
     if not np.isfinite(out).all():  # finite in float64 but beyond float32's range
         raise UnitError(source, "coordinates exceed float32's range", frame=number)
     return out, notes
@@ -416,19 +422,23 @@ def _read_pcd(path: Path) -> np.ndarray:
     names = [f if f in "xyz" else f"f{i}_{f}" for i, f in enumerate(fields)]
     if len(set(names)) != nf:
         raise InputError(src, "malformed PCD: a field is named twice")
+    if any(k != 1 for f, k in zip(fields, counts) if f in "xyz"):
+        raise InputError(src, "PCD x/y/z fields must have COUNT 1")
     if data_kind == "binary":
-        dtype = np.dtype([(n, "<" + c, (k,)) if k > 1 else (n, "<" + c)
-                          for n, c, k in zip(names, codes, counts)])
-        need = npts * dtype.itemsize
+        row = sum(s * k for s, k in zip(sizes, counts))  # Python ints: no overflow
+        need = npts * row
         have = len(blob) - pos
         if have < need:
             raise InputError(
                 src, f"truncated PCD: {npts} points need {need} bytes of binary data, file has {have}"
             )
+        try:
+            dtype = np.dtype([(n, "<" + c, (k,)) if k > 1 else (n, "<" + c)
+                              for n, c, k in zip(names, codes, counts)])
+        except ValueError as exc:
+            raise InputError(src, f"malformed PCD: {_one_line(exc)}") from None
         rec = np.frombuffer(blob, dtype=dtype, count=npts, offset=pos)
         cols = [rec[a] for a in "xyz"]
-        if any(c.ndim != 1 for c in cols):
-            raise InputError(src, "PCD x/y/z fields must have COUNT 1")
         if _looks_byteswapped(cols):
             raise InputError(
                 src, "PCD binary coordinates only make sense byte-swapped: the data is big-endian "
@@ -440,8 +450,6 @@ def _read_pcd(path: Path) -> np.ndarray:
     where = {}
     for f, k in zip(fields, counts):
         if f in "xyz":
-            if k != 1:
-                raise InputError(src, "PCD x/y/z fields must have COUNT 1")
             where[f] = col
         col += k
     body = blob[pos:].decode("ascii", errors="replace")
@@ -461,8 +469,6 @@ def _parse_columns(
     body = text.replace(",", " ") if commas else text
     need = max(usecols) + 1 if ncols is None else ncols
     try:
-        import warnings
-
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "input contained no data": empty is handled later
             arr = np.loadtxt(_stdio.StringIO(body), dtype=np.float64, comments="#",
@@ -504,14 +510,18 @@ def _npy_header(fh, src: str) -> tuple[tuple[int, ...], bool, np.dtype]:
     """Shape, fortran order and dtype of the .npy stream at ``fh``; refuses object dtypes."""
     fmt = np.lib.format
     try:
-        version = fmt.read_magic(fh)
-        if version == (1, 0):
-            shape, fortran, dtype = fmt.read_array_header_1_0(fh)
-        elif version == (2, 0):
-            shape, fortran, dtype = fmt.read_array_header_2_0(fh)
-        else:
-            raise ValueError(f"unsupported .npy format version {version}")
-    except (ValueError, EOFError, OSError, SyntaxError, TypeError, struct.error) as exc:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numpy warns on "Python 2" or odd headers
+            version = fmt.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = fmt.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, fortran, dtype = fmt.read_array_header_2_0(fh)
+            else:
+                raise ValueError(f"unsupported .npy format version {version}")
+    # numpy parses the header with tokenize and ast.literal_eval: garbage can raise any of these.
+    except (ValueError, EOFError, OSError, SyntaxError, TypeError, KeyError, IndexError,
+            struct.error, tokenize.TokenError, MemoryError, RecursionError) as exc:
         raise InputError(src, f"not a valid .npy array: {_one_line(exc)}") from None
     if dtype.hasobject:
         raise InputError(src, "holds an object array; refusing to unpickle it (save numbers)")
@@ -711,97 +721,114 @@ def _stored_member_offset(fh, info: zipfile.ZipInfo, src: str) -> int:
     return info.header_offset + 30 + name_len + extra_len
 
 
+# What zipfile raises on a damaged archive: bad structure, names that do not decode, an
+# unsupported compression method or an encrypted member.
+_ZIP_ERRORS = (zipfile.BadZipFile, EOFError, ValueError, struct.error, UnicodeDecodeError,
+               NotImplementedError, RuntimeError, OverflowError, zlib.error)
+
+
 def _open_npz(path: Path, scale: float) -> Sequence:
     src = str(path)
     try:
         zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, EOFError, ValueError, struct.error):
+    except _ZIP_ERRORS:
         raise InputError(src, "not a valid npz (zip) archive — truncated or corrupt?") from None
     except OSError as exc:
         raise InputError(src, f"cannot read: {exc.strerror or exc}") from None
-    with zf:
-        members = {n[:-4]: zf.getinfo(n) for n in zf.namelist() if n.endswith(".npy")}
-        for key in ("points", "offsets"):
-            if key not in members:
-                raise InputError(src, f"npz lacks '{key}' (has {sorted(members)})")
+    try:
+        return _read_npz_index(zf, path, scale)
+    except InputError:
+        raise
+    except _ZIP_ERRORS as exc:
+        raise InputError(src, f"corrupt npz: {_one_line(exc)}") from None
+    finally:
+        zf.close()
 
-        def small(key: str) -> np.ndarray:
-            info = members[key]
-            try:
-                with zf.open(info) as fh:
-                    # The header first: refuse object arrays before numpy sees them, and
-                    # sizes the member cannot hold before numpy allocates them.
-                    shape, _, dtype = _npy_header(fh, src)
-                    need = fh.tell() + int(np.prod(shape, dtype=object)) * dtype.itemsize
-                    if need != info.file_size:
-                        raise InputError(src, f"shape {shape} does not match the member's size (truncated or corrupt)")
-                with zf.open(info) as fh:
-                    return np.load(fh, allow_pickle=False)
-            except InputError as exc:
-                raise InputError(src, f"'{key}': {exc.problem}") from None
-            except (ValueError, OSError, EOFError, zipfile.BadZipFile, struct.error) as exc:
-                raise InputError(src, f"'{key}' is unreadable: {_one_line(exc)}") from None
 
-        offsets = small("offsets")
-        pinfo = members["points"]
+def _read_npz_index(zf: zipfile.ZipFile, path: Path, scale: float) -> Sequence:
+    src = str(path)
+    members = {n[:-4]: zf.getinfo(n) for n in zf.namelist() if n.endswith(".npy")}
+    for key in ("points", "offsets"):
+        if key not in members:
+            raise InputError(src, f"npz lacks '{key}' (has {sorted(members)})")
+
+    def small(key: str) -> np.ndarray:
+        info = members[key]
+        try:
+            with zf.open(info) as fh:
+                # The header first: refuse object arrays before numpy sees them, and
+                # sizes the member cannot hold before numpy allocates them.
+                shape, _, dtype = _npy_header(fh, src)
+                need = fh.tell() + int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if need != info.file_size:
+                    raise InputError(src, f"shape {shape} does not match the member's size (truncated or corrupt)")
+            with zf.open(info) as fh:
+                return np.load(fh, allow_pickle=False)
+        except InputError as exc:
+            raise InputError(src, f"'{key}': {exc.problem}") from None
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, struct.error) as exc:
+            raise InputError(src, f"'{key}' is unreadable: {_one_line(exc)}") from None
+
+    offsets = small("offsets")
+    pinfo = members["points"]
+    try:
+        with zf.open(pinfo) as fh:
+            shape, fortran, dtype = _npy_header(fh, src)
+            header_len = fh.tell()
+    except InputError as exc:
+        raise InputError(src, f"'points': {exc.problem}") from None
+    except (OSError, EOFError, zipfile.BadZipFile, struct.error) as exc:
+        raise InputError(src, f"'points' is unreadable: {_one_line(exc)}") from None
+    if dtype.names or dtype.kind not in "fiu":
+        raise InputError(src, f"'points' has dtype {dtype}, expected float32")
+    if len(shape) != 2 or shape[1] != 3:
+        raise InputError(src, f"'points' has shape {shape}, expected (M, 3)")
+    m = int(shape[0])
+    row = 3 * dtype.itemsize
+    if pinfo.file_size != header_len + m * row:
+        raise InputError(
+            src, f"'points' is truncated or corrupt: shape {shape} needs {m * row} bytes, "
+            f"member holds {pinfo.file_size - header_len}"
+        )
+    _check_offsets(offsets, m, src)
+    nframes = len(offsets) - 1
+    frames = np.arange(nframes, dtype=np.int64)
+    if "frames" in members:
+        frames = small("frames")
+        if frames.dtype.kind not in "iu" or frames.shape != (nframes,):
+            raise InputError(
+                src, f"'frames' must be {nframes} integers (one per frame), got "
+                f"{frames.dtype} {frames.shape}"
+            )
+        frames = frames.astype(np.int64)
+        if nframes > 1 and not (np.diff(frames) > 0).all():
+            k = int(np.argmax(np.diff(frames) <= 0))
+            raise InputError(
+                src, f"'frames' must be strictly increasing; frame numbers {frames[k]} then "
+                f"{frames[k + 1]} at positions {k}, {k + 1}"
+            )
+    fps = None
+    if "fps" in members:
+        f = small("fps")
+        if f.size != 1:
+            raise InputError(src, f"'fps' must be one number, got shape {f.shape}")
+        fps = _check_fps(f.reshape(()).item(), src)
+    viewpoints = None
+    if "viewpoints" in members:
+        viewpoints = _check_viewpoints(small("viewpoints"), src, scale)
+    offsets = offsets.astype(np.int64)
+    if pinfo.compress_type == zipfile.ZIP_STORED and not fortran:
+        with open(path, "rb") as fh:
+            data_at = _stored_member_offset(fh, pinfo, src) + header_len
+        loader = _StoredPoints(path, data_at, dtype, offsets)
+    else:
+        # Deflated members cannot be sliced without inflating them: hold one copy.
         try:
             with zf.open(pinfo) as fh:
-                shape, fortran, dtype = _npy_header(fh, src)
-                header_len = fh.tell()
-        except InputError as exc:
-            raise InputError(src, f"'points': {exc.problem}") from None
-        except (OSError, EOFError, zipfile.BadZipFile, struct.error) as exc:
+                pts = np.load(fh, allow_pickle=False)
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise InputError(src, f"'points' is unreadable: {_one_line(exc)}") from None
-        if dtype.names or dtype.kind not in "fiu":
-            raise InputError(src, f"'points' has dtype {dtype}, expected float32")
-        if len(shape) != 2 or shape[1] != 3:
-            raise InputError(src, f"'points' has shape {shape}, expected (M, 3)")
-        m = int(shape[0])
-        row = 3 * dtype.itemsize
-        if pinfo.file_size != header_len + m * row:
-            raise InputError(
-                src, f"'points' is truncated or corrupt: shape {shape} needs {m * row} bytes, "
-                f"member holds {pinfo.file_size - header_len}"
-            )
-        _check_offsets(offsets, m, src)
-        nframes = len(offsets) - 1
-        frames = np.arange(nframes, dtype=np.int64)
-        if "frames" in members:
-            frames = small("frames")
-            if frames.dtype.kind not in "iu" or frames.shape != (nframes,):
-                raise InputError(
-                    src, f"'frames' must be {nframes} integers (one per frame), got "
-                    f"{frames.dtype} {frames.shape}"
-                )
-            frames = frames.astype(np.int64)
-            if nframes > 1 and not (np.diff(frames) > 0).all():
-                k = int(np.argmax(np.diff(frames) <= 0))
-                raise InputError(
-                    src, f"'frames' must be strictly increasing; frame numbers {frames[k]} then "
-                    f"{frames[k + 1]} at positions {k}, {k + 1}"
-                )
-        fps = None
-        if "fps" in members:
-            f = small("fps")
-            if f.size != 1:
-                raise InputError(src, f"'fps' must be one number, got shape {f.shape}")
-            fps = _check_fps(f.reshape(()).item(), src)
-        viewpoints = None
-        if "viewpoints" in members:
-            viewpoints = _check_viewpoints(small("viewpoints"), src, scale)
-        offsets = offsets.astype(np.int64)
-        if pinfo.compress_type == zipfile.ZIP_STORED and not fortran:
-            with open(path, "rb") as fh:
-                data_at = _stored_member_offset(fh, pinfo, src) + header_len
-            loader = _StoredPoints(path, data_at, dtype, offsets)
-        else:
-            # Deflated members cannot be sliced without inflating them: hold one copy.
-            try:
-                with zf.open(pinfo) as fh:
-                    pts = np.load(fh, allow_pickle=False)
-            except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-                raise InputError(src, f"'points' is unreadable: {_one_line(exc)}") from None
-            loader = lambda i: pts[offsets[i]:offsets[i + 1]]  # noqa: E731
+        loader = lambda i: pts[offsets[i]:offsets[i + 1]]  # noqa: E731
     return Sequence(src, frames, loader, fps=fps, viewpoints=viewpoints, scale=scale, kind="npz")
 
 
