@@ -86,6 +86,10 @@ def on_frame_change(scene: bpy.types.Scene, depsgraph=None) -> None:
 def on_load_post(*_args) -> None:
     CACHE.forget()
     for scene in bpy.data.scenes:
+        settings = getattr(scene, "hpso", None)
+        if settings is not None and settings.is_running:
+            settings.is_running = False  # saved mid-fit: that engine is gone
+            settings.status = "the fit running when this file was saved did not finish"
         for obj in cloud_objects(scene):
             obj.pop(SHOWN_PROP, None)
         on_frame_change(scene)

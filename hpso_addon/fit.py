@@ -88,6 +88,7 @@ class FitSession:
         self.frames: list[dict] = []
         self.header: dict | None = None
         self.errors: list[str] = []
+        self.warnings: list[str] = []
         self.skipped: list[dict] = []
         self.total: int | None = None
         self.last_cost: float | None = None
@@ -114,6 +115,7 @@ class FitSession:
             self.header = rec
             if isinstance(rec.get("frames_total"), int):
                 self.total = rec["frames_total"]
+            self.warnings += _subject_mismatch(subject_of(self.arm_obj), rec.get("lengths"))
         elif kind == "frame":
             keying.key_record(self.arm_obj, rec)
             self.frames.append(rec)
@@ -142,6 +144,9 @@ class FitSession:
         return self.done / elapsed if elapsed > 0 else 0.0
 
     def progress_text(self) -> str:
+        if self.done == 0:
+            return ("HPSO fit: engine starting (its first run in a new install compiles the "
+                    "kernels, up to a minute)  (Esc to cancel)")
         total = "?" if self.total is None else str(self.total)
         cost = "-" if self.last_cost is None else f"{self.last_cost:.4g}"
         return (f"HPSO fit: {self.done}/{total} frames, {self.frames_per_second:.2f} frames/s, "
@@ -159,6 +164,19 @@ class FitSession:
         if self.header is None and self.run.argv is not None:
             return self.run.error_message() if self.run.stderr_text else "engine wrote no output"
         return None
+
+
+def _subject_mismatch(rig_subject: dict | None, engine_lengths: object) -> list[str]:
+    """Warn when the engine fitted other lengths than the rig has (keys would not match)."""
+    if not rig_subject or not isinstance(engine_lengths, dict):
+        return []
+    off = [name for name, length in rig_subject.get("lengths", {}).items()
+           if not isinstance(engine_lengths.get(name), (int, float))
+           or abs(engine_lengths[name] - length) > 1e-6]
+    if not off:
+        return []
+    return [f"the engine fitted other limb lengths than the armature has ({', '.join(off)}); "
+            "rebuild the armature from the same subject file"]
 
 
 def run_fit(
@@ -210,6 +228,8 @@ def run_fit(
             report({"ERROR"}, message)
         raise FitError(message)
     if report is not None:
+        for warning in session.warnings:
+            report({"WARNING"}, warning)
         report({"INFO"}, f"Keyed {session.done} frames"
                          + (f", {len(session.skipped)} skipped" if session.skipped else ""))
     return session.frames

@@ -131,6 +131,7 @@ class _FitBase:
         if event.type == "ESC" or ACTIVE["cancel"]:
             session.cancel()
         if event.type in {"TIMER", "ESC"} or ACTIVE["cancel"]:
+            before = session.done
             alive = session.step(limit=RECORDS_PER_TICK)
             s = context.scene.hpso
             s.progress_done = session.done
@@ -140,7 +141,7 @@ class _FitBase:
             s.status = session.progress_text()
             if context.workspace is not None:
                 context.workspace.status_text_set(s.status)
-            if session.frames:
+            if session.done > before:  # follow the fit: the viewport shows it growing
                 context.scene.frame_set(session.frames[-1]["frame"])
             _redraw(context)
             if not alive:
@@ -152,6 +153,8 @@ class _FitBase:
                 if not context.scene.hpso.output_path:
                     session.cleanup()
                 return self._finish(context, session)
+            if event.type == "ESC":
+                return {"RUNNING_MODAL"}  # Esc was ours: do not pass it on
         return {"PASS_THROUGH"}
 
     def _finish(self, context, session):
@@ -165,6 +168,8 @@ class _FitBase:
             s.status = f"cancelled; {session.done} frames kept"
             self.report({"WARNING"}, f"Fit cancelled; {session.done} frames keyed")
             return {"CANCELLED"}
+        for warning in session.warnings:
+            self.report({"WARNING"}, warning)
         skipped = f", {len(session.skipped)} skipped" if session.skipped else ""
         s.status = f"done: {session.done} frames{skipped}"
         self.report({"INFO"}, f"Keyed {session.done} frames{skipped}")
