@@ -110,6 +110,7 @@ def test_arms_follow(measured):
     assert 0.5 < result.scale < 1.5 and abs(result.scale - 1.0) > 0.01  # truly rescaled
 
 
+@pytest.mark.slow  # Rigify generation takes 6-15 s
 def test_generated_rigify_fk_controls():
     m, result = _measure("rigify")
     print(f"rigify generated: direction max {m['dir'].max():.3f} deg; position max "
@@ -175,3 +176,33 @@ def test_presets_parse_and_name_our_bones():
         bmap = retarget.load_map(name)
         assert set(bmap.bones) <= set(sk.LIMBS), name
         assert bmap.root
+
+
+def test_mapped_root_turns_and_moves():
+    """A user map whose root bone is also mapped: the hips take the trunk's turn and move."""
+    from hpso_addon import retarget
+
+    ctx = rigs.fresh()
+    src = rigs.hpso_rig(ctx, PARAMS)
+    tgt = rigs.mixamo_rig(ctx)
+    bmap = retarget.parse_map({"root": "mixamorig:Hips", "bones": {
+        "clavicle": "mixamorig:Hips", "l_elbow": "mixamorig:LeftArm",
+        "l_wrist": "mixamorig:LeftForeArm", "r_elbow": "mixamorig:RightArm",
+        "r_wrist": "mixamorig:RightForeArm"}, "align": ["l_elbow", "l_wrist", "r_elbow", "r_wrist"]},
+        "user map")
+    hips_rest = tgt.matrix_world.to_quaternion() @ tgt.data.bones["mixamorig:Hips"].matrix_local.to_quaternion()
+    trunk_rest = src.data.bones["clavicle"].matrix_local.to_quaternion()
+    rest_head = np.array(tgt.matrix_world @ tgt.data.bones["mixamorig:Hips"].head_local)
+    res = retarget.retarget(ctx, src, tgt, bmap, root_mode="rest")
+    for f in range(len(PARAMS)):
+        ctx.scene.frame_set(1 + f)
+        hips = tgt.matrix_world.to_quaternion() @ tgt.pose.bones["mixamorig:Hips"].matrix.to_quaternion()
+        trunk = src.pose.bones["clavicle"].matrix.to_quaternion()
+        turn_t = hips @ hips_rest.inverted()
+        turn_s = trunk @ trunk_rest.inverted()
+        assert np.degrees(turn_t.rotation_difference(turn_s).angle) < 0.05
+        head = np.array(tgt.matrix_world @ tgt.pose.bones["mixamorig:Hips"].head)
+        # "rest" mode: offset from our rig's rest root (the origin) scaled onto the rest head
+        np.testing.assert_allclose(head, rest_head + res.scale * J["root"][f], atol=1e-4)
+        sh, el = rigs.world_head_tail(tgt, "mixamorig:LeftArm")
+        assert _angle(el - sh, J["l_elbow"][f] - J["l_shoulder"][f]) < DIR_TOL_DEG

@@ -200,3 +200,26 @@ def test_cli_bad_input_one_line(tmp_path, capsys):
     rc = engine_main(["smooth", str(garbage), "--output", str(tmp_path / "o.jsonl")])
     err = capsys.readouterr().err.strip()
     assert rc == 1 and "g.jsonl" in err and "line 1" in err and "\n" not in err
+
+
+def test_sample_wave_truth_with_noise():
+    """The bundled wave's true motion plus noise: smoothing recovers it, within limits."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "sample_scenes" / "wave" / "truth.npz"
+    if not path.is_file():
+        pytest.skip(f"{path} missing (scripts/make_samples.py writes it)")
+    with np.load(path, allow_pickle=False) as data:
+        truth, fps = data["params"].astype(np.float64), float(data["fps"])
+    subject = model.Subject.load(path.with_name("subject.json"))
+    raw = noisy(truth, seed=11, deg=2.0, metres=0.004)
+    out = smooth.smooth_params(raw, 0.5, fps=fps)
+    fk = lambda p: model.forward_kinematics(p, subject)  # noqa: E731
+    e_raw = float(np.linalg.norm(fk(raw) - fk(truth), axis=-1).mean())
+    e_out = float(np.linalg.norm(fk(out) - fk(truth), axis=-1).mean())
+    j_raw, j_out, j_true = smooth.jitter(fk(raw)), smooth.jitter(fk(out)), smooth.jitter(fk(truth))
+    print(f"wave: jitter {1e3*j_raw:.1f} -> {1e3*j_out:.1f} mm/f^2 (truth {1e3*j_true:.1f}); "
+          f"error {1e3*e_raw:.1f} -> {1e3*e_out:.1f} mm")
+    assert j_out < 0.5 * j_raw
+    assert e_out <= e_raw + 0.003
+    assert (out >= model.LO).all() and (out <= model.HI).all()
