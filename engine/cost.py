@@ -24,10 +24,12 @@
   ``[0, tau]`` like the data term; a limb in free space costs about ``tau / 2`` per sample.
 
 Sensors: ``FrameData.viewpoints`` (C,3) are the sensor positions.  Without them a virtual
-viewpoint is used: 2.5 m out from the centroid along the cloud's least-variance principal
-axis, on the side towards which the surface is convex (a body seen by one sensor bulges
-towards it: limbs and trunk are convex; we vote with the median of local quadratic-fit
-curvatures of the depth along that axis).  Deterministic for a given cloud.
+viewpoint is used (:func:`virtual_viewpoint`): 2.5 m out from the centroid along the
+dominant direction of the surface normals (a sensor sees surfaces face-on), on the side
+towards which the surface is convex (a body seen by one sensor bulges towards it; we vote
+with the median of local quadratic-fit curvatures).  Deterministic for a given cloud.  It
+costs a few ms per frame: a tracker with a static unknown sensor can compute it once
+(``virtual_viewpoint(points)``) and pass it as ``viewpoints`` afterwards.
 
 Cost scale: both terms are in metres, each in [0, tau]; a perfect fit of clean data is
 ~0, noise of sigma adds ~0.8 sigma to the data term.
@@ -187,38 +189,42 @@ def _depth_buffer(pts: np.ndarray, origin: np.ndarray, centroid: np.ndarray, spa
 def virtual_viewpoint(pts: np.ndarray, centroid: np.ndarray | None = None) -> np.ndarray:
     """A sensor position for a cloud without one (see the module docstring), (3,) float64.
 
-    Along the least-variance principal axis e (sign fixed: largest component positive), the
-    visible surface of a body is convex towards the sensor; each point's neighbourhood (its
-    k nearest neighbours in the plane across e) is fitted with a quadratic height
-    ``s = c + b.x + x^T A x`` and the median of trace(A) votes: negative (bulging towards
-    +e) puts the sensor at +e.
+    Axis: a single sensor sees surfaces roughly face-on, so the dominant direction of the
+    cloud's surface normals (principal eigenvector of sum n n^T over local-PCA normals of
+    12 neighbours) is the viewing axis e (sign fixed: largest component positive).  This
+    beats the least-variance axis of the points, which is wrong for a subject seen from
+    the side.  Side: the visible surface of a body is convex towards the sensor; each
+    point's depth along e over its 24 nearest neighbours in the plane across e is fitted
+    with a quadratic ``s = c + b.x + x^T A x`` and the median of trace(A) votes: negative
+    (bulging towards +e) puts the sensor at +e.  The sensor goes 2.5 m out from the centroid.
     """
     pts = np.asarray(pts, dtype=np.float64)
     c = pts.mean(axis=0) if centroid is None else np.asarray(centroid, dtype=np.float64)
     rel = pts - c
-    if pts.shape[0] < 3:
+    if pts.shape[0] < 24:  # too few points for normals: the canonical sensor in front (-Y)
         return c + VIRTUAL_DISTANCE * np.array([0.0, -1.0, 0.0])
-    _, vecs = np.linalg.eigh(rel.T @ rel)
-    e = vecs[:, 0]
+    # Every point is a neighbour, but only ~400 evenly strided ones are fitted (speed).
+    probe = np.arange(0, pts.shape[0], max(1, pts.shape[0] // 400))
+    _, nb = cKDTree(pts).query(pts[probe], k=12)
+    local = pts[nb] - pts[nb].mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(local.transpose(0, 2, 1) @ local)
+    normals = vec[:, :, 0]
+    _, axes = np.linalg.eigh(normals.T @ normals)
+    e, across = axes[:, 2], axes[:, :2]
     if e[np.argmax(np.abs(e))] < 0:
         e = -e
-    side = 1.0
-    k = min(24, pts.shape[0])
-    if k >= 8:
-        s = rel @ e
-        xy = rel @ vecs[:, 1:]
-        _, nb = cKDTree(xy).query(xy, k=k)
-        dx = xy[nb] - xy[:, None, :]  # (N,k,2)
-        ds = s[nb] - s[:, None]
-        x, y = dx[..., 0], dx[..., 1]
-        design = np.stack([x, y, x * x, x * y, y * y], axis=-1)  # (N,k,5)
-        ata = np.einsum("nki,nkj->nij", design, design)
-        scale = np.trace(ata, axis1=1, axis2=2)[:, None, None] * 1e-9 + 1e-18
-        atb = np.einsum("nki,nk->ni", design, ds)
-        coef = np.linalg.solve(ata + scale * np.eye(5), atb[..., None])[..., 0]
-        curvature = coef[:, 2] + coef[:, 4]
-        if np.median(curvature) > 0:
-            side = -1.0
+    s = rel @ e
+    xy = rel @ across
+    _, nb = cKDTree(xy).query(xy[probe], k=24)
+    dx = xy[nb] - xy[probe, None, :]  # (M,k,2)
+    ds = s[nb] - s[probe, None]
+    x, y = dx[..., 0], dx[..., 1]
+    design = np.stack([x, y, x * x, x * y, y * y], axis=-1)  # (M,k,5)
+    ata = design.transpose(0, 2, 1) @ design
+    ridge = np.trace(ata, axis1=1, axis2=2)[:, None, None] * 1e-9 + 1e-18
+    atb = design.transpose(0, 2, 1) @ ds[..., None]
+    coef = np.linalg.solve(ata + ridge * np.eye(5), atb)[..., 0]
+    side = -1.0 if np.median(coef[:, 2] + coef[:, 4]) > 0 else 1.0
     return c + side * VIRTUAL_DISTANCE * e
 
 
