@@ -8,8 +8,9 @@ BVH (``export_anim.bvh``, Blender's io_anim_bvh):
   turned into BVH axes (``Armature.transform``: Blender (x, y, z) -> BVH (x, z, -y)).  Pose
   channels are relative to the rest, so the same action plays on the copy and the whole
   motion turns rigidly with it; the subject, facing Blender's -Y, faces the BVH's +Z.
-  The object's own placement (location and rotation, not scale) is folded in too, so the
-  BVH holds world positions.  ``up="Z"`` skips the axis turn (raw Blender axes).
+  The object's own placement is folded in too (location and rotation into the copy's
+  rest, a uniform scale into the exporter's scale), so the BVH holds world positions.
+  ``up="Z"`` skips the axis turn (raw Blender axes).
 * Rest pose = the armature's rest = all dofs zero = a real T-pose (OFFSETs are the rest).
 * Root translation on the root only (``root_transform_only``): every other joint is
   rotation-only, as BVH readers expect.
@@ -99,11 +100,11 @@ def _frame_range(context, arm_obj, frame_start, frame_end) -> tuple[int, int]:
     return start, end
 
 
-def _rigid(matrix: Matrix) -> tuple[Matrix, bool]:
-    """Location and rotation of ``matrix`` (scale dropped) and whether it had a scale."""
+def _rigid(matrix: Matrix) -> tuple[Matrix, float | None]:
+    """Location and rotation of ``matrix``, and its scale if uniform (else None)."""
     loc, rot, scale = matrix.decompose()
-    scaled = any(abs(s - 1.0) > 1e-6 for s in scale)
-    return Matrix.Translation(loc) @ rot.to_matrix().to_4x4(), scaled
+    uniform = max(scale) - min(scale) <= 1e-6 * max(abs(max(scale)), 1.0)
+    return Matrix.Translation(loc) @ rot.to_matrix().to_4x4(), (scale[0] if uniform else None)
 
 
 @contextmanager
@@ -150,9 +151,12 @@ def export_bvh(
         raise ExportError(f"BVH up axis must be 'Y' or 'Z', got {up!r}")
     path = _check_target(filepath, ".bvh")
     start, end = _frame_range(context, arm_obj, frame_start, frame_end)
-    placement, scaled = _rigid(arm_obj.matrix_world)
-    if scaled:
-        _say(report, "WARNING", f"{arm_obj.name}: object scale ignored in the BVH (apply it first)")
+    # The object's placement goes into the copy's rest; a uniform object scale (a rig
+    # imported in centimetres under a 0.01 object, say) into the exporter's scale.
+    placement, obj_scale = _rigid(arm_obj.matrix_world)
+    if obj_scale is None:
+        obj_scale = 1.0
+        _say(report, "WARNING", f"{arm_obj.name}: non-uniform object scale ignored in the BVH")
     axes = Z_UP_TO_Y_UP if up == "Y" else Matrix.Identity(4)
     with _temporary_copy(context, arm_obj, axes @ placement) as tmp:
         with context.temp_override(
@@ -161,7 +165,7 @@ def export_bvh(
             result = bpy.ops.export_anim.bvh(
                 filepath=str(path),
                 check_existing=False,
-                global_scale=BVH_SCALES[scale],
+                global_scale=BVH_SCALES[scale] * obj_scale,
                 frame_start=start,
                 frame_end=end,
                 rotate_mode="NATIVE",

@@ -99,12 +99,17 @@ class HPSO_OT_export_fbx(bpy.types.Operator, ExportHelper, _RangeProps):
         return {"FINISHED"}
 
 
+_MAP_ITEMS: list = []  # Blender needs the dynamic enum's strings kept alive by Python
+
+
 def _map_items(self, context):
     from . import retarget
 
     items = [(name, name.replace("_", " ").title(), f"Shipped bone map {name}.json")
              for name in retarget.preset_names()]
-    return items + [("FILE", "Bone Map File", "A bone map JSON of your own (see the presets)")]
+    items.append(("FILE", "Bone Map File", "A bone map JSON of your own (see the presets)"))
+    _MAP_ITEMS[:] = items
+    return _MAP_ITEMS
 
 
 class HPSO_OT_retarget(bpy.types.Operator):

@@ -268,3 +268,27 @@ def test_operators_export_retarget_smooth(addon, tmp_path):
     assert target.animation_data.action is not None
     with pytest.raises(RuntimeError, match="none.json: no such bone map"):
         bpy.ops.hpso.retarget(bone_map="FILE", map_path=str(tmp_path / "none.json"))
+
+
+def test_bvh_of_a_retargeted_character(tmp_path):
+    """The script's default with --retarget: the character (a cm rig under a turned, 0.01
+    scaled object) exported as BVH holds its world joint positions, in metres."""
+    from hpso_addon import export, retarget
+
+    ctx, arm = _scene_with_rig()
+    char = rigs.mixamo_rig(ctx)
+    retarget.retarget(ctx, arm, char, "mixamo")
+    path = export.export_bvh(ctx, char, tmp_path / "char.bvh")
+    bvh = naive_bvh.parse(path)
+    assert bvh.motion.shape[0] == len(PARAMS)
+    worst = 0.0
+    for f in range(len(PARAMS)):
+        ctx.scene.frame_set(1 + f)
+        heads, _ = naive_bvh.forward_kinematics(bvh, f)
+        for name in ("mixamorig:LeftArm", "mixamorig:LeftForeArm", "mixamorig:RightHand",
+                     "mixamorig:Head", "mixamorig:Hips"):
+            v = heads[name]
+            want = np.array(char.matrix_world @ char.pose.bones[name].head)
+            worst = max(worst, float(np.linalg.norm(np.array((v[0], -v[2], v[1])) - want)))
+    print(f"character BVH: max joint error {1000 * worst:.4f} mm")
+    assert worst < TOL

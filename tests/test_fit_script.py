@@ -113,3 +113,17 @@ def test_bad_inputs_one_line(tmp_path):
     sub.write_text('{"lengths": {"l_elbow": 9}}')
     proc = _run(TINY / "cloud.npz", "--subject", sub)
     assert proc.returncode == 1 and "l_elbow" in _one_line(proc.stderr)
+
+
+def test_arguments_after_double_dash_inside_blender():
+    sys.path.insert(0, str(SCRIPT.parent))
+    try:
+        import fit_sequence
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
+    blender = ["blender", "--background", "--python-exit-code", "1", "--python",
+               "scripts/fit_sequence.py", "--", "IN.npz", "--bvh", "o.bvh"]
+    assert fit_sequence.script_argv(blender) == ["IN.npz", "--bvh", "o.bvh"]
+    assert fit_sequence.script_argv(["scripts/fit_sequence.py", "IN.npz"]) == ["IN.npz"]
+    args = fit_sequence.parse_args(["IN.npz", "--retarget", "r.blend", "--map", "mixamo"])
+    assert args.retarget == "r.blend" and args.map == "mixamo" and args.fbx_preset == "unity"
