@@ -205,6 +205,29 @@ def main() -> None:
          constraint_space=con.owner_space,
          subject_prop=json.loads(arm["hpso_subject"]))
 
+    # -- random in-limit poses: Blender's evaluated rig against the engine's FK -------------
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from engine import model  # numpy only; the engine's FK is the reference
+
+    subj = model.Subject.from_mapping(pkg.armature.subject_of(arm))
+    rng = np.random.default_rng(7)
+    params = rng.uniform(model.LO, model.HI, size=(200, 24))
+    params[:, :3] = rng.uniform(-2, 2, size=(200, 3))
+    truth = model.forward_kinematics(params, subj)
+    names = model.sk.JOINTS
+    worst = {}
+    for enforce in (False, True):
+        pkg.armature.set_limits_enabled(arm, enforce)
+        errs = []
+        for p, j in zip(params, truth):
+            pkg.keying.apply_params(arm, p.tolist())
+            ctx.view_layer.update()
+            pos = joint_positions(arm)
+            errs.append(max(float(np.linalg.norm(pos[n] - j[k])) for k, n in enumerate(names)))
+        worst[str(enforce)] = [max(errs), int(sum(e > 1e-3 for e in errs))]
+    pkg.armature.set_limits_enabled(arm, False)
+    step("random_poses", random_worst=worst)
+
     # -- fit the whole sequence (execute: the synchronous path, as under --background) ------
     s.particles = args.particles
     s.threads = 1
@@ -225,6 +248,12 @@ def main() -> None:
          costs_keyed=len(pkg.keying.keyed_costs(arm)), status=s.status,
          children_after_fit=engine_children())
     RESULT["panel_after"] = draw_panels(ctx)
+    default_on = sum(pb.constraints["HPSO limits"].enabled for pb in arm.pose.bones)
+    s.enforce_limits = True  # the panel's "Limit Constraints" toggle
+    toggled_on = sum(pb.constraints["HPSO limits"].enabled for pb in arm.pose.bones)
+    s.enforce_limits = False
+    step("limits_toggle", constraints_default_on=default_on, constraints_toggled_on=toggled_on,
+         constraints_after_off=sum(pb.constraints["HPSO limits"].enabled for pb in arm.pose.bones))
 
     # -- fit current frame (warm start from the previous frame's keys) ----------------------
     target = frames[len(frames) // 2]
