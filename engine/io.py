@@ -58,6 +58,7 @@ look like any other integers.
 
 from __future__ import annotations
 
+import io as _stdio  # this module is engine.io; the standard one is _stdio
 import json
 import os
 import re
@@ -219,12 +220,21 @@ def _fmt(x: float) -> str:
     return f"{x:.3g}" if x < 1 else f"{x:.0f}" if x >= 100 else f"{x:.1f}"
 
 
+def _plausible(lo: np.ndarray, hi: np.ndarray, n: int) -> bool:
+    span = float((hi - lo).max())
+    return (span <= MAX_SPAN and (n < MIN_SPAN_POINTS or span >= MIN_SPAN)
+            and float(np.abs((lo + hi) / 2).max()) <= MAX_CENTRE)
+
+
 def check_units(pts: np.ndarray, source: str, number: int | None) -> None:
     """Raise ``UnitError`` if finite (N,3) metres cannot be a person seen by a sensor."""
-    if len(pts) >= 3:
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if _plausible(lo, hi, len(pts)):
+        return  # the common case, without the cost of percentiles
+    if len(pts) >= 3:  # judge by the 1st..99th percentile: a few stray points are not a unit
         lo, hi = np.percentile(pts, [1.0, 99.0], axis=0)
-    else:
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        if _plausible(lo, hi, len(pts)):
+            return
     span = float((hi - lo).max())
     if span > MAX_SPAN:
         if span <= 300.0:
@@ -464,19 +474,23 @@ def _parse_columns(
     commas: bool = False,
 ) -> np.ndarray:
     """Numbers in columns ``usecols`` of each non-blank, non-comment line, as float64 (N,3)."""
-    import io as _stdio
-
     body = text.replace(",", " ") if commas else text
     need = max(usecols) + 1 if ncols is None else ncols
+    arr = None
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "input contained no data": empty is handled later
+            # With ncols (PCD), read every column so loadtxt itself insists on ncols per row.
             arr = np.loadtxt(_stdio.StringIO(body), dtype=np.float64, comments="#",
-                             usecols=usecols, ndmin=2)
+                             usecols=None if ncols else usecols, ndmin=2)
         if ncols is None:
             return arr.reshape(-1, 3)
+        if arr.size == 0:
+            return np.empty((0, 3))
+        if arr.shape[1] == ncols:
+            return arr[:, list(usecols)]
     except ValueError:
-        arr = None
+        pass
     # Slow path: find the first bad line for the message (or check column counts exactly).
     for k, line in enumerate(body.splitlines(), start=line0 + 1):
         words = line.split("#", 1)[0].split()
@@ -489,9 +503,7 @@ def _parse_columns(
                 float(w)
             except ValueError:
                 raise InputError(src, f"line {k}: {w[:30]!r} is not a number") from None
-    if arr is None:
-        raise InputError(src, "malformed numbers")
-    return arr.reshape(-1, 3)
+    raise InputError(src, "malformed numbers (no single bad line found)")
 
 
 def _read_xyz(path: Path) -> np.ndarray:
