@@ -127,3 +127,24 @@ def test_arguments_after_double_dash_inside_blender():
     assert fit_sequence.script_argv(["scripts/fit_sequence.py", "IN.npz"]) == ["IN.npz"]
     args = fit_sequence.parse_args(["IN.npz", "--retarget", "r.blend", "--map", "mixamo"])
     assert args.retarget == "r.blend" and args.map == "mixamo" and args.fbx_preset == "unity"
+
+
+def test_pipeline_smoothing_on_a_real_fit(pipeline):
+    """On the fitted tiny scene: less jitter, mean error against the truth not worse by 3 mm."""
+    from engine import smooth
+
+    proc, out = pipeline
+    assert proc.returncode == 0, proc.stderr
+    with np.load(TINY / "truth.npz", allow_pickle=False) as data:
+        truth = dict(zip(data["frames"].tolist(), data["joints"]))
+    stats = {}
+    for name in ("take.jsonl", "take.smooth.jsonl"):
+        _, frames = wire.load(str(out / name))
+        joints = np.array([[f["joints"][n] for n in sk.JOINTS] for f in frames])
+        want = np.array([truth[f["frame"]] for f in frames])
+        stats[name] = (float(np.linalg.norm(joints - want, axis=-1).mean()), smooth.jitter(joints))
+    (e_raw, j_raw), (e_s, j_s) = stats["take.jsonl"], stats["take.smooth.jsonl"]
+    print(f"tiny fit: error {1e3 * e_raw:.1f} -> {1e3 * e_s:.1f} mm, jitter {1e3 * j_raw:.2f} -> "
+          f"{1e3 * j_s:.2f} mm/f^2")
+    assert j_s < j_raw
+    assert e_s <= e_raw + 0.003
