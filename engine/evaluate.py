@@ -226,6 +226,9 @@ def _add_report(sub) -> None:
     p.add_argument("--timeout", type=float, default=1800, help="seconds per fit")
     p.add_argument("--fit-arg", action="append", default=[], metavar="ARG",
                    help="extra argument passed to every fit (repeatable)")
+    p.add_argument("--fit-command", dest="fit_command", metavar="JSON",
+                   help="the fit program as a JSON list (default: [python, -m, engine, fit]);"
+                   " for testing the report with a stand-in")
 
 
 def _cmd_report(args) -> int:

@@ -1,0 +1,135 @@
+"""``python -m engine evaluate``: synth, score, depth, report (engine.evaluate, engine.report)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+from test_bvh import SCHEMES, _humanoid
+
+from engine import evaluate, io, model
+from engine import skeleton as sk
+
+
+def _moving_humanoid(tmp_path, frames=4):
+    text = _humanoid(SCHEMES["mixamo"], 100.0, 0.12)
+    head, _, row = text.rpartition("Frame Time: 0.033\n")
+    vals = row.split()
+    rows = []
+    for f in range(frames):
+        v = list(vals)
+        v[0] = f"{2.0 * f:g}"                 # the hips drift along X (cm)
+        rows.append(" ".join(v))
+    text = head.replace("Frames: 1", f"Frames: {frames}") + "Frame Time: 0.033\n" + \
+        "\n".join(rows) + "\n"
+    path = tmp_path / "humanoid.bvh"
+    path.write_text(text)
+    return path
+
+
+def test_synth_writes_engine_input(tmp_path, capsys):
+    bvh = _moving_humanoid(tmp_path)
+    out = tmp_path / "scene"
+    rc = evaluate.main(["synth", str(bvh), "--out", str(out), "--frames", "1:4",
+                        "--points", "400", "--sensors", "2", "--seed", "3"])
+    assert rc == 0
+    assert "3 frames" in capsys.readouterr().out
+    seq = io.open_sequence(out / "cloud.npz")        # the engine's own reader accepts it
+    assert list(seq.frames) == [1, 2, 3] and seq.fps == pytest.approx(1 / 0.033)
+    assert np.asarray(seq.viewpoints).shape == (2, 3)
+    assert seq.read(0).points.shape == (400, 3)
+    subject = model.Subject.load(out / "subject.json")
+    assert subject.lengths[sk.LIMBS.index("l_elbow")] == pytest.approx(0.28, rel=1e-4)
+    with np.load(out / "truth.npz", allow_pickle=False) as t:
+        assert t["joints"].shape == (3, 10, 3) and list(t["frames"]) == [1, 2, 3]
+        assert list(t["names"]) == list(sk.JOINTS)
+        assert t["transform"].shape == (4, 4) and str(t["units"]) == "cm"
+        # The hips start at the origin and drift 2 cm per frame along the world X.
+        np.testing.assert_allclose(t["joints"][:, 0, 0], [0.0, 0.02, 0.04], atol=1e-9)
+
+
+def test_synth_no_noise_and_stride(tmp_path):
+    bvh = _moving_humanoid(tmp_path, frames=6)
+    out = tmp_path / "clean"
+    assert evaluate.main(["synth", str(bvh), "--out", str(out), "--stride", "2",
+                          "--no-noise", "--points", "0"]) == 0
+    seq = io.open_sequence(out / "cloud.npz")
+    assert list(seq.frames) == [0, 2, 4] and seq.fps == pytest.approx(1 / 0.066)
+    settings = json.loads(str(np.load(out / "truth.npz")["settings"]))
+    assert all(v == 0 for k, v in settings["faults"].items() if k != "hole_radius")
+
+
+def test_bad_input_is_one_line(tmp_path, capsys):
+    assert evaluate.main(["synth", str(tmp_path / "none.bvh"), "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "none.bvh: no such file" in err
+    assert evaluate.main(["score", str(tmp_path / "a.jsonl"), str(tmp_path / "t.npz")]) == 1
+    assert "a.jsonl: no such file" in capsys.readouterr().err
+
+
+def test_depth_frames_make_plausible_clouds(shared_mocap, tmp_path, capsys):
+    d = shared_mocap / "depth"
+    if not d.is_dir():
+        pytest.skip(f"no depth samples in {d}")
+    cases = [("ITOP_train_000000000053.npy", "itop_config_file.json"),
+             ("depth_02_000000005014.mat", "panoptic_config_file.json")]
+    for frame, config in cases:
+        out = tmp_path / (frame + ".npz")
+        assert evaluate.main(["depth", str(d / frame), "--config", str(d / config),
+                              "--out", str(out)]) == 0
+        seq = io.open_sequence(out)
+        pts = seq.read(0).points
+        assert len(pts) > 20000
+        # In front of the camera, within range, a room-sized spread, Z up around the camera.
+        assert pts[:, 1].min() >= 0.5 - 1e-6 and pts[:, 1].max() <= 4.5 + 1e-6
+        assert 0.5 < np.ptp(pts[:, 0]) < 8 and 0.5 < np.ptp(pts[:, 2]) < 6
+        assert np.asarray(seq.viewpoints)[0] == pytest.approx([0.0, 0.0, 1.0])
+    # The unit matters: reading the ITOP millimetres as metres leaves nothing in range.
+    assert evaluate.main(["depth", str(d / cases[0][0]), "--config", str(d / cases[0][1]),
+                          "--out", str(tmp_path / "x.npz"), "--units", "m"]) == 1
+    assert "no depth between" in capsys.readouterr().err
+
+
+STANDIN = '''
+"""A stand-in fitter for the report's plumbing test: reports truth + 20 mm along X."""
+import json, sys
+from pathlib import Path
+import numpy as np
+cloud = Path(sys.argv[1]); out = sys.argv[sys.argv.index("--output") + 1]
+particles = int(sys.argv[sys.argv.index("--particles") + 1])
+t = np.load(cloud.parent / "truth.npz")
+with open(out, "w") as fh:
+    fh.write(json.dumps({"type": "header", "version": 1, "dofs": [], "joints": [],
+                         "limbs": [], "lengths": {}, "radii": {}}) + "\\n")
+    for k, (f, j) in enumerate(zip(t["frames"], t["joints"])):
+        rec = {"type": "frame", "frame": int(f), "index": k, "params": [0.0] * 24,
+               "joints": {str(n): (j[i] + [0.02, 0, 0]).tolist() for i, n in enumerate(t["names"])},
+               "cost": 0.01, "iterations": particles, "seconds": 0.01 * particles,
+               "mode": "bootstrap" if k == 0 else "track",
+               "phases": [{"phase": 1, "iterations": particles, "cost": 0.01, "start": 0}]}
+        fh.write(json.dumps(rec) + "\\n")
+'''
+
+
+def test_report_plumbing_with_a_standin_fitter(tmp_path):
+    folder = tmp_path / "bvh"
+    folder.mkdir()
+    _moving_humanoid(folder, frames=3)
+    script = tmp_path / "standin_fit.py"
+    script.write_text(STANDIN)
+    out = tmp_path / "report"
+    rc = evaluate.main(["report", str(folder), "--out", str(out), "--skip-extras",
+                        "--points", "300", "--fit-command", json.dumps([sys.executable,
+                                                                        str(script)])])
+    assert rc == 0
+    md = (out / "report.md").read_text()
+    rows = [ln for ln in md.splitlines() if ln.startswith("| humanoid.bvh")]
+    assert len(rows) == 4                             # clean/noisy x 1/2 sensors
+    for ln in rows:
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        assert cells[4] == "20.0" and cells[6] == "1.00"   # mean mm, PCK@50
+    results = json.loads((out / "results.json").read_text())["results"]
+    assert {r["tag"] for r in results} == {"clean-1s", "noisy-1s", "clean-2s", "noisy-2s"}
+    assert (out / "runs" / "humanoid" / "noisy-2s" / "score" / "errors.png").exists()

@@ -1,0 +1,147 @@
+"""Synthetic body (engine.body) and depth-sensor rendering with faults (engine.synth)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from engine import body, model, synth
+from engine import skeleton as sk
+
+
+def _posed(tpose=False, **dofs):
+    p = np.zeros(sk.N_DOF) if tpose else model.CANONICAL.copy()
+    for k, v in dofs.items():
+        p[sk.dof_index(k)] = v
+    return body.posed_from_model(p[None], model.Subject())
+
+
+# Left forearm across the front of the chest (checked below: the wrist is right of centre
+# and in front of the torso).
+ACROSS = dict(l_shoulder_rz=-60, l_shoulder_rx=45, l_shoulder_ry=60, l_elbow_rx=100)
+
+
+def _rows(a: np.ndarray) -> set:
+    return {r.tobytes() for r in np.ascontiguousarray(a, dtype=np.float32)}
+
+
+def test_body_is_not_cylinders():
+    posed = _posed(tpose=True)
+    dims = body.dimensions(posed.joints)
+    assert dims.chest_half_width > 1.3 * dims.chest_half_depth       # wider than deep
+    pts = body.surface(posed, 0, dims, 0.005)
+    j = dict(zip(sk.JOINTS, posed.joints[0]))
+    # Hands extend beyond the wrists (T-pose: along +X past the left wrist).
+    assert pts[:, 0].max() > j["l_wrist"][0] + 0.12
+    # The head is wider front-to-back than side-to-side, and reaches the head joint.
+    assert dims.head_axes[1] > dims.head_axes[0]
+    # Nothing below the hips by default (a speaker seated behind a desk).
+    assert pts[:, 2].min() > j["root"][2] - 0.05
+
+
+def test_arm_in_front_of_torso_hides_it():
+    posed = _posed(**ACROSS)
+    j = dict(zip(sk.JOINTS, posed.joints[0]))
+    assert j["l_wrist"][0] < 0.0 and j["l_wrist"][1] < -0.15
+    dims = body.dimensions(posed.joints)
+    sensor = synth.default_sensors(1)[0]
+    spacing = synth.sample_spacing(posed, [sensor])
+    full = synth.render(body.surface(posed, 0, dims, spacing), sensor)
+    torso_pts = body._torso(posed.spine[0], posed.lateral[0],
+                            np.stack([j["l_shoulder"], j["r_shoulder"]]), dims, spacing)
+    torso = synth.render(torso_pts, sensor)
+    fa = dims.forearm_radii
+    arm = synth.render(body.tube(j["l_elbow"], j["l_wrist"], (fa[0],) * 2, (fa[1],) * 2,
+                                 spacing), sensor)
+    both = np.intersect1d(arm.pixel, torso.pixel)
+    assert both.size > 100                      # the forearm covers part of the torso
+    d_full = full.image.reshape(-1)[both]
+    d_torso = torso.image.reshape(-1)[both]
+    d_arm = arm.image.reshape(-1)[both]
+    assert np.all(d_full <= d_arm + 1e-9)       # the sensor sees the arm there ...
+    assert np.all(d_full < d_torso - 0.02)      # ... never the torso behind it
+    hidden = _rows(torso_pts) & _rows(full.points[np.isin(full.pixel, both)])
+    assert not hidden
+    # Elsewhere the torso is visible: occlusion is local, not a blanket removal.
+    seen = _rows(torso_pts) & _rows(full.points)
+    assert len(seen) > 500
+
+
+def _clouds(faults, seed=0, points=0, distance=2.0, **kw):
+    posed = _posed(**ACROSS, **kw)
+    dims = body.dimensions(posed.joints)
+    opts = synth.Options(synth.default_sensors(1, distance=distance), faults, seed, points)
+    return posed, dims, next(iter(synth.synthesise(posed, dims, opts)))
+
+
+def test_noise_switches_off_exactly():
+    posed, dims, clean = _clouds(synth.Faults.clean())
+    spacing = synth.sample_spacing(posed, synth.default_sensors(1))
+    surface = _rows(body.surface(posed, 0, dims, spacing))
+    assert len(clean) > 1000
+    assert _rows(clean) <= surface              # every clean point is a surface sample
+    # Each fault at zero is the clean render, bit for bit, whatever the seed.
+    for name in ("depth", "dropout", "holes", "flying", "outliers"):
+        one = replace(synth.Faults.clean(), **{name: 0})
+        np.testing.assert_array_equal(_clouds(one, seed=7)[2], clean)
+    np.testing.assert_array_equal(_clouds(synth.Faults().scaled(0.0), seed=3)[2], clean)
+
+
+def test_each_fault_does_what_it_says():
+    _, _, clean = _clouds(synth.Faults.clean())
+    off = synth.Faults.clean()
+    depth = _clouds(replace(off, depth=1.0))[2]
+    assert depth.shape == clean.shape and not np.array_equal(depth, clean)
+    # Depth noise moves points along their viewing ray only.
+    cam = np.array(synth.default_sensors(1)[0].position)
+    a, b = clean - cam, depth - cam
+    cos = np.sum(a * b, axis=1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert np.all(cos > 1 - 1e-6)
+    drop = _clouds(replace(off, dropout=0.3))[2]
+    assert 0.6 < len(drop) / len(clean) < 0.8 and _rows(drop) <= _rows(clean)
+    holes = _clouds(replace(off, holes=3, hole_radius=5))[2]
+    assert len(holes) < len(clean) - 50 and _rows(holes) <= _rows(clean)
+    fly = _clouds(replace(off, flying=1.0))[2]
+    moved = np.linalg.norm(fly - clean, axis=1) > 1e-6
+    assert 0.02 < moved.mean() < 0.5                     # edges only
+    assert np.all(np.linalg.norm(fly - cam, axis=1)[moved]
+                  > np.linalg.norm(clean - cam, axis=1)[moved])   # pushed away from the sensor
+    out = _clouds(replace(off, outliers=0.05), points=800)[2]
+    assert len(out) == 800
+
+
+def test_depth_noise_grows_with_distance_squared():
+    off = synth.Faults.clean()
+    cam = lambda d: np.array(synth.default_sensors(1, distance=d)[0].position)  # noqa: E731
+    spread = {}
+    for d in (1.5, 3.0):
+        _, _, c = _clouds(off, distance=d)
+        _, _, n = _clouds(replace(off, depth=1.0), distance=d, seed=5)
+        res = np.linalg.norm(n - cam(d), axis=1) - np.linalg.norm(c - cam(d), axis=1)
+        spread[d] = res.std()
+    expect = synth.sigma(3.0) / synth.sigma(1.5)
+    assert spread[3.0] / spread[1.5] == pytest.approx(expect, rel=0.2)
+
+
+def test_reproducible_and_seeded():
+    f = synth.Faults()
+    a = _clouds(f, seed=1, points=1000)[2]
+    b = _clouds(f, seed=1, points=1000)[2]
+    c = _clouds(f, seed=2, points=1000)[2]
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (1000, 3) and a.dtype == np.float32
+    assert not np.array_equal(a, c)
+
+
+def test_two_sensors_see_more_of_the_side():
+    posed = _posed()
+    dims = body.dimensions(posed.joints)
+    one = next(iter(synth.synthesise(posed, dims, synth.Options(
+        synth.default_sensors(1), synth.Faults.clean(), 0, 0))))
+    two = next(iter(synth.synthesise(posed, dims, synth.Options(
+        synth.default_sensors(2), synth.Faults.clean(), 0, 0))))
+    assert len(two) > 1.3 * len(one)
+    # The torso's back half (+Y) is barely seen from the front, more from the side.
+    assert (two[:, 1] > 0.02).sum() > 3 * max(1, (one[:, 1] > 0.02).sum())
