@@ -201,7 +201,8 @@ def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, per_
     Sample k of limb li sits at head + st[k] L Y + rho (sc[k] X + ss[k] Z) with radial
     normal n = sc[k] X + ss[k] Z (X, Y, Z the bone's axes); rho = r on the cylinder, and for
     ``kind`` endpoints the spheroid's radius there, r sqrt(1 - ((2 t - 1) L / s)^2) with
-    s = sqrt(L^2 + 4 r^2) (the facing test keeps the radial normal).  For each view whose sensor it faces
+    s = sqrt(L^2 + 4 r^2) (the facing test keeps the radial normal).  For each view whose
+    sensor it faces
     (n . (o - q) > 0) it is projected into that view's depth buffer: an empty pixel or a
     pixel outside the image costs tau; otherwise the penalty is clip(zbuf - zq, 0, tau), i.e.
     a sample in front of the data (in free space) pays, one behind it (occluded, or inside
@@ -218,36 +219,53 @@ def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, per_
         ln = lengths[li]
         r = radii[li]
         inv_s = ln / np.sqrt(ln * ln + 4.0 * r * r)
-        for k in range(st.shape[0]):
-            rho = r
-            if kind != 0:
-                e = (2.0 * st[k] - 1.0) * inv_s
-                rho = r * np.sqrt(max(1.0 - e * e, 0.0))
-            nx = sc[k] * rot[li, 0, 0] + ss[k] * rot[li, 0, 2]
-            ny = sc[k] * rot[li, 1, 0] + ss[k] * rot[li, 1, 2]
-            nz = sc[k] * rot[li, 2, 0] + ss[k] * rot[li, 2, 2]
-            along = st[k] * ln
-            qx = head[li, 0] + along * rot[li, 0, 1] + rho * nx
-            qy = head[li, 1] + along * rot[li, 1, 1] + rho * ny
-            qz = head[li, 2] + along * rot[li, 2, 1] + rho * nz
-            for c in range(nv):
-                dx = qx - cams[c, 0]
-                dy = qy - cams[c, 1]
-                dz = qz - cams[c, 2]
-                if nx * dx + ny * dy + nz * dz >= 0.0:
-                    continue  # faces away from this sensor
-                zc = dx * cams[c, 9] + dy * cams[c, 10] + dz * cams[c, 11]
-                pen = tau
-                if zc > 1e-6:
-                    xc = dx * cams[c, 3] + dy * cams[c, 4] + dz * cams[c, 5]
-                    yc = dx * cams[c, 6] + dy * cams[c, 7] + dz * cams[c, 8]
-                    u = cams[c, 12] * xc / zc - cams[c, 13]
-                    v = cams[c, 12] * yc / zc - cams[c, 14]
-                    if u >= 0.0 and v >= 0.0 and u < w and v < h:
-                        zb = depth[c, int(v), int(u)]
-                        if zb > 0.0:
-                            pen = min(max(zb - zc, 0.0), tau)
-                lsum += pen
+        for c in range(nv):
+            # the bone's axes and head in this camera's coordinates (u right, v down, w
+            # forward from the sensor), so a sample costs one small affine map
+            ox = head[li, 0] - cams[c, 0]
+            oy = head[li, 1] - cams[c, 1]
+            oz = head[li, 2] - cams[c, 2]
+            mx = ox * cams[c, 3] + oy * cams[c, 4] + oz * cams[c, 5]
+            my = ox * cams[c, 6] + oy * cams[c, 7] + oz * cams[c, 8]
+            mz = ox * cams[c, 9] + oy * cams[c, 10] + oz * cams[c, 11]
+            # camera coordinates of the bone's X (a*0), Y (a*1) and Z (a*2) axes
+            ax0 = rot[li, 0, 0] * cams[c, 3] + rot[li, 1, 0] * cams[c, 4] + rot[li, 2, 0] * cams[c, 5]
+            ay0 = rot[li, 0, 0] * cams[c, 6] + rot[li, 1, 0] * cams[c, 7] + rot[li, 2, 0] * cams[c, 8]
+            az0 = rot[li, 0, 0] * cams[c, 9] + rot[li, 1, 0] * cams[c, 10] + rot[li, 2, 0] * cams[c, 11]
+            ax1 = rot[li, 0, 1] * cams[c, 3] + rot[li, 1, 1] * cams[c, 4] + rot[li, 2, 1] * cams[c, 5]
+            ay1 = rot[li, 0, 1] * cams[c, 6] + rot[li, 1, 1] * cams[c, 7] + rot[li, 2, 1] * cams[c, 8]
+            az1 = rot[li, 0, 1] * cams[c, 9] + rot[li, 1, 1] * cams[c, 10] + rot[li, 2, 1] * cams[c, 11]
+            ax2 = rot[li, 0, 2] * cams[c, 3] + rot[li, 1, 2] * cams[c, 4] + rot[li, 2, 2] * cams[c, 5]
+            ay2 = rot[li, 0, 2] * cams[c, 6] + rot[li, 1, 2] * cams[c, 7] + rot[li, 2, 2] * cams[c, 8]
+            az2 = rot[li, 0, 2] * cams[c, 9] + rot[li, 1, 2] * cams[c, 10] + rot[li, 2, 2] * cams[c, 11]
+            f = cams[c, 12]
+            u0 = cams[c, 13]
+            v0 = cams[c, 14]
+            for k in range(st.shape[0]):
+                rho = r
+                if kind != 0:
+                    e = (2.0 * st[k] - 1.0) * inv_s
+                    rho = r * np.sqrt(max(1.0 - e * e, 0.0))
+                along = st[k] * ln
+                nx = sc[k] * ax0 + ss[k] * ax2
+                ny = sc[k] * ay0 + ss[k] * ay2
+                nz = sc[k] * az0 + ss[k] * az2
+                qx = mx + along * ax1 + rho * nx
+                qy = my + along * ay1 + rho * ny
+                qz = mz + along * az1 + rho * nz
+                # branch-free: the facing test is a coin flip per sample (mispredictions
+                # cost more than the arithmetic); indices are clamped so the load is safe
+                facing = nx * qx + ny * qy + nz * qz < 0.0
+                front = qz > 1e-6
+                iz = 1.0 / qz if front else 0.0
+                u = f * qx * iz - u0
+                v = f * qy * iz - v0
+                inside = front and u >= 0.0 and v >= 0.0 and u < w and v < h
+                ui = min(max(int(u), 0), w - 1) if inside else 0
+                vi = min(max(int(v), 0), h - 1) if inside else 0
+                zb = depth[c, vi, ui]
+                pen = min(max(zb - qz, 0.0), tau) if (inside and zb > 0.0) else tau
+                lsum += pen if facing else 0.0
         total += lsum
         if track:
             per_limb[li] = lsum
