@@ -66,12 +66,16 @@ class _FitBase:
 
         s = context.scene.hpso
         options, ranks = self._fit_args(context)
-        output = bpy.path.abspath(s.output_path) if s.output_path else None
+        output = self._output_path(context)
         return fit.FitSession(
             s.armature, cloud_import.resolved_path(s.cloud), output_path=output,
             options=options, python=fit.engine_python(context), ranks=ranks,
             mpiexec=fit.engine_mpiexec(context),
         )
+
+    def _output_path(self, context) -> str | None:
+        s = context.scene.hpso
+        return bpy.path.abspath(s.output_path) if s.output_path else None
 
     def _problem(self, context) -> str | None:
         from . import fit
@@ -94,7 +98,7 @@ class _FitBase:
                 time.sleep(0.02)
         finally:
             ACTIVE.update(session=None, cancel=False)
-            if not context.scene.hpso.output_path:
+            if self._output_path(context) is None:
                 session.cleanup()
         return self._finish(context, session)
 
@@ -150,7 +154,7 @@ class _FitBase:
                 if context.workspace is not None:
                     context.workspace.status_text_set(None)
                 s.is_running = False
-                if not context.scene.hpso.output_path:
+                if self._output_path(context) is None:
                     session.cleanup()
                 return self._finish(context, session)
             if event.type == "ESC":
@@ -195,6 +199,14 @@ class HPSO_OT_fit_current_frame(_FitBase, bpy.types.Operator):
 
     bl_idname = "hpso.fit_current_frame"
     bl_label = "Fit Current Frame"
+
+    def _output_path(self, context) -> str | None:
+        # Never overwrite the sequence's kept output with a one-frame run: write beside it.
+        path = super()._output_path(context)
+        if path is None:
+            return None
+        p = Path(path)
+        return str(p.with_name(f"{p.stem}_frame{context.scene.frame_current}{p.suffix or '.jsonl'}"))
 
     def _fit_args(self, context):
         from . import fit, keying

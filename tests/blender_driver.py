@@ -182,12 +182,16 @@ def main() -> None:
     seq = pkg.cloud_import.CACHE.sequence(pkg.cloud_import.resolved_path(cloud))
     frames = list(seq.frames)
     shown = {}
+    drawn = {}
     for f in frames:
         ctx.scene.frame_set(f)
         shown[f] = [len(cloud.data.vertices), len(seq.read(seq.index_of(f)))]
+        # What the viewport draws: the Geometry Nodes output, a point cloud.
+        geometry = cloud.evaluated_get(ctx.evaluated_depsgraph_get()).evaluated_geometry()
+        drawn[f] = len(geometry.pointcloud.points) if geometry.pointcloud else 0
     step("import", import_result=sorted(res), frame_range=[ctx.scene.frame_start, ctx.scene.frame_end],
          fps=ctx.scene.render.fps / ctx.scene.render.fps_base, frames=frames,
-         shown_points=shown, cache_len=len(pkg.cloud_import.CACHE),
+         shown_points=shown, drawn_points=drawn, cache_len=len(pkg.cloud_import.CACHE),
          cache_capacity=pkg.cloud_import.CACHE.capacity,
          sensors=[o.name for o in bpy.data.objects if "hpso_sensor" in o])
 
@@ -258,14 +262,14 @@ def main() -> None:
     # -- fit current frame (warm start from the previous frame's keys) ----------------------
     target = frames[len(frames) // 2]
     ctx.scene.frame_set(target)
-    s.output_path = str(work / "one.jsonl")
     res = bpy.ops.hpso.fit_current_frame()
-    one = [json.loads(line) for line in open(work / "one.jsonl") if line.strip()]
+    one = [json.loads(line) for line in open(work / f"fit_frame{target}.jsonl") if line.strip()]
+    seq_kept = sum(1 for line in open(work / "fit.jsonl") if '"type":"frame"' in line)
     header = next(r for r in one if r["type"] == "header")
     one_frames = [r for r in one if r["type"] == "frame"]
     ctx.scene.frame_set(target)
     pos = joint_positions(arm)
-    step("fit_current", current_result=sorted(res), current_frames=[r["frame"] for r in one_frames],
+    step("fit_current", current_result=sorted(res), sequence_output_kept=seq_kept, current_frames=[r["frame"] for r in one_frames],
          current_modes=[r.get("mode") for r in one_frames],
          current_init=header.get("settings", {}).get("init"),
          current_error_m=max(float(np.linalg.norm(pos[j] - np.array(xyz)))

@@ -99,6 +99,7 @@ def test_import_follows_the_timeline(session):
     assert session["sensors"], "the file's viewpoint should become an empty"
     for f, (shown, truth) in session["shown_points"].items():
         assert shown == truth > 0, f"frame {f}"
+        assert session["drawn_points"][f] == truth, f"frame {f}: points drawn"
     assert session["cache_len"] <= session["cache_capacity"]
 
 
@@ -149,6 +150,7 @@ def test_fit_current_frame_warm_starts(session):
     assert len(session["current_frames"]) == 1
     assert session["current_init"], "the previous frame's pose should be passed as --init"
     assert session["current_modes"] == ["track"]
+    assert session["sequence_output_kept"] == len(session["frames"])  # not overwritten
     assert session["current_error_m"] < 1e-3
 
 
