@@ -255,3 +255,42 @@ def test_bad_arguments_rejected(scene):
         cost.kernel_data_to_model(a, a, r, np.zeros(10, np.float32)[::2], x, x)
     with pytest.raises(ValueError, match="shape"):
         cost.kernel_data_to_model(a, a, r[:8], x, x, x)
+
+
+def test_same_costs_with_any_thread_count(scene):
+    import numba
+
+    _, _, frame = scene
+    rng = np.random.default_rng(8)
+    params = np.stack([random_pose(rng) for _ in range(37)])
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = cost.evaluate(params, S, frame)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        many = cost.evaluate(params, S, frame)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(one, many)
+    np.testing.assert_array_equal(cost.evaluate(params[5], S, frame), one[5:6])
+
+
+def test_tiny_frames_work():
+    for n in (1, 2, 5):
+        pts = np.random.default_rng(n).normal(0, 0.2, (n, 3)) + [0, 0, 1]
+        for vps in (None, VIEW[None]):
+            frame = cost.prepare_frame(pts, vps)
+            c = cost.evaluate(model.CANONICAL, S, frame)
+            assert frame.n == n and np.isfinite(c).all() and c[0] >= 0
+
+
+def test_evaluate_limbs_points_at_the_moved_arm(scene):
+    # the left arm swung up or down into free space in view of the sensor: its own
+    # model->data share is what grows most
+    p, _, frame = scene
+    q = p.copy()
+    q[sk.dof_index("l_shoulder_rz")] = 80.0 if p[sk.dof_index("l_shoulder_rz")] < 20 else -80.0
+    base = cost.evaluate_limbs(p, S, frame)[0]
+    moved = cost.evaluate_limbs(q, S, frame)[0]
+    assert sk.LIMBS[int(np.argmax(moved - base))] in ("l_elbow", "l_wrist")
+    np.testing.assert_allclose(moved[6:], base[6:])  # the right arm is untouched
