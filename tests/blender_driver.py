@@ -262,14 +262,16 @@ def main() -> None:
     # -- fit current frame (warm start from the previous frame's keys) ----------------------
     target = frames[len(frames) // 2]
     ctx.scene.frame_set(target)
-    res = bpy.ops.hpso.fit_current_frame()
+    # INVOKE as the panel button does; under --background (bpy.app.background) invoke runs
+    # the fit synchronously because modal timers never fire there.
+    res = bpy.ops.hpso.fit_current_frame("INVOKE_DEFAULT")
     one = [json.loads(line) for line in open(work / f"fit_frame{target}.jsonl") if line.strip()]
     seq_kept = sum(1 for line in open(work / "fit.jsonl") if '"type":"frame"' in line)
     header = next(r for r in one if r["type"] == "header")
     one_frames = [r for r in one if r["type"] == "frame"]
     ctx.scene.frame_set(target)
     pos = joint_positions(arm)
-    step("fit_current", current_result=sorted(res), sequence_output_kept=seq_kept, current_frames=[r["frame"] for r in one_frames],
+    step("fit_current", current_result=sorted(res), background=bpy.app.background, sequence_output_kept=seq_kept, current_frames=[r["frame"] for r in one_frames],
          current_modes=[r.get("mode") for r in one_frames],
          current_init=header.get("settings", {}).get("init"),
          current_error_m=max(float(np.linalg.norm(pos[j] - np.array(xyz)))

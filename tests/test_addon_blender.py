@@ -146,7 +146,7 @@ def test_limit_constraints_toggle(session):
 
 
 def test_fit_current_frame_warm_starts(session):
-    assert session["current_result"] == ["FINISHED"]
+    assert session["background"] and session["current_result"] == ["FINISHED"]
     assert len(session["current_frames"]) == 1
     assert session["current_init"], "the previous frame's pose should be passed as --init"
     assert session["current_modes"] == ["track"]
