@@ -69,6 +69,8 @@ def _check_armature(arm_obj) -> None:
     if arm_obj is None or getattr(arm_obj, "type", None) != "ARMATURE":
         name = getattr(arm_obj, "name", arm_obj)
         raise ExportError(f"{name!r} is not an armature object")
+    if arm_obj.mode == "EDIT":
+        arm_obj.update_from_editmode()  # export the bones as edited, not as last saved
 
 
 def _check_target(filepath: str | Path, suffix: str) -> Path:

@@ -135,3 +135,20 @@ def world_head_tail(obj, bone: str) -> tuple[np.ndarray, np.ndarray]:
     pb = obj.pose.bones[bone]
     mw = obj.matrix_world
     return np.array(mw @ pb.head), np.array(mw @ pb.tail)
+
+
+def rigify_generated(context) -> tuple[bpy.types.Object, bpy.types.Object]:
+    """(metarig, generated rig): Rigify's human rig generated from the metarig, without
+    the face and finger rigs (they take most of the generation time and are not mapped)."""
+    meta = rigify_metarig(context)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bones = meta.data.edit_bones
+    drop = [b for b in bones
+            if any(a.name == "face" or a.name.startswith("palm.") for a in (b, *b.parent_recursive))]
+    for b in drop:
+        bones.remove(b)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    before = set(context.scene.objects)
+    bpy.ops.pose.rigify_generate()
+    rig = next(o for o in context.scene.objects if o.type == "ARMATURE" and o not in before)
+    return meta, rig

@@ -61,9 +61,7 @@ def _build(kind):
     elif kind == "metarig":
         tgt, preset = rigs.rigify_metarig(ctx), "rigify_metarig"
     else:
-        meta = rigs.rigify_metarig(ctx)
-        bpy.ops.pose.rigify_generate()
-        tgt = next(o for o in ctx.scene.objects if o.type == "ARMATURE" and o not in (meta, src))
+        _, tgt = rigs.rigify_generated(ctx)
         preset = "rigify"
     bmap = retarget.load_map(preset)
     rest_root = np.array(tgt.matrix_world @ tgt.data.bones[bmap.root].head_local)
@@ -110,7 +108,6 @@ def test_arms_follow(measured):
     assert 0.5 < result.scale < 1.5 and abs(result.scale - 1.0) > 0.01  # truly rescaled
 
 
-@pytest.mark.slow  # Rigify generation takes 6-15 s
 def test_generated_rigify_fk_controls():
     m, result = _measure("rigify")
     print(f"rigify generated: direction max {m['dir'].max():.3f} deg; position max "
