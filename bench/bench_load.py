@@ -8,9 +8,10 @@ Measured, never estimated:
   points played back and forth, so consecutive frames are continuous motion) with
   ``engine.io.save_npz`` from a generator;
 - in a fresh process per measurement (so each peak is its own): peak RSS from the kernel
-  (``getrusage(RUSAGE_SELF).ru_maxrss``), the RSS after imports and after opening, the
-  tracemalloc peak of Python/numpy allocations while iterating, and frames/s over the first
-  and the last thousand frames and overall;
+  (``getrusage(RUSAGE_SELF).ru_maxrss``), the RSS after imports and after opening, frames/s
+  over the first and the last thousand frames and overall (a timed pass), and the
+  tracemalloc peak of Python/numpy allocations over a second pass (tracemalloc slows
+  allocation, so it is kept out of the timed pass);
 - the same for the naive way (``np.load(...)["points"]`` in memory, then slicing), for contrast;
 - one ``--big``-point frame in every per-frame format: seconds per read (best of 3) and the
   tracemalloc peak;
@@ -90,12 +91,14 @@ def child_read_lazy(path: str) -> dict:
     rss_imports = rss_mb()
     seq = eio.open_sequence(path)
     rss_open = rss_mb()
-    tracemalloc.start()
     stamps = [time.perf_counter()]
     points = 0
-    for item in seq:
+    for item in seq:  # timed pass
         points += len(item.points)
         stamps.append(time.perf_counter())
+    tracemalloc.start()  # second pass for the allocation peak (tracemalloc slows reading)
+    for _item in seq:
+        pass
     traced = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return {"frames": len(seq), "points": points, "rss_after_imports_mb": rss_imports,
@@ -117,13 +120,14 @@ def child_read_naive(path: str) -> dict:
 
 def child_big(path: str) -> dict:
     best = float("inf")
-    for _ in range(3):
-        tracemalloc.start()
+    for _ in range(3):  # timed without tracemalloc, which slows allocation-heavy parsers
         t0 = time.perf_counter()
         frame = eio.open_sequence(path).read(0)
         best = min(best, time.perf_counter() - t0)
-        traced = tracemalloc.get_traced_memory()[1]
-        tracemalloc.stop()
+    tracemalloc.start()
+    eio.open_sequence(path).read(0)
+    traced = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
     return {"points": len(frame.points), "seconds": best, "tracemalloc_peak_mb": traced / MB,
             "peak_rss_mb": peak_rss_mb(), "file_mb": os.path.getsize(path) / MB}
 

@@ -135,6 +135,7 @@ class Sequence:
         self.kind = kind  # "npz" | "folder" | "file"
         self._loader = loader
         self._sources = sources
+        self._checked: Frame | None = None  # the frame open_sequence validated, until read
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -164,6 +165,9 @@ class Sequence:
         if not -n <= index < n:
             raise IndexError(f"frame index {index} outside 0..{n - 1}")
         index %= n
+        if self._checked is not None and self._checked.index == index:
+            frame, self._checked = self._checked, None  # read once at open: not twice
+            return frame
         number = int(self.frames[index])
         src = self.source_of(index)
         try:
@@ -622,11 +626,12 @@ def _check_first_frame(seq: Sequence) -> None:
     """A wrong unit shows in every frame: fail at once on the first readable one."""
     for i in range(min(OPEN_CHECK_FRAMES, len(seq))):
         try:
-            seq.read(i)
+            frame = seq.read(i)
         except UnitError:
             raise
         except InputError:
             continue  # a bad frame is reported when the caller reaches it
+        seq._checked = frame
         return
 
 
