@@ -425,3 +425,48 @@ def test_bad_scale_is_a_value_error(tmp_path):
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="scale must be a positive finite number"):
             eio.open_sequence(path, scale=bad)
+
+
+# ----------------------------------------------------------------------------- through the CLI
+
+
+def _bad_inputs_for_cli(tmp_path: Path) -> list[tuple[Path, str]]:
+    obj = np.empty(2, dtype=object)
+    obj[:] = [Trap(str(tmp_path / "UNPICKLED"))] * 2
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    write_ply(mixed / "f_1.ply", person(10))
+    write_xyz(mixed / "f_2.xyz", person(10))
+    return [
+        (raw_npz(tmp_path, "obj.npz", points=person(4), offsets=obj), "refusing to unpickle"),
+        (npz_of(tmp_path, [person(200) * 1000], name="mm.npz"), "pass --scale 0.001"),
+        (tmp_path / "missing é.npz", "no such file or folder"),
+        (mixed, "folder mixes file types"),
+    ]
+
+
+def test_cli_file_level_errors_are_one_line(tmp_path, capsys):
+    from engine import cli
+
+    for path, says in _bad_inputs_for_cli(tmp_path):
+        code = cli.main([str(path), "--output", str(tmp_path / "out.jsonl"), "--quiet"])
+        err = capsys.readouterr().err.strip()
+        assert code == 1, err
+        assert err == f"error: {err[len('error: '):]}" and "\n" not in err, err
+        assert err.startswith(f"error: {path}") and says in err, err
+    assert not (tmp_path / "UNPICKLED").exists()
+
+
+def test_cli_object_npz_no_traceback_in_a_real_process(tmp_path):
+    import subprocess
+    import sys
+
+    path, _ = _bad_inputs_for_cli(tmp_path)[0]
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, "-m", "engine", "fit", str(path), "--output",
+                          str(tmp_path / "o.jsonl")], cwd=root, capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 1
+    assert run.stderr.strip().splitlines() == [
+        f"error: {path}: 'offsets': holds an object array; refusing to unpickle it (save numbers)"]
+    assert not (tmp_path / "UNPICKLED").exists()
