@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -47,7 +48,7 @@ def pipeline(tmp_path_factory):
     bpy.ops.wm.save_as_mainfile(filepath=str(out / "character.blend"), check_existing=False)
     proc = _run(TINY / "cloud.npz", "--subject", TINY / "subject.json",
                 "--jsonl", out / "take.jsonl", "--bvh", out / "take.bvh", "--fbx", out / "take.fbx",
-                "--blend", out / "take.blend", "--smooth", "0.5",
+                "--blend", out / "take.blend", "--smooth", "0.5", "--particles", "40", "--seed", "1",
                 "--retarget", out / "character.blend", "--map", "mixamo", "--export-source")
     return proc, out
 
@@ -59,6 +60,9 @@ def test_pipeline_writes_everything(pipeline):
         assert (out / name).stat().st_size > 0, name
     header, frames = wire.load(str(out / "take.jsonl"))
     assert header is not None and len(frames) == 10
+    assert (header["settings"]["particles"], header["settings"]["seed"]) == (40, 1)  # forwarded
+    subject = json.loads((TINY / "subject.json").read_text())
+    assert header["radii"] == pytest.approx(subject["radii"])  # the subject file was used
     progress = [ln for ln in proc.stdout.splitlines() if ln.startswith("frame ")]
     assert len(progress) == len(frames) and progress[-1].startswith(f"frame {frames[-1]['frame']} (10/10)")
     assert "retargeted onto MixamoTest" in proc.stdout
