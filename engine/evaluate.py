@@ -20,6 +20,8 @@ import numpy as np
 from . import skeleton as sk
 from .errors import EngineError, InputError
 
+CLEARANCE = 1.0   # metres between the sensor and the subject's nearest approach
+
 
 def parse_frames(text: str | None, n: int, source: str = "--frames") -> np.ndarray:
     """'A:B' (half-open, like Python; either end may be empty) -> frame numbers."""
@@ -53,6 +55,10 @@ def synth_bvh(bvh_path: str | Path, out: str | Path, *, frames: str | None = Non
     sel = parse_frames(frames, motion.n_frames)[::stride]
     posed = roles.pose(motion, rmap, sel)
     dims = body.dimensions(posed.joints)
+    # A subject who walks towards the sensor must not walk into it: keep the nearest
+    # approach at least CLEARANCE in front of the sensor (the sensor steps back).
+    nearest = float(posed.joints[..., 1].min())
+    distance = max(distance, CLEARANCE - nearest)
     opts = synth.Options(synth.default_sensors(sensors, distance=distance),
                          synth.Faults() if faults is None else faults, seed, points, legs)
     out = Path(out)
@@ -75,6 +81,7 @@ def synth_bvh(bvh_path: str | Path, out: str | Path, *, frames: str | None = Non
         "roles": json.dumps(rmap.names), "settings": json.dumps(_settings(opts, stride)),
     })
     return {"frames": int(len(sel)), "points_mean": float(np.mean(counts)),
+            "distance": distance,
             "units": rmap.units, "head": rmap.head_mode, "roles": rmap.names, "fps": fps}
 
 
@@ -125,7 +132,9 @@ def _add_synth(sub) -> None:
     p.add_argument("--stride", type=int, default=1, help="keep every K-th frame")
     p.add_argument("--sensors", type=int, choices=(1, 2), default=1,
                    help="1: in front; 2: plus one 60 deg to the subject's left")
-    p.add_argument("--distance", type=float, default=2.0, help="sensor distance, m")
+    p.add_argument("--distance", type=float, default=2.0,
+                   help="sensor distance from the first frame's hips, m (moved back if the "
+                   f"subject comes nearer than {CLEARANCE} m)")
     p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
                    help="all sensor faults at their defaults (--no-noise: clean render)")
     p.add_argument("--level", type=float, help="scale every fault by this factor")
@@ -148,7 +157,7 @@ def _cmd_synth(args) -> int:
                      points=args.points, legs=args.legs, units=args.units,
                      distance=args.distance)
     print(f"{args.out}: {info['frames']} frames, {info['points_mean']:.0f} points/frame, "
-          f"units {info['units']}, head {info['head']}")
+          f"units {info['units']}, head {info['head']}, sensor {info['distance']:.2f} m away")
     print("roles: " + ", ".join(f"{k}={v}" for k, v in info["roles"].items()))
     return 0
 
@@ -219,8 +228,9 @@ def _add_report(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, help="passed to the fit")
     p.add_argument("--quick", action="store_true",
-                   help="a few minutes on 2 cores: --frames 0:60 --stride 6 unless given, "
-                   "clean+noisy one sensor only for all but the first file")
+                   help="a smoke-test version (5 frames per file): --frames 0:60 --stride 12 "
+                   "unless given; two-sensor runs on the first file only; noise levels "
+                   "0, 1, 4 only")
     p.add_argument("--skip-extras", action="store_true",
                    help="only the accuracy table (no Table 3, Figure 6, sweeps)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per fit")

@@ -291,8 +291,8 @@ def main(args) -> int:
     if not files:
         raise InputError(str(folder), "holds no .bvh files")
     if args.quick:
-        args.frames = args.frames or "0:40"
-        args.stride = args.stride if args.stride != 1 else 8
+        args.frames = args.frames or "0:60"
+        args.stride = args.stride if args.stride != 1 else 12
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runner = Runner(args, out)

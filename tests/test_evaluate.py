@@ -13,14 +13,14 @@ from engine import evaluate, io, model
 from engine import skeleton as sk
 
 
-def _moving_humanoid(tmp_path, frames=4):
+def _moving_humanoid(tmp_path, frames=4, axis=0, step=2.0):
     text = _humanoid(SCHEMES["mixamo"], 100.0, 0.12)
     head, _, row = text.rpartition("Frame Time: 0.033\n")
     vals = row.split()
     rows = []
     for f in range(frames):
         v = list(vals)
-        v[0] = f"{2.0 * f:g}"                 # the hips drift along X (cm)
+        v[axis] = f"{step * f:g}"             # the hips drift along a BVH axis (cm)
         rows.append(" ".join(v))
     text = head.replace("Frames: 1", f"Frames: {frames}") + "Frame Time: 0.033\n" + \
         "\n".join(rows) + "\n"
@@ -59,6 +59,18 @@ def test_synth_no_noise_and_stride(tmp_path):
     assert list(seq.frames) == [0, 2, 4] and seq.fps == pytest.approx(1 / 0.066)
     settings = json.loads(str(np.load(out / "truth.npz")["settings"]))
     assert all(v == 0 for k, v in settings["faults"].items() if k != "hole_radius")
+
+
+def test_sensor_steps_back_from_a_walker(tmp_path):
+    # Walking 1.5 m forward (BVH +Z is the humanoid's front, world -Y: at the sensor).
+    bvh = _moving_humanoid(tmp_path, frames=4, axis=2, step=50.0)
+    info = evaluate.synth_bvh(bvh, tmp_path / "walk", points=200)
+    seq = io.open_sequence(tmp_path / "walk" / "cloud.npz")
+    sensor_y = np.asarray(seq.viewpoints)[0, 1]
+    joints = np.load(tmp_path / "walk" / "truth.npz")["joints"]
+    assert joints[-1, 0, 1] == pytest.approx(-1.5)
+    assert joints[..., 1].min() - sensor_y == pytest.approx(evaluate.CLEARANCE)
+    assert info["distance"] > 2.0
 
 
 def test_bad_input_is_one_line(tmp_path, capsys):
