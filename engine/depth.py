@@ -82,7 +82,7 @@ def read_depth(path: str | Path, units: str | None = None) -> np.ndarray:
 
 def convert(frame: str | Path, config: str | Path, *, units: str | None = None,
             near: float = 0.5, far: float = 4.5, height: float = 1.0,
-            stride: int = 1) -> tuple[np.ndarray, dict]:
+            stride: int = 1, box: tuple[float, ...] | None = None) -> tuple[np.ndarray, dict]:
     """Back-project ``frame`` with ``config``'s intrinsics: float32 (N,3) world points."""
     k = read_intrinsics(config)
     img = read_depth(frame, units)
@@ -100,5 +100,11 @@ def convert(frame: str | Path, config: str | Path, *, units: str | None = None,
     x = (u - k[0, 2]) * z / fx
     y = (v - k[1, 2]) * z / fy
     pts = np.stack([x, z, height - y], axis=1).astype(np.float32)
+    if box is not None:
+        # A world box around the person: real frames hold the room too (walls, floor).
+        lo, hi = np.asarray(box[0::2], np.float32), np.asarray(box[1::2], np.float32)
+        pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+        if not len(pts):
+            raise InputError(str(frame), f"no point inside the box {list(box)}")
     return pts, {"shape": (h, w), "valid": int(ok.sum()),
                  "viewpoint": (0.0, 0.0, float(height))}

@@ -194,13 +194,25 @@ def _add_depth(sub) -> None:
     p.add_argument("--far", type=float, default=4.5, help="drop depths farther, m")
     p.add_argument("--height", type=float, default=1.0, help="camera height in the world, m")
     p.add_argument("--stride", type=int, default=1, help="use every K-th pixel")
+    p.add_argument("--box", metavar="X0,X1,Y0,Y1,Z0,Z1",
+                   help="keep only points inside this world box (m), e.g. around the person; "
+                   "write --box=-1,1,... when it starts with a minus")
 
 
 def _cmd_depth(args) -> int:
     from . import depth, io
 
+    box = None
+    if args.box:
+        try:
+            box = tuple(float(v) for v in args.box.split(","))
+        except ValueError:
+            box = ()
+        if len(box) != 6 or not all(np.isfinite(box)) or any(
+                box[k] >= box[k + 1] for k in (0, 2, 4)):
+            raise InputError("--box", f"{args.box!r}: expected X0,X1,Y0,Y1,Z0,Z1 with X0<X1...")
     pts, info = depth.convert(args.frame, args.config, units=args.units, near=args.near,
-                              far=args.far, height=args.height, stride=args.stride)
+                              far=args.far, height=args.height, stride=args.stride, box=box)
     io.save_npz(args.out, [pts], frames=[0], viewpoints=np.array([info["viewpoint"]]))
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     print(f"{args.out}: {len(pts)} points from {info['valid']} valid pixels of "

@@ -145,3 +145,18 @@ def test_two_sensors_see_more_of_the_side():
     assert len(two) > 1.3 * len(one)
     # The torso's back half (+Y) is barely seen from the front, more from the side.
     assert (two[:, 1] > 0.02).sum() > 3 * max(1, (one[:, 1] > 0.02).sum())
+
+
+def test_legs_only_on_request(shared_mocap):
+    from engine import bvh, roles
+
+    path = shared_mocap / "bandai_namco" / "dataset-1_bye_normal_001.bvh"
+    if not path.exists():
+        pytest.skip(f"{path} absent")
+    m = bvh.load(path)
+    posed = roles.pose(m, roles.map_roles(m), np.array([0]))
+    dims = body.dimensions(posed.joints)
+    seated = body.surface(posed, 0, dims, 0.01)
+    standing = body.surface(posed, 0, dims, 0.01, legs=True)
+    assert seated[:, 2].min() > -0.1          # hands hang a little below the hips, no more
+    assert standing[:, 2].min() < -0.7        # the shins reach towards the floor
