@@ -82,8 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-iter", type=int, help="iteration cap per phase (bootstrap and track)")
     p.add_argument("--starts", type=int, default=FitSettings.starts,
                    help=f"independent runs when fitting from scratch (default {FitSettings.starts})")
-    p.add_argument("--local-search", type=int, default=0, metavar="N",
-                   help="compass-search iterations after the swarm (default 0: off)")
+    p.add_argument("--local-search", type=int, default=FitSettings.local_search, metavar="N",
+                   help="compass-search iterations after the swarm (0: off; default "
+                   f"{FitSettings.local_search})")
     p.add_argument("--scale", type=float, default=1.0, help="coordinate scale (0.001 for mm)")
     p.add_argument("--model-weight", type=float, help="weight of the model->data cost term")
     p.add_argument("--tau", type=float, help="cost truncation (metres)")
@@ -199,10 +200,18 @@ def settings_from(args: argparse.Namespace) -> FitSettings:
     )
 
 
-def set_threads(n: int | None) -> None:
-    if n is None:
+def set_threads(n: int | None, comm: SerialComm) -> None:
+    """numba threads for this process: ``--threads``, or under MPI the cores shared out
+    among the ranks on this host (so 2 ranks on 2 cores do not run 4 threads)."""
+    if n is None and comm.size <= 1:
         return
     import numba
+
+    if n is None:
+        local = next((int(os.environ[v]) for v in ("MPI_LOCALNRANKS",
+                      "OMPI_COMM_WORLD_LOCAL_SIZE") if os.environ.get(v, "").isdigit()),
+                     comm.size)
+        n = max(1, min(numba.config.NUMBA_NUM_THREADS, (os.cpu_count() or 1) // local))
 
     top = numba.config.NUMBA_NUM_THREADS
     if not 1 <= n <= top:
@@ -296,7 +305,7 @@ def _fault(comm, index: int) -> None:
 def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
     settings = settings_from(args)
     frames = parse_frames(args.frames) if args.frames else None
-    set_threads(args.threads)
+    set_threads(args.threads, comm)
     _positive("--chunks", args.chunks, 1)
     if not (math.isfinite(args.scale) and args.scale > 0):
         raise UsageError(f"{PROG}: --scale must be > 0; got {args.scale}")
@@ -403,9 +412,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # never a traceback; HPSO_DEBUG=1 shows one
         if os.environ.get("HPSO_DEBUG"):
             raise
-        where = f" on rank {comm.rank}" if comm.size > 1 else ""
-        code = _fail(comm, f"internal error{where}: {type(exc).__name__}: {exc}",
-                     out_holder, 1)
+        code = _fail(comm, f"internal error: {type(exc).__name__}: {exc}", out_holder, 1)
     finally:
         out = out_holder[0]
         if out is not None and out is not sys.stdout:

@@ -66,7 +66,7 @@ def _spread() -> np.ndarray:
 
 SPREAD = _spread()
 
-# Dofs re-explored when a limb is lost (None: the trunk itself -> re-bootstrap).
+# Dofs re-explored when a limb is lost (None: the trunk -> both arms and the neck).
 _ARM = {side: np.array([i for i, d in enumerate(sk.DOFS)
                         if d["bone"] in (f"{side}_shoulder", f"{side}_elbow", f"{side}_wrist")])
         for side in "lr"}
@@ -90,13 +90,15 @@ class FitSettings:
     flat: bool = False
     pso: PSOParams = field(default_factory=PSOParams)
     bootstrap_stop: StopRule = field(
-        default_factory=lambda: StopRule(window=8, rel_slope=1e-3, min_iter=10, cap=60))
+        default_factory=lambda: StopRule(window=10, rel_slope=1e-3, min_iter=20, cap=80))
     track_stop: StopRule = field(
-        default_factory=lambda: StopRule(window=3, rel_slope=2e-3, min_iter=4, cap=25))
+        default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=4, cap=8))
     starts: int = 3
     warm_fraction: float = 0.6
+    track_spread: float = 0.4
     explore_scale: float = 3.0
-    local_search: int = 0
+    local_search: int = 8
+    arm_refine: bool = True
     min_points: int = 30
     max_points: int = 1500
     lost_factor: float = 3.0
@@ -229,12 +231,19 @@ class Tracker:
         bounds = self._bounds()
         if self.last is None:
             x, f, log = self._bootstrap(bounds, attempt0=0)
+            if self.s.arm_refine:
+                x, f, log2 = self._reexplore(x, f, bounds, [_ARM["l"], _ARM["r"]], 24)
+                log += [dict(p, refine=p.pop("recover")) for p in log2]
             mode = "bootstrap"
         else:
             x, f, log = self._track(bounds)
             mode = "track"
         if self.s.local_search > 0:
-            x, f, n = self._local_search(x, f, bounds, self.s.local_search)
+            # From scratch the swarm may end several degrees off: a longer search with
+            # bigger first steps; when tracking a short, fine one.
+            boot = mode == "bootstrap"
+            x, f, n = self._local_search(x, f, bounds, self.s.local_search * (4 if boot else 1),
+                                         first_step=1.0 if boot else 0.25)
             log.append({"phase": "local", "iterations": n, "cost": f})
         limb = self._limb_cost(x)
         if mode == "track":
@@ -328,13 +337,19 @@ class Tracker:
         x = np.tile(centre, (self.pid.size, 1))
         act = phase.active
         if bootstrap:
+            # New dofs: the exploring part of the swarm uniform over the range, the rest
+            # around the centre (canonical pose / sensor-facing yaw); dofs of earlier
+            # phases jitter around their estimate so they can still be corrected.
             new = phase.new
             span = bounds.hi - bounds.lo
-            x[:, new] = (bounds.lo + u * span)[:, new]
+            uni = bounds.lo + u * span
+            near = centre + SPREAD * z
+            x[:, new] = np.where(self.is_warm[:, None], near, uni)[:, new]
             old = act & ~new
-            x[:, old] += (0.5 * SPREAD * z)[:, old]
+            x[:, old] += (0.3 * SPREAD * z)[:, old]
         else:
-            scale = np.where(self.is_warm, 1.0, self.s.explore_scale)[:, None]
+            scale = self.s.track_spread * np.where(self.is_warm, 1.0,
+                                                   self.s.explore_scale)[:, None]
             x[:, act] += (scale * SPREAD * z)[:, act]
             if first and self.prev is not None:
                 pred = self.last + (self.last - self.prev)
@@ -385,14 +400,14 @@ class Tracker:
         self.state = st
         return best_x, float(best_f), log
 
-    def _local_search(self, x: np.ndarray, f: float, bounds: Bounds,
-                      iters: int) -> tuple[np.ndarray, float, int]:
+    def _local_search(self, x: np.ndarray, f: float, bounds: Bounds, iters: int,
+                      first_step: float = 0.25) -> tuple[np.ndarray, float, int]:
         """Batched compass search: try +-step on every dof at once, halve on failure.
 
         Every rank evaluates the same 48 candidates (no split), so the result is the
         same on any number of ranks.
         """
-        step = 0.25 * SPREAD
+        step = first_step * SPREAD
         eye = np.eye(D)
         for _ in range(iters):
             cand = np.concatenate([x + eye * step, x - eye * step])
@@ -417,28 +432,43 @@ class Tracker:
         floor = self.s.lost_floor * med_total
         lost = limb > self.s.lost_factor * med + floor
         log: list[dict] = []
-        if lost[0] or f > self.s.lost_factor * med_total + floor:
+        # A lost limb's dofs are re-explored first (cheap).  Points a lost arm leaves
+        # unexplained go to whatever limb is nearest, often the trunk, so a trunk far
+        # above its level re-explores both arms and the neck.
+        groups: list[np.ndarray] = []
+        for j in np.flatnonzero(lost):
+            g_j = LIMB_GROUP[sk.LIMBS[j]]
+            for g in (_ARM["l"], _ARM["r"], _NECK) if g_j is None else (g_j,):
+                if not any(np.array_equal(g, h) for h in groups):
+                    groups.append(g)
+        if groups:
+            x, f, log = self._reexplore(x, f, bounds, groups, 8)
+            limb = self._limb_cost(x)
+        if f > self.s.lost_factor * med_total + floor:
+            # Still far off: the trunk itself is lost; start from scratch.
             x2, f2, log2 = self._bootstrap(bounds, attempt0=16)
             log += [dict(p, recover="bootstrap") for p in log2]
             if f2 < f:
                 x, f = x2, f2
                 limb = self._limb_cost(x)
-            return x, f, limb, log
-        groups: list[np.ndarray] = []
-        for j in np.flatnonzero(lost):
-            g = LIMB_GROUP[sk.LIMBS[j]]
-            if g is not None and not any(np.array_equal(g, h) for h in groups):
-                groups.append(g)
+        return x, f, limb, log
+
+    def _reexplore(self, x: np.ndarray, f: float, bounds: Bounds, groups: list[np.ndarray],
+                   attempt0: int) -> tuple[np.ndarray, float, list]:
+        """One phase per dof group, those dofs spread over their whole range; keep gains.
+
+        An arm's six dofs alone are a small search the swarm solves reliably, where the
+        10-dof shoulder phase (both arms at once) can settle on a twisted local minimum.
+        """
+        log: list[dict] = []
         for k, g in enumerate(groups):
             active = np.zeros(D, dtype=bool)
             active[g] = True
-            phase = Phase(-1, "recover", active, active.copy())
-            self.streams.start(self._index, 8 + k)
+            phase = Phase(-1, "re-explore", active, active.copy())
+            self.streams.start(self._index, attempt0 + k)
             x2, f2, log2 = self._run(bounds, [phase], x, bootstrap=True,
                                      rule=self.s.bootstrap_stop)
             log += [dict(p, recover=GROUP_NAME[sk.DOF_NAMES[g[0]]]) for p in log2]
             if f2 < f:
                 x, f = x2, f2
-        if groups:
-            limb = self._limb_cost(x)
-        return x, f, limb, log
+        return x, f, log

@@ -1,0 +1,153 @@
+"""The per-frame fitter on clouds sampled from the model itself at known poses."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from engine import cost, model, tracker
+from engine import skeleton as sk
+from engine.tracker import FitSettings, FrameFit, FrameSkip, Tracker
+from tests.synthetic import VIEW, sample_surface, wave_sequence
+
+S = model.Subject()
+POSES = wave_sequence(12)
+
+
+def _err_mm(fit: FrameFit, truth: np.ndarray) -> float:
+    t = model.forward_kinematics(truth, S)[0]
+    return float(np.linalg.norm(fit.joints - t, axis=1).mean() * 1000)
+
+
+def _cloud(k: int, noise: float = 0.0, n: int = 800) -> np.ndarray:
+    return sample_surface(POSES[k], S, n, seed=k, noise=noise, viewpoint=VIEW)
+
+
+class CheckingCost:
+    """engine.cost, asserting every evaluated particle is inside the (narrowed) limits."""
+
+    CostSettings = cost.CostSettings
+    prepare_frame = staticmethod(cost.prepare_frame)
+    evaluate_limbs = staticmethod(cost.evaluate_limbs)
+
+    def __init__(self):
+        self.calls = 0
+
+    def evaluate(self, params, subject, frame, settings):
+        self.calls += 1
+        assert np.all(params >= model.LO) and np.all(params <= model.HI)
+        # root translation narrowed to the cloud's box plus the margin
+        m = FitSettings.root_margin + 1e-9
+        assert np.all(params[:, :3] >= frame.lo - m) and np.all(params[:, :3] <= frame.hi + m)
+        return cost.evaluate(params, subject, frame, settings)
+
+
+def test_every_evaluated_particle_respects_the_limits():
+    chk = CheckingCost()
+    tr = Tracker(S, FitSettings(particles=30, starts=1), cost=chk, viewpoints=VIEW[None])
+    for k in range(3):
+        assert isinstance(tr.fit(_cloud(k), k), FrameFit)
+    assert chk.calls > 50
+    assert np.all(tr.last >= model.LO) and np.all(tr.last <= model.HI)
+
+
+def test_a_seed_reproduces_its_result_exactly():
+    def run(seed):
+        tr = Tracker(S, FitSettings(particles=30, starts=1, seed=seed), viewpoints=VIEW[None])
+        return [tr.fit(_cloud(k, 0.004), k) for k in range(3)]
+
+    a, b, c = run(5), run(5), run(6)
+    for fa, fb in zip(a, b):
+        np.testing.assert_array_equal(fa.params, fb.params)
+        assert fa.cost == fb.cost and fa.iterations == fb.iterations
+    assert not np.array_equal(a[-1].params, c[-1].params)
+
+
+@pytest.mark.parametrize("k", [0, 6])
+def test_clean_frame_recovered_from_scratch(k):
+    tr = Tracker(S, FitSettings(seed=1), viewpoints=VIEW[None])
+    fit = tr.fit(_cloud(k, n=1000), 0)
+    assert fit.mode == "bootstrap"
+    assert _err_mm(fit, POSES[k]) < 8.0  # a few millimetres on a noise-free cloud
+    # front and back: the fitted trunk faces the sensor
+    fwd = tracker.facing(fit.params[None])[0]
+    assert fwd @ (VIEW - fit.joints[0]) > 0
+
+
+def test_yaw_facing_matches_the_model():
+    for yaw in (-150.0, -30.0, 0.0, 45.0, 120.0):
+        p = model.CANONICAL.copy()
+        p[tracker.YAW] = yaw
+        assert tracker.yaw_facing(tracker.facing(p[None])[0]) == pytest.approx(yaw, abs=1e-9)
+
+
+def test_hierarchical_beats_flat_on_a_clean_frame():
+    """Same swarm, same stop rule: the paper's hierarchy against all 24 dofs at once."""
+    errs = {}
+    for flat in (False, True):
+        e = []
+        for k in (0, 6):
+            tr = Tracker(S, FitSettings(seed=2, flat=flat, starts=1, local_search=0,
+                                        arm_refine=False), viewpoints=VIEW[None])
+            e.append(_err_mm(tr.fit(_cloud(k, n=1000), 0), POSES[k]))
+        errs[flat] = np.mean(e)
+    assert errs[False] < errs[True], errs
+
+
+def test_tracking_a_short_noisy_sequence():
+    tr = Tracker(S, FitSettings(particles=60, seed=3), viewpoints=VIEW[None])
+    fits = [tr.fit(_cloud(k, noise=0.005), k) for k in range(len(POSES))]
+    assert fits[0].mode == "bootstrap"
+    assert all(f.mode in ("track", "recover") for f in fits[1:])
+    errs = [_err_mm(f, p) for f, p in zip(fits, POSES)]
+    assert np.mean(errs) < 30.0, errs
+    # warm starts are far cheaper than the bootstrap
+    assert np.mean([f.iterations for f in fits[1:]]) < fits[0].iterations / 4
+
+
+def test_too_few_points_is_a_skip_and_the_track_goes_on():
+    tr = Tracker(S, FitSettings(particles=40, seed=4, starts=1), viewpoints=VIEW[None])
+    first = tr.fit(_cloud(0), 0)
+    skip = tr.fit(_cloud(1)[:5], 1)
+    assert isinstance(skip, FrameSkip) and "5 point" in skip.reason
+    np.testing.assert_array_equal(tr.last, first.params)  # the pose carries over
+    nxt = tr.fit(_cloud(2), 2)
+    assert nxt.mode == "track" and _err_mm(nxt, POSES[2]) < 30.0
+
+
+def test_warm_start_from_a_given_pose_skips_the_bootstrap():
+    tr = Tracker(S, FitSettings(particles=40, seed=4), viewpoints=VIEW[None])
+    tr.set_pose(POSES[2])
+    fit = tr.fit(_cloud(3), 3)
+    assert fit.mode == "track" and _err_mm(fit, POSES[3]) < 25.0
+
+
+def test_a_lost_arm_is_re_explored():
+    tr = Tracker(S, FitSettings(particles=60, seed=5), viewpoints=VIEW[None])
+    for k in range(4):
+        tr.fit(_cloud(k), k)
+    # Throw the right arm far off (raised, folded) and forget the swarm's memory, so the
+    # warm start alone cannot bring it back.
+    bad = tr.last.copy()
+    bad[sk.dof_index("r_shoulder_rz")] = -85.0
+    bad[sk.dof_index("r_shoulder_rx")] = -40.0
+    bad[sk.dof_index("r_elbow_rx")] = 140.0
+    tr.last = bad
+    tr.prev = None
+    tr.state = None
+    fit = tr.fit(_cloud(4), 4)
+    assert fit.mode == "recover"
+    assert any(p.get("recover") == "right arm" for p in fit.phases)
+    wrist = sk.JOINTS.index("r_wrist")
+    truth = model.forward_kinematics(POSES[4], S)[0]
+    assert np.linalg.norm(fit.joints[wrist] - truth[wrist]) < 0.05
+
+
+def test_settings_round_trip_to_json():
+    s = FitSettings(particles=20, viewpoint=(0.0, -2.0, 1.0), cost=cost.CostSettings())
+    js = s.to_json()
+    assert js["particles"] == 20 and js["viewpoint"] == [0.0, -2.0, 1.0]
+    assert js["cost"]["kind"] == "cylinder"
+    assert dataclasses.asdict(s.pso)["kind"] == js["pso"]["kind"]
