@@ -158,5 +158,9 @@ def test_legs_only_on_request(shared_mocap):
     dims = body.dimensions(posed.joints)
     seated = body.surface(posed, 0, dims, 0.01)
     standing = body.surface(posed, 0, dims, 0.01, legs=True)
-    assert seated[:, 2].min() > -0.1          # hands hang a little below the hips, no more
+    # Below the hips only the hanging hands (within a hand's length of a wrist).
+    low = seated[seated[:, 2] < -0.05]
+    wrists = posed.joints[0, [sk.JOINTS.index("l_wrist"), sk.JOINTS.index("r_wrist")]]
+    near = np.linalg.norm(low[:, None] - wrists[None], axis=2).min(axis=1)
+    assert np.all(near < dims.hand_length + 0.03)
     assert standing[:, 2].min() < -0.7        # the shins reach towards the floor
