@@ -28,8 +28,8 @@ One per-frame file
 Per-frame formats (``read_points``)
     PLY via ``plyfile``: ascii, binary little and big endian; the ``vertex`` element's
     ``x``/``y``/``z`` properties of any int or float type (other properties and elements, e.g.
-    faces, are ignored).  PCD: ``DATA ascii`` and ``binary``; ``binary_compressed`` is refused
-    with a clear "unsupported" error.  XYZ: text, whitespace or comma separated, the first
+    faces, are ignored).  PCD: ``DATA ascii``, ``binary`` and ``binary_compressed`` (PCL's LZF
+    column layout; decompressed in Python, ~10x slower than ``binary``).  XYZ: text, whitespace or comma separated, the first
     three columns used and extra ones ignored, ``#`` starts a comment.  NPY: (N,≥3) int or float
     (first three columns), or a structured array with ``x``/``y``/``z`` fields.
 
@@ -164,7 +164,7 @@ class Sequence:
         n = len(self.frames)
         if not -n <= index < n:
             raise IndexError(f"frame index {index} outside 0..{n - 1}")
-        index %= n
+        index = int(index) % n  # a plain int even when given a numpy integer
         if self._checked is not None and self._checked.index == index:
             frame, self._checked = self._checked, None  # read once at open: not twice
             return frame
@@ -400,12 +400,7 @@ def _read_pcd(path: Path) -> np.ndarray:
         header[key] = vals
     if data_kind is None:
         raise InputError(src, "malformed PCD: no DATA line in the header")
-    if data_kind == "binary_compressed":
-        raise InputError(
-            src, "PCD 'DATA binary_compressed' is unsupported; save it as ascii or binary "
-            "(e.g. pcl_convert_pcd_ascii_binary IN OUT 1)"
-        )
-    if data_kind not in ("ascii", "binary"):
+    if data_kind not in ("ascii", "binary", "binary_compressed"):
         raise InputError(src, f"malformed PCD: unknown DATA kind {data_kind!r}")
     fields = header.get("FIELDS")
     if not fields:
@@ -438,6 +433,8 @@ def _read_pcd(path: Path) -> np.ndarray:
         raise InputError(src, "malformed PCD: a field is named twice")
     if any(k != 1 for f, k in zip(fields, counts) if f in "xyz"):
         raise InputError(src, "PCD x/y/z fields must have COUNT 1")
+    if data_kind == "binary_compressed":
+        return _pcd_compressed(blob, pos, src, fields, sizes, counts, codes, npts)
     if data_kind == "binary":
         row = sum(s * k for s, k in zip(sizes, counts))  # Python ints: no overflow
         need = npts * row
@@ -471,6 +468,84 @@ def _read_pcd(path: Path) -> np.ndarray:
     if len(pts) != npts:
         raise InputError(src, f"truncated or malformed PCD: header says {npts} points, found {len(pts)}")
     return pts
+
+
+def _pcd_compressed(blob: bytes, pos: int, src: str, fields: list[str], sizes: list[int],
+                    counts: list[int], codes: list[str], npts: int) -> np.ndarray:
+    """PCL's ``DATA binary_compressed``: uint32 compressed and raw sizes, then LZF data
+    holding each field's column in turn (x x x ... y y y ...); fields named ``_`` (padding)
+    are not stored."""
+    if len(blob) - pos < 8:
+        raise InputError(src, "truncated PCD: binary_compressed data lacks its size words")
+    csize, usize = struct.unpack_from("<II", blob, pos)
+    stored = [(f, s, k, c) for f, s, k, c in zip(fields, sizes, counts, codes) if f != "_"]
+    need = npts * sum(s * k for _, s, k, _ in stored)
+    if usize != need:
+        raise InputError(src, f"malformed PCD: binary_compressed says {usize} bytes uncompressed, "
+                              f"{npts} points of these fields need {need}")
+    data = blob[pos + 8:pos + 8 + csize]
+    if len(data) < csize:
+        raise InputError(src, f"truncated PCD: {csize} bytes of compressed data declared, "
+                              f"file has {len(data)}")
+    try:
+        raw = lzf_decompress(data, usize)
+    except ValueError as exc:
+        raise InputError(src, f"corrupt PCD binary_compressed data: {exc}") from None
+    cols = {}
+    at = 0
+    for f, s, k, c in stored:
+        if f in "xyz":
+            cols[f] = np.frombuffer(raw, dtype="<" + c, count=npts, offset=at)
+        at += npts * s * k
+    out = np.stack([cols[a] for a in "xyz"], axis=1)
+    if _looks_byteswapped([out[:, 0], out[:, 1], out[:, 2]]):
+        raise InputError(src, "PCD coordinates only make sense byte-swapped: the data is "
+                              "big-endian (PCD binary is little-endian)")
+    return out
+
+
+def lzf_decompress(data: bytes, size: int) -> bytes:
+    """Decompress an LZF block (liblzf's format, as PCL writes it) of ``size`` bytes.
+
+    Control byte ``c < 32``: ``c + 1`` literal bytes follow.  Otherwise a back reference of
+    length ``(c >> 5) + 2`` (``7`` means one more length byte follows) at distance
+    ``((c & 31) << 8 | next byte) + 1``.  Raises ``ValueError`` on corrupt input.
+    """
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        c = data[i]
+        i += 1
+        if c < 32:
+            run = c + 1
+            if i + run > n:
+                raise ValueError("literal run past the end of the data")
+            out += data[i:i + run]
+            i += run
+        else:
+            length = c >> 5
+            if length == 7:
+                if i >= n:
+                    raise ValueError("back reference cut short")
+                length += data[i]
+                i += 1
+            if i >= n:
+                raise ValueError("back reference cut short")
+            dist = ((c & 31) << 8 | data[i]) + 1
+            i += 1
+            length += 2
+            if dist > len(out):
+                raise ValueError("back reference before the start of the data")
+            start = len(out) - dist
+            if dist >= length:
+                out += out[start:start + length]
+            else:  # overlapping copy: the last ``dist`` bytes repeat
+                out += (out[start:] * (length // dist + 1))[:length]
+        if len(out) > size:
+            raise ValueError(f"decompresses to more than the declared {size} bytes")
+    if len(out) != size:
+        raise ValueError(f"decompresses to {len(out)} bytes, header declares {size}")
+    return bytes(out)
 
 
 def _parse_columns(

@@ -7,6 +7,7 @@ says what the user must see (substrings of the one-line message).
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,13 +60,64 @@ def write_pcd(path: Path, pts: np.ndarray, *, data: str = "ascii", points: int |
             " ".join(f"{v:.9g}" for v in p) + (" 255" if with_rgb else "") + "\n" for p in pts
         )
         path.write_bytes(head.encode() + rows.encode())
-    else:
+    elif data == "binary":
         dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("rgb", "<u4")] if with_rgb else [])
         rec = np.zeros(n, dtype=dt)
         for k, a in enumerate("xyz"):
             rec[a] = pts[:, k]
         path.write_bytes(head.encode() + rec.tobytes())
+    else:  # binary_compressed: each field's column in turn, LZF-compressed (as PCL does)
+        cols = [np.ascontiguousarray(pts[:, k], dtype="<f4").tobytes() for k in range(3)]
+        if with_rgb:
+            cols.append(np.full(n, 0xFF8040, dtype="<u4").tobytes())
+        raw = b"".join(cols)
+        packed = lzf_compress(raw)
+        path.write_bytes(head.encode() + struct.pack("<II", len(packed), len(raw)) + packed)
     return path
+
+
+def lzf_compress(data: bytes) -> bytes:
+    """A plain greedy LZF compressor (liblzf's format), independent of the reader's decoder.
+
+    Finds the nearest earlier occurrence of the next 3 bytes within 8 KiB (overlapping
+    matches included) and extends it up to 264 bytes; everything else goes out as literal
+    runs of at most 32 bytes.
+    """
+    out = bytearray()
+    lit = bytearray()
+
+    def flush():
+        for k in range(0, len(lit), 32):
+            chunk = lit[k:k + 32]
+            out.append(len(chunk) - 1)
+            out.extend(chunk)
+        lit.clear()
+
+    i, n = 0, len(data)
+    while i < n:
+        best_len = best_dist = 0
+        if i + 3 <= n:
+            j = data.rfind(data[i:i + 3], max(0, i - 8192), i + 2)
+            if 0 <= j < i:
+                length = 3
+                while i + length < n and length < 264 and data[j + length] == data[i + length]:
+                    length += 1
+                best_len, best_dist = length, i - j
+        if best_len >= 3:
+            flush()
+            off = best_dist - 1
+            if best_len - 2 < 7:
+                out.append(((best_len - 2) << 5) | (off >> 8))
+            else:
+                out.append((7 << 5) | (off >> 8))
+                out.append(best_len - 2 - 7)
+            out.append(off & 0xFF)
+            i += best_len
+        else:
+            lit.append(data[i])
+            i += 1
+    flush()
+    return bytes(out)
 
 
 def write_xyz(path: Path, pts: np.ndarray, *, sep: str = " ", extra_cols: int = 0,
@@ -169,9 +221,27 @@ def pcd_truncated_ascii(d: Path) -> Path:
     return p
 
 
-def pcd_binary_compressed(d: Path) -> Path:
-    p = write_pcd(d / "compressed.pcd", person(10), data="binary")
-    p.write_bytes(p.read_bytes().replace(b"DATA binary", b"DATA binary_compressed", 1))
+def pcd_compressed_corrupt(d: Path) -> Path:
+    """A back reference that points before the start of the data."""
+    p = write_pcd(d / "compressed_bad.pcd", person(10), data="binary_compressed")
+    data = bytearray(p.read_bytes())
+    at = data.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n") + 8
+    data[at] = 0xFF  # first control byte: a long back reference into nothing
+    p.write_bytes(bytes(data))
+    return p
+
+
+def pcd_compressed_truncated(d: Path) -> Path:
+    return _truncated(write_pcd(d / "compressed_cut.pcd", person(100), data="binary_compressed"),
+                      0.8)
+
+
+def pcd_compressed_size_lies(d: Path) -> Path:
+    p = write_pcd(d / "compressed_size.pcd", person(10), data="binary_compressed")
+    data = bytearray(p.read_bytes())
+    at = data.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n")
+    data[at + 4:at + 8] = struct.pack("<I", 999)
+    p.write_bytes(bytes(data))
     return p
 
 
@@ -268,7 +338,12 @@ CASES = [
     Case("PLY vertex count beyond the data", ply_count_too_big, ("truncated", "early end-of-file")),
     Case("PCD truncated (binary)", pcd_truncated_binary, ("truncated PCD", "bytes")),
     Case("PCD truncated (ascii)", pcd_truncated_ascii, ("truncated", "header says 100 points, found 60")),
-    Case("PCD binary_compressed", pcd_binary_compressed, ("binary_compressed", "unsupported")),
+    Case("PCD binary_compressed corrupt", pcd_compressed_corrupt,
+         ("corrupt PCD binary_compressed data", "before the start")),
+    Case("PCD binary_compressed truncated", pcd_compressed_truncated,
+         ("truncated PCD", "bytes of compressed data declared")),
+    Case("PCD binary_compressed size mismatch", pcd_compressed_size_lies,
+         ("says 999 bytes uncompressed", "need 120")),
     Case("PCD without DATA line", pcd_no_data_line, ("no DATA line",)),
     Case("PCD malformed number", pcd_malformed_number, ("'zz' is not a number",)),
     Case("PCD without z field", pcd_no_z, ("no field ['z']",)),

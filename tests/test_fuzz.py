@@ -35,6 +35,7 @@ def _seed_files(d: Path) -> dict[str, bytes]:
         "ply_be.ply": lambda p: write_ply(p, pts, byte_order=">", dtype="f8"),
         "pcd_ascii.pcd": lambda p: write_pcd(p, pts, with_rgb=True),
         "pcd_binary.pcd": lambda p: write_pcd(p, pts, data="binary"),
+        "pcd_compressed.pcd": lambda p: write_pcd(p, pts, data="binary_compressed"),
         "cloud.xyz": lambda p: write_xyz(p, pts, sep=",", extra_cols=1, comment=True),
         "cloud.npy": lambda p: write_npy(p, pts),
         "seq.npz": lambda p: eio.save_npz(p, [pts, pts[:5], pts[:1]], frames=[3, 4, 9], fps=30,

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import struct
 import tracemalloc
 
 import numpy as np
 import plyfile
 import pytest
-from bad_inputs import person, write_pcd, write_ply, write_xyz
+from bad_inputs import lzf_compress, person, write_pcd, write_ply, write_xyz
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -62,12 +63,45 @@ def test_ply_mesh_with_faces_uses_vertices(tmp_path):
 
 
 @SETTINGS
-@given(pts=clouds(), data=st.sampled_from(["ascii", "binary"]), rgb=st.booleans())
+@given(pts=clouds(), data=st.sampled_from(["ascii", "binary", "binary_compressed"]),
+       rgb=st.booleans())
 def test_pcd_round_trip(tmp_path, pts, data, rgb):
     path = write_pcd(tmp_path / "c.pcd", pts, data=data, with_rgb=rgb)
     got = eio.read_points(path)
     assert got.shape == (len(pts), 3)
     np.testing.assert_array_equal(got, pts)
+
+
+@settings(max_examples=100, deadline=None, derandomize=True)
+@given(data=st.binary(max_size=600) | st.lists(st.sampled_from([b"ab", b"\0" * 7, b"xyz1"]),
+                                                max_size=200).map(b"".join))
+def test_lzf_round_trip(data):
+    """Random and highly repetitive bytes (long and overlapping back references)."""
+    assert eio.lzf_decompress(lzf_compress(data), len(data)) == data
+
+
+def test_lzf_known_stream():
+    # 'abc' literal, then a back reference of length 6 at distance 3 (overlapping): abcabcabc
+    stream = bytes([2]) + b"abc" + bytes([(4 << 5) | 0, 2])
+    assert eio.lzf_decompress(stream, 9) == b"abcabcabc"
+    with pytest.raises(ValueError, match="more than the declared 8"):
+        eio.lzf_decompress(stream, 8)
+    with pytest.raises(ValueError, match="decompresses to 9 bytes, header declares 10"):
+        eio.lzf_decompress(stream, 10)
+    with pytest.raises(ValueError, match="before the start"):
+        eio.lzf_decompress(bytes([(4 << 5) | 0, 2]), 6)
+
+
+def test_pcd_compressed_skips_padding_fields(tmp_path):
+    """PCL does not store '_' padding fields in binary_compressed data."""
+    pts = person(20)
+    raw = b"".join(np.ascontiguousarray(pts[:, k]).tobytes() for k in range(3))
+    head = (b"VERSION .7\nFIELDS x y z _\nSIZE 4 4 4 1\nTYPE F F F U\nCOUNT 1 1 1 4\n"
+            b"WIDTH 20\nHEIGHT 1\nPOINTS 20\nDATA binary_compressed\n")
+    packed = lzf_compress(raw)
+    path = tmp_path / "pad.pcd"
+    path.write_bytes(head + struct.pack("<II", len(packed), len(raw)) + packed)
+    np.testing.assert_array_equal(eio.read_points(path), pts)
 
 
 def test_pcd_organised_with_nan_and_multi_count_fields(tmp_path):
