@@ -30,6 +30,7 @@ lines already written to OUT stay valid (an ``error`` record is appended when po
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -163,10 +164,10 @@ def _positive(name: str, value: int | float | None, lo: float = 1) -> None:
         raise UsageError(f"{PROG}: {name} must be >= {lo:g}; got {value}")
 
 
-def settings_from(args: argparse.Namespace) -> FitSettings:
-    """FitSettings for the options (validated; UsageError on a bad value)."""
-    from .cost import CostSettings
-
+def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
+    """FitSettings for the options (validated; UsageError on a bad value) and the cost's
+    keyword arguments (engine.cost, which compiles kernels, is imported only once the
+    inputs have been checked, so a mistyped path fails in a fraction of a second)."""
     _positive("--particles", args.particles, 2)
     _positive("--starts", args.starts, 1)
     _positive("--max-points", args.max_points, 10)
@@ -191,13 +192,12 @@ def settings_from(args: argparse.Namespace) -> FitSettings:
                         args.max_iter)
         track = StopRule(track.window, track.rel_slope, min(track.min_iter, args.max_iter),
                          args.max_iter)
-    return FitSettings(
+    return dataclasses.replace(base,
         particles=args.particles, seed=args.seed, topology=args.topology, flat=args.flat,
         bootstrap_stop=boot, track_stop=track, starts=args.starts,
         local_search=args.local_search, max_points=args.max_points,
         viewpoint=parse_viewpoint(args.viewpoint) if args.viewpoint else None,
-        cost=CostSettings(**cost_kw),
-    )
+    ), cost_kw
 
 
 def set_threads(n: int | None, comm: SerialComm) -> None:
@@ -303,7 +303,7 @@ def _fault(comm, index: int) -> None:
 
 
 def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
-    settings = settings_from(args)
+    settings, cost_kw = settings_from(args)
     frames = parse_frames(args.frames) if args.frames else None
     set_threads(args.threads, comm)
     _positive("--chunks", args.chunks, 1)
@@ -318,6 +318,9 @@ def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
 
     seq = io.open_sequence(args.input, scale=args.scale)
     todo = select(seq, frames, seq.source)
+    from .cost import CostSettings
+
+    settings = dataclasses.replace(settings, cost=CostSettings(**cost_kw))
     if args.chunks > 1:
         from . import chunks
 
