@@ -28,10 +28,11 @@ One per-frame file
 Per-frame formats (``read_points``)
     PLY via ``plyfile``: ascii, binary little and big endian; the ``vertex`` element's
     ``x``/``y``/``z`` properties of any int or float type (other properties and elements, e.g.
-    faces, are ignored).  PCD: ``DATA ascii``, ``binary`` and ``binary_compressed`` (PCL's LZF
-    column layout; decompressed in Python, ~10x slower than ``binary``).  XYZ: text, whitespace or comma separated, the first
-    three columns used and extra ones ignored, ``#`` starts a comment.  NPY: (N,≥3) int or float
-    (first three columns), or a structured array with ``x``/``y``/``z`` fields.
+    faces, are ignored).  PCD: ``DATA ascii``, ``binary`` and ``binary_compressed`` (PCL's
+    LZF column layout, decompressed in pure Python).  XYZ: text, whitespace or comma
+    separated, the first three columns used and extra ones ignored, ``#`` starts a comment.
+    NPY: (N,≥3) int or float (first three columns), or a structured array with
+    ``x``/``y``/``z`` fields.
 
 ``scale`` multiplies every coordinate and the viewpoints (0.001 for millimetres).
 
