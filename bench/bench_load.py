@@ -151,6 +151,7 @@ def write_big_frames(work: Path, n: int) -> dict[str, Path]:
         "ply ascii": write_ply(work / "big_txt.ply", pts, text=True),
         "pcd binary": write_pcd(work / "big_bin.pcd", pts, data="binary"),
         "pcd ascii": write_pcd(work / "big_txt.pcd", pts),
+        "pcd compressed": write_pcd(work / "big_lzf.pcd", pts, data="binary_compressed"),
         "xyz": write_xyz(work / "big.xyz", pts),
         "npy": work / "big.npy",
     }
