@@ -33,5 +33,10 @@ bench: setup
 extension: setup
 	$(PYTHON) scripts/build_extension.py
 
+# The add-on in a real Blender window: Debian's Blender 4.3 in a trixie root (debootstrap, kept in
+# /var/cache/hpso-gui-root), Xvfb + llvmpipe, screenshots in build/gui/. Needs root; not in CI yet.
+gui-test:
+	bash gui/run_gui_test.sh
+
 clean:
 	rm -rf $(BUILD) dist .pytest_cache .ruff_cache

@@ -1,0 +1,95 @@
+#!/usr/bin/env bash
+# Build, or reuse, the Debian trixie root in which `make gui-test` runs Blender's real GUI:
+# Debian's Blender (4.3), Xvfb, Mesa's llvmpipe software OpenGL, ImageMagick (screenshots from
+# outside Blender), xdotool (real key events), python3-numpy for Blender's own Python, and a
+# separate venv for the engine (numba cannot go into Blender's Python). Lives outside the git tree
+# (default /var/cache/hpso-gui-root, override with HPSO_GUI_ROOT); ~1.5 GB, ~3 min the first time.
+# Needs root (debootstrap, chroot, mount).
+set -euo pipefail
+HERE=$(cd "$(dirname "$0")" && pwd)
+ROOT=${HPSO_GUI_ROOT:-/var/cache/hpso-gui-root}
+SUITE=trixie
+ENGINE_VENV=/opt/hpso-engine
+PACKAGES=(
+    blender xvfb xauth libgl1-mesa-dri libglx-mesa0 libegl-mesa0 mesa-utils
+    imagemagick xdotool x11-utils procps python3-numpy python3-venv ca-certificates
+    tesseract-ocr tesseract-ocr-eng
+)
+# shellcheck source=gui/root_mounts.sh
+. "$HERE/root_mounts.sh"
+
+log() { echo "gui-root: $*" >&2; }
+
+if [ "$(id -u)" != 0 ]; then
+    log "must run as root (debootstrap, chroot and mount need it)"; exit 1
+fi
+
+# The same mirror the host's apt uses (deb822 .sources or one-line sources.list), so the root is
+# built from whatever Debian mirror this machine can reach.
+host_mirror() {
+    local uri
+    uri=$(grep -hE '^\s*URIs:' /etc/apt/sources.list.d/*.sources 2>/dev/null \
+          | awk '{print $2}' | grep -E '/debian/?$' | head -n1 || true)
+    if [ -z "$uri" ]; then
+        uri=$(grep -hE '^\s*deb\s' /etc/apt/sources.list /etc/apt/sources.list.d/*.list 2>/dev/null \
+              | sed -E 's/\[[^]]*\]//' | awk '{print $2}' | grep -E '/debian/?$' | head -n1 || true)
+    fi
+    echo "${uri:-http://deb.debian.org/debian}"
+}
+MIRROR=$(host_mirror)
+
+# What the finished root was built from; a change to any of it re-runs the package and venv steps.
+WANT=$(printf '%s\n' "$SUITE" "$MIRROR" "${PACKAGES[*]}" | cat - "$HERE/requirements-engine.txt" \
+       | sha256sum | cut -c1-16)
+STAMP=$ROOT/.hpso-ready-$WANT
+if [ -e "$STAMP" ]; then
+    log "reusing $ROOT"; exit 0
+fi
+
+trap 'unmount_root "$ROOT"' EXIT
+unmount_root "$ROOT"   # leftovers of an interrupted earlier run
+assert_unmounted "$ROOT"
+
+if [ ! -e "$ROOT/.hpso-debootstrap-done" ]; then
+    if ! command -v debootstrap >/dev/null; then
+        log "installing debootstrap on the host"
+        apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap
+    fi
+    log "debootstrap $SUITE from $MIRROR into $ROOT"
+    # A half-built root from a killed run is discarded; --one-file-system so a mount we failed to
+    # notice can never be followed into the host.
+    rm -rf --one-file-system "$ROOT"
+    debootstrap --variant=minbase "$SUITE" "$ROOT" "$MIRROR"
+    touch "$ROOT/.hpso-debootstrap-done"
+fi
+
+mount_root "$ROOT"
+log "installing ${PACKAGES[*]}"
+in_root "$ROOT" DEBIAN_FRONTEND=noninteractive apt-get update -q
+in_root "$ROOT" DEBIAN_FRONTEND=noninteractive \
+    apt-get install -y -q --no-install-recommends "${PACKAGES[@]}"
+in_root "$ROOT" apt-get clean
+
+log "engine venv $ENGINE_VENV"
+in_root "$ROOT" python3 -m venv "$ENGINE_VENV"
+cp "$HERE/requirements-engine.txt" "$ROOT$ENGINE_VENV/requirements.txt"
+# The wheels are fetched by the HOST's pip for the root's Python (3.13, manylinux x86_64) and
+# installed offline: the host's pip is already set up for this network, while Python 3.13's
+# stricter certificate checks (VERIFY_X509_STRICT) reject some re-signing TLS proxies' CAs.
+WHEELS=$ROOT$ENGINE_VENV/wheels
+mkdir -p "$WHEELS"
+HOST_PY=${HOST_PYTHON:-python3}
+"$HOST_PY" -m pip download -q --no-deps --only-binary=:all: --dest "$WHEELS" \
+    --python-version 3.13 --implementation cp --abi cp313 --abi abi3 --abi none \
+    --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
+    --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform any \
+    -r "$HERE/requirements-engine.txt"
+in_root "$ROOT" PIP_CONFIG_FILE=/dev/null "$ENGINE_VENV/bin/python" -m pip install -q \
+    --disable-pip-version-check --no-index --find-links "$ENGINE_VENV/wheels" \
+    -r "$ENGINE_VENV/requirements.txt"
+in_root "$ROOT" "$ENGINE_VENV/bin/python" -c \
+    "import numpy, numba, scipy, plyfile; print('engine venv:', numpy.__version__, numba.__version__)"
+
+rm -f "$ROOT"/.hpso-ready-*
+touch "$STAMP"
+log "ready: $ROOT ($(du -sh --one-file-system "$ROOT" | cut -f1))"

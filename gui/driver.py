@@ -1,0 +1,469 @@
+"""Blender-side driver of `make gui-test`: runs inside a real Blender window (not --background).
+
+Started as ``blender --python gui/driver.py -- --out DIR --sample CLOUD [...]`` after the extension
+was installed into the user repository the way a user installs it.  Everything happens from
+``bpy.app.timers`` callbacks, so Blender's event loop keeps running between our steps exactly as it
+does for a user: the add-on's modal operator, its timer and its drawing are the real ones.
+
+The driver only *observes* and writes ``result.json`` (plus the screenshots it asks ImageMagick for);
+``gui/check.py`` judges the observations.  Steps:
+
+1. check the add-on is enabled, point its engine-Python preference at the root's venv;
+2. open the 3D viewport's sidebar on the "Mocap" tab;
+3. import the sample sequence, add the armature;
+4. start Fit Sequence with INVOKE_DEFAULT from a timer under a window/area/region override (the
+   UI path: the modal operator with its timer), sample the keyed frames and the panel's settings
+   at every tick, screenshot the X display from outside Blender while it runs;
+5. press a real Esc (xdotool, X server level) half way; record that the operator ended, the keys
+   stayed, and which engine processes are left;
+6. run Fit Sequence again to the end; record every keyed frame's joint positions, evaluated from
+   the armature in world space, for comparison with the engine's JSON Lines output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import bpy
+
+TICK = 0.2  # seconds between observations while a fit runs
+STEP_TIMEOUT = 600.0  # a whole fit of the sample must end well within this
+
+
+def parse_args() -> argparse.Namespace:
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
+    p = argparse.ArgumentParser(prog="driver.py")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--sample", required=True, type=Path, help="the cloud sequence to import")
+    p.add_argument("--subject", type=Path, default=None)
+    p.add_argument("--engine-python", required=True)
+    p.add_argument("--module", required=True, help="the extension's module, bl_ext.REPO.ID")
+    p.add_argument("--cancel-at", type=float, default=0.25,
+                   help="press Esc once this fraction of the frames is keyed")
+    # 300 particles (the engine's default is 100) slow the fit to a few frames/s here, so Esc
+    # lands while frames are still coming, whatever the machine's load.
+    p.add_argument("--particles", type=int, default=300, help="set in the panel; 0 = default")
+    return p.parse_args(argv)
+
+
+ARGS = parse_args()
+if not os.environ.get("HPSO_GUI_TAG"):
+    raise SystemExit("driver.py: HPSO_GUI_TAG must be set (in_root.sh does)")
+ARGS.out.mkdir(parents=True, exist_ok=True)
+RESULT: dict = {"driver_ok": False, "blender": bpy.app.version_string, "steps": [], "notes": []}
+
+
+def log(msg: str) -> None:
+    print(f"gui-driver [{time.monotonic() - T0:7.2f}s] {msg}", flush=True)
+
+
+def step(name: str, **data) -> None:
+    RESULT["steps"].append({"step": name, "t": round(time.monotonic() - T0, 3), **data})
+    log(f"{name} {json.dumps(data, default=str)[:300]}")
+    save()  # so a crash of Blender still leaves what was seen up to here
+
+
+def save() -> None:
+    (ARGS.out / "result.json").write_text(json.dumps(RESULT, indent=1, default=str))
+
+
+T0 = time.monotonic()
+SHOTS: list[subprocess.Popen] = []
+
+
+def screenshot(name: str, wait: bool = False) -> str:
+    """Grab the whole X screen with ImageMagick: an X client of its own, outside Blender's GL
+    (Blender's own screen.screenshot saves black images under Xvfb + llvmpipe).
+
+    Beside it, ``NAME.crops`` names the status bar and the sidebar in X coordinates, for
+    in_root.sh to read back with OCR, and what the add-on's properties said at that moment.
+    ``wait`` blocks Blender until the grab is done, so the picture is of this very moment."""
+    path = ARGS.out / f"{name}.png"
+    win, area, _, ui = view3d()
+    crops = {"statusbar": (win.width, 28, 0, win.height - 28)}
+    if ui is not None and ui.width > 1:
+        crops["sidebar"] = (ui.width, ui.height, ui.x, win.height - (ui.y + ui.height))
+    (ARGS.out / f"{name}.crops").write_text(
+        "".join(f"{k} {w}x{h}+{x}+{y}\n" for k, (w, h, x, y) in crops.items()))
+    proc = subprocess.Popen(["import", "-window", "root", str(path)])
+    if wait:
+        proc.wait(timeout=60)
+    SHOTS.append(proc)
+    RESULT.setdefault("screenshots", []).append(str(path))
+    RESULT.setdefault("screenshot_state", {})[name] = {
+        "keys": len(keyed_frames(armature())) if any(
+            o.type == "ARMATURE" for o in bpy.context.scene.objects) else 0,
+        "settings": settings_snapshot(),
+    }
+    return str(path)
+
+
+# ---------------------------------------------------------------- what Blender shows
+
+def view3d():
+    """The first 3D viewport: (window, area, main region, sidebar region)."""
+    for win in bpy.context.window_manager.windows:
+        for area in win.screen.areas:
+            if area.type == "VIEW_3D":
+                regions = {r.type: r for r in area.regions}
+                return win, area, regions["WINDOW"], regions.get("UI")
+    raise RuntimeError("no 3D viewport in any window")
+
+
+def override():
+    win, area, region, _ = view3d()
+    return bpy.context.temp_override(window=win, screen=win.screen, area=area, region=region)
+
+
+def fcurves(obj) -> list:
+    """Legacy Action.fcurves (Blender 4.3) or the slotted-action channel bag (4.4+)."""
+    ad = obj.animation_data
+    if ad is None or ad.action is None:
+        return []
+    legacy = getattr(ad.action, "fcurves", None)
+    if legacy is not None:
+        return list(legacy)
+    slot = getattr(ad, "action_slot", None)
+    out = []
+    for layer in getattr(ad.action, "layers", ()):
+        for strip in layer.strips:
+            bag = strip.channelbag(slot) if slot is not None else None
+            if bag is not None:
+                out.extend(bag.fcurves)
+    return out
+
+
+def keyed_frames(obj) -> list[int]:
+    """Frames that carry a key on any of the armature's pose channels."""
+    frames: set[int] = set()
+    for fc in fcurves(obj):
+        if fc.data_path.startswith("pose.bones"):
+            frames.update(int(round(k.co[0])) for k in fc.keyframe_points)
+    return sorted(frames)
+
+
+def armature():
+    arms = [o for o in bpy.context.scene.objects if o.type == "ARMATURE"]
+    if len(arms) != 1:
+        raise RuntimeError(f"expected one armature in the scene, found {[o.name for o in arms]}")
+    return arms[0]
+
+
+def settings_snapshot() -> dict:
+    """Every plain property of Scene.hpso: the panel's progress/status fields among them."""
+    hp = getattr(bpy.context.scene, "hpso", None)
+    if hp is None:
+        return {}
+    out = {}
+    for prop in hp.bl_rna.properties:
+        if prop.identifier == "rna_type" or prop.type in {"POINTER", "COLLECTION"}:
+            continue
+        try:
+            value = getattr(hp, prop.identifier)
+        except Exception as exc:  # noqa: BLE001 - record, do not stop observing
+            value = f"<{exc}>"
+        if hasattr(value, "__len__") and not isinstance(value, str):
+            value = list(value)
+        out[prop.identifier] = value
+    return out
+
+
+def modal_running() -> list[str]:
+    """Idnames of the modal operators Blender reports running (Window.modal_operators, 4.2+)."""
+    names = []
+    for win in bpy.context.window_manager.windows:
+        for op in getattr(win, "modal_operators", ()):
+            names.append(op.bl_idname)
+    return names
+
+
+RUN_TAG = os.environ.get("HPSO_GUI_TAG", "")
+
+
+def engine_processes() -> list[dict]:
+    """Live engine processes (python ... -m engine fit ...) started from this Blender.
+
+    /proc in the root is the host's, where other programs may run the engine too; ours carry the
+    HPSO_GUI_TAG variable in_root.sh gave Blender (the add-on passes its environment on), which
+    also finds an engine orphaned by a Blender that lost track of it."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if not RUN_TAG or f"HPSO_GUI_TAG={RUN_TAG}".encode() not in env:
+            continue
+        argv = [a.decode(errors="replace") for a in raw.split(b"\0") if a]
+        if "engine" not in argv or "fit" not in argv:
+            continue
+        state = stat.rsplit(")", 1)[1].split()[0]
+        found.append({"pid": int(pid), "argv": argv, "state": state, "zombie": state == "Z"})
+    return found
+
+
+def op(name: str):
+    """bpy.ops.hpso.<name>, failing with the list of what the add-on does register."""
+    ops = bpy.ops.hpso
+    if name not in dir(ops):
+        raise RuntimeError(f"bpy.ops.hpso.{name} missing; the add-on registers {dir(ops)}")
+    return getattr(ops, name)
+
+
+def key_xdotool(*keys: str) -> dict:
+    """A real key press through the X server: move the pointer over the viewport (focus follows
+    the pointer without a window manager), then press."""
+    win, area, _, _ = view3d()
+    # X's y grows downwards, Blender's window coordinates upwards.
+    x = area.x + area.width // 3
+    y = win.height - (area.y + area.height // 2)
+    cmds = [["xdotool", "mousemove", str(x), str(y)], ["xdotool", "key", *keys]]
+    out = []
+    for cmd in cmds:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=20)
+        out.append({"cmd": cmd, "rc": r.returncode, "stderr": r.stderr.strip()})
+    return {"xdotool": out}
+
+
+# ---------------------------------------------------------------- the scripted session
+
+def script():
+    """A generator: each ``yield`` gives Blender back its event loop for that many seconds."""
+    yield 1.0
+    while not bpy.context.window_manager.windows:
+        yield 0.5
+    prefs = bpy.context.preferences
+    step("start", module=ARGS.module, addons=sorted(a.module for a in prefs.addons))
+    addon = prefs.addons.get(ARGS.module)
+    if addon is None:
+        raise RuntimeError(f"add-on {ARGS.module} not enabled after install-file -e")
+    ap = addon.preferences
+    py_props = [p.identifier for p in ap.bl_rna.properties
+                if p.type == "STRING" and "python" in p.identifier.lower()]
+    if len(py_props) != 1:
+        raise RuntimeError(f"cannot tell the engine-Python preference among {py_props}")
+    setattr(ap, py_props[0], ARGS.engine_python)
+    step("preference", prop=py_props[0], value=getattr(ap, py_props[0]))
+
+    # Sidebar on the Mocap tab.  The tab list is built while drawing, so draw once first.
+    win, area, region, _ = view3d()
+    area.spaces.active.show_region_ui = True
+    area.tag_redraw()
+    yield 0.5
+    _, _, _, ui = view3d()
+    ui.active_panel_category = "Mocap"
+    ui.tag_redraw()
+    yield 0.5
+    step("sidebar", category=view3d()[3].active_panel_category,
+         panel_registered=hasattr(bpy.types, "HPSO_PT_main"))
+
+    # Import the sample and add the armature, as the panel's buttons would.
+    import_name = next((n for n in dir(bpy.ops.hpso) if n.startswith("import")), None)
+    if import_name is None:
+        raise RuntimeError(f"no import operator in bpy.ops.hpso: {dir(bpy.ops.hpso)}")
+    with override():
+        r = op(import_name)(filepath=str(ARGS.sample))
+    step("import", operator=import_name, result=sorted(r),
+         objects=[o.name for o in bpy.context.scene.objects],
+         frame_range=[bpy.context.scene.frame_start, bpy.context.scene.frame_end])
+    with override():
+        r = op("add_armature")()
+    arm = armature()
+    step("add_armature", result=sorted(r), armature=arm.name,
+         bones=[b.name for b in arm.data.bones])
+    # As a user would: drop the startup cube (it hides the subject) and look at the subject from
+    # the front (it faces -Y), framed on the cloud and the rig.
+    cube = bpy.data.objects.get("Cube")
+    if cube is not None:
+        bpy.data.objects.remove(cube)
+    for obj in bpy.context.scene.objects:
+        obj.select_set(obj.type in {"ARMATURE", "MESH", "POINTCLOUD"})
+    with override():
+        bpy.ops.view3d.view_axis(type="FRONT")
+        bpy.ops.view3d.view_selected()
+    step("framed", selected=[o.name for o in bpy.context.selected_objects])
+    if ARGS.particles:
+        bpy.context.scene.hpso.particles = ARGS.particles  # AttributeError names a renamed field
+    RESULT["settings_before_fit"] = settings_snapshot()
+    yield 0.5
+    screenshot("01_ready")
+
+    # ---- Fit 1: the modal operator, cancelled with a real Esc half way.
+    total = bpy.context.scene.frame_end - bpy.context.scene.frame_start + 1
+    samples = yield from run_fit("fit1", total, cancel_at=ARGS.cancel_at)
+    RESULT["fit1"] = samples
+    # After Esc: the operator must have ended, the engine gone, the keys kept.
+    keys_at_end = len(keyed_frames(armature()))
+    yield 2.0
+    RESULT["after_cancel"] = {
+        "keys_right_after": keys_at_end,
+        "keys_2s_later": len(keyed_frames(armature())),
+        "keyed_frames": keyed_frames(armature()),
+        "engine_processes": engine_processes(),
+        "modal_operators": modal_running(),
+        "settings": settings_snapshot(),
+    }
+    step("after_cancel", **{k: v for k, v in RESULT["after_cancel"].items() if k != "settings"})
+    screenshot("03_cancelled")
+
+    # ---- Fit 2: from scratch to the end.  Clear the cancelled run's keys first (as a user
+    # would, so that the growing key count shows fit 2 streaming too).
+    armature().animation_data_clear()
+    step("cleared_keys", keys=len(keyed_frames(armature())))
+    samples = yield from run_fit("fit2", total, cancel_at=None)
+    RESULT["fit2"] = samples
+    yield 1.0
+    screenshot("05_done")
+    RESULT["after_fit2"] = {
+        "engine_processes": engine_processes(),
+        "modal_operators": modal_running(),
+        "settings": settings_snapshot(),
+    }
+    RESULT["joints"] = evaluated_joints(armature())
+    RESULT["frame_range"] = [bpy.context.scene.frame_start, bpy.context.scene.frame_end]
+    for p in SHOTS:
+        p.wait(timeout=60)
+    RESULT["screenshot_rc"] = [p.returncode for p in SHOTS]
+    RESULT["driver_ok"] = True
+
+
+def run_fit(tag: str, total: int, cancel_at: float | None):
+    """Invoke Fit Sequence as the UI does and observe it tick by tick until it ends."""
+    arm = armature()
+    bpy.context.view_layer.objects.active = arm
+    arm.select_set(True)
+    with override():
+        r = op("fit_sequence")("INVOKE_DEFAULT")
+    t_start = time.monotonic()
+    step(f"{tag}_invoked", result=sorted(r), modal=modal_running())
+    samples: list[dict] = []
+    esc_sent = None
+    shots_at = (0.3, 0.65) if cancel_at is None else ()
+    shots_done: set[int] = set()
+    while True:
+        t_yield = time.monotonic()
+        yield TICK
+        now = time.monotonic()
+        keys = keyed_frames(armature())
+        sample = {
+            "t": round(now - t_start, 3),
+            "gap": round(now - t_yield, 3),  # how long Blender took to come back to our timer
+            "keys": len(keys),
+            "modal": modal_running(),
+            "engines": len([p for p in engine_processes() if not p.get("zombie")]),
+            "settings": settings_snapshot(),
+        }
+        samples.append(sample)
+        running = bool(sample["modal"]) or sample["engines"] > 0
+        link_engine_output(tag)
+        for k, frac in enumerate(shots_at):
+            if k not in shots_done and running and len(keys) >= frac * total:
+                screenshot(f"{'04' if tag == 'fit2' else '02'}{'abc'[k]}_{tag}_running", wait=True)
+                shots_done.add(k)
+        if cancel_at is not None and esc_sent is None and len(keys) >= max(1, cancel_at * total):
+            if running:  # what the window shows the moment before Esc
+                screenshot(f"02_{tag}_before_esc", wait=True)
+            esc_sent = {"t": sample["t"], "keys": len(keys), **key_xdotool("Escape")}
+            step(f"{tag}_esc", **esc_sent)
+        if not running and len(samples) > 1:
+            break
+        if now - t_start > STEP_TIMEOUT:
+            step(f"{tag}_timeout")
+            break
+    step(f"{tag}_ended", ticks=len(samples), keys=samples[-1]["keys"],
+         seconds=samples[-1]["t"])
+    return {"samples": samples, "esc": esc_sent, "total_frames": total}
+
+
+LINKED: dict[str, str] = {}
+
+
+def link_engine_output(tag: str) -> None:
+    """Hard-link the running engine's --output JSONL into the results folder.
+
+    The add-on deletes its temporary folder after a run; the link keeps the very file the engine
+    wrote (same inode, so every line appended after linking is in it too), which check.py
+    compares with the keyed armature."""
+    if tag in LINKED:
+        return
+    for proc in engine_processes():
+        argv = proc["argv"]
+        if "--output" not in argv or proc.get("zombie"):
+            continue
+        path = Path(argv[argv.index("--output") + 1])
+        if not path.is_absolute():
+            path = Path(os.readlink(f"/proc/{proc['pid']}/cwd")) / path
+        if path.exists():
+            dest = ARGS.out / f"{tag}_engine.jsonl"
+            dest.unlink(missing_ok=True)
+            os.link(path, dest)
+            LINKED[tag] = str(path)
+            RESULT[f"{tag}_engine_argv"] = argv
+            step(f"{tag}_linked_output", path=str(path), argv=argv)
+            return
+
+
+def evaluated_joints(arm) -> dict:
+    """World-space joint positions per keyed frame, from the evaluated pose.
+
+    Bones are named for their child joint, so joint J is bone J's tail; the trunk bone's head
+    (the bone without a parent) is the root joint."""
+    scene = bpy.context.scene
+    out = {}
+    frames = keyed_frames(arm)
+    keep = scene.frame_current
+    for f in frames:
+        scene.frame_set(f)
+        ev = arm.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        mw = ev.matrix_world
+        joints = {}
+        for pb in ev.pose.bones:
+            joints[pb.name] = list(mw @ pb.tail)
+            if pb.parent is None:
+                joints["root"] = list(mw @ pb.head)
+        out[str(f)] = joints
+    scene.frame_set(keep)
+    return out
+
+
+GEN = script()
+
+
+def tick():
+    try:
+        wait = next(GEN)
+        return wait
+    except StopIteration:
+        pass
+    except Exception:  # noqa: BLE001 - the traceback goes into result.json for check.py
+        RESULT["error"] = traceback.format_exc()
+        log(RESULT["error"])
+    save()
+    log("done; quitting Blender")
+    bpy.app.timers.register(quit_blender, first_interval=0.5)
+    return None
+
+
+def quit_blender():
+    for p in SHOTS:
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    with override():
+        bpy.ops.wm.quit_blender()
+    return None
+
+
+bpy.app.timers.register(tick, first_interval=1.0)

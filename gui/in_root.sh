@@ -1,0 +1,81 @@
+#!/usr/bin/env bash
+# Runs INSIDE the GUI-test root (started by run_gui_test.sh): a virtual X screen, the extension
+# installed as a user installs it, then Blender's real window driven by driver.py.
+# Usage: in_root.sh RUN_DIR EXTENSION_ZIP MODULE SAMPLE [SUBJECT]
+set -euo pipefail
+RUN=$1 ZIP=$2 MODULE=$3 SAMPLE=$4 SUBJECT=${5:-}
+OUT=$RUN/out
+export HOME=$RUN/home DISPLAY=:99
+mkdir -p "$OUT" "$HOME"
+log() { echo "gui-test: $*" >&2; }
+
+# 1920x1200: tall enough that the sidebar shows the Fit panel down to its progress bar.
+Xvfb :99 -screen 0 1920x1200x24 -nolisten tcp -noreset >"$OUT/xvfb.log" 2>&1 &
+XVFB=$!
+BLENDER_PID=
+cleanup() {
+    [ -n "$BLENDER_PID" ] && kill "$BLENDER_PID" 2>/dev/null || true
+    kill "$XVFB" 2>/dev/null || true
+    wait 2>/dev/null || true
+}
+trap cleanup EXIT
+for _ in $(seq 100); do xdpyinfo >/dev/null 2>&1 && break; sleep 0.1; done
+xdpyinfo >/dev/null 2>&1 || { log "Xvfb did not start"; cat "$OUT/xvfb.log" >&2; exit 1; }
+glxinfo -B >"$OUT/glxinfo.txt" 2>&1 || true
+log "$(grep -E 'renderer string|core profile version' "$OUT/glxinfo.txt" | tr -s ' ' | paste -sd';')"
+
+log "blender $(blender --version 2>/dev/null | head -n1)"
+log "installing $ZIP into user_default (as a user does, without --factory-startup)"
+blender --command extension install-file -r user_default -e "$ZIP" >"$OUT/install.log" 2>&1 \
+    || { cat "$OUT/install.log" >&2; log "extension install failed"; exit 1; }
+tail -n 3 "$OUT/install.log" >&2
+# A first start shows the "Quick Setup" splash over the window; a user dismisses it once. Saving
+# the preferences with the splash off does the same (and keeps the extension enabled).
+blender -b --python-expr 'import bpy; bpy.context.preferences.view.show_splash = False; bpy.ops.wm.save_userpref()' \
+    >>"$OUT/install.log" 2>&1
+
+ARGS=(--out "$OUT" --sample "$SAMPLE" --engine-python /opt/hpso-engine/bin/python --module "$MODULE")
+[ -n "$SUBJECT" ] && ARGS+=(--subject "$SUBJECT")
+log "starting Blender's window with the driver"
+# Tags Blender and so every engine it starts (the add-on passes its environment on): /proc here is
+# the host's, where other engine processes may run that are none of ours.
+TAG=hpso-gui-$$-$(date +%s%N)
+HPSO_GUI_TAG=$TAG timeout 1200 blender -noaudio --window-geometry 0 0 1920 1200 --python "$RUN/driver.py" -- \
+    "${ARGS[@]}" >"$OUT/blender.log" 2>&1 &
+BLENDER_PID=$!
+set +e
+wait "$BLENDER_PID"
+RC=$?
+set -e
+BLENDER_PID=
+log "Blender exited with $RC"
+echo "$RC" >"$OUT/blender_rc"
+# Engine processes still alive after Blender quit (there must be none).
+sleep 1
+for env in /proc/[0-9]*/environ; do
+    if tr '\0' '\n' 2>/dev/null <"$env" | grep -qx "HPSO_GUI_TAG=$TAG"; then
+        pid=${env#/proc/}; pid=${pid%/environ}
+        echo "$pid $(tr '\0' ' ' 2>/dev/null <"/proc/$pid/cmdline")"
+    fi
+done >"$OUT/leftover_after_quit.txt"
+# OCR of the status bar and the sidebar in each screenshot (rectangles from the driver): is the
+# progress really drawn in the window?  Tesseract reads small UI text better enlarged.
+for png in "$OUT"/*.png; do
+    [ -e "$png" ] || continue
+    base=${png%.png}
+    convert "$png" -format '%[fx:standard_deviation]' info: >"$base.stddev" 2>/dev/null || true
+    [ -e "$base.crops" ] || continue
+    while read -r label geom; do
+        # Tesseract's page segmentation misses lines of a UI now and then, differently per mode:
+        # read each rectangle in three modes and keep all the text.
+        : >"$base.$label.ocr.txt"
+        if convert "$png" -crop "$geom" +repage -resize 300% -colorspace Gray -negate \
+                "$base.$label.tif" 2>/dev/null; then
+            for psm in 3 6 11; do
+                tesseract "$base.$label.tif" - --psm "$psm" 2>/dev/null >>"$base.$label.ocr.txt" || true
+            done
+        fi
+        rm -f "$base.$label.tif"
+    done <"$base.crops"
+done
+exit 0

@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# `make gui-test`: the add-on in a real Blender window (Blender 4.3 from Debian trixie, Xvfb,
+# Mesa llvmpipe), driven by gui/driver.py, judged by gui/check.py.  Screenshots and the
+# observations land in build/gui/.  Needs root (chroot, mount).  See /work/notes/README_gui.md.
+set -euo pipefail
+HERE=$(cd "$(dirname "$0")" && pwd)
+REPO=$(dirname "$HERE")
+ROOT=${HPSO_GUI_ROOT:-/var/cache/hpso-gui-root}
+OUT=${HPSO_GUI_OUT:-$REPO/build/gui}
+SAMPLE=${HPSO_GUI_SAMPLE:-$REPO/sample_scenes/wave}
+HOST_PY=${HOST_PYTHON:-python3}
+# shellcheck source=gui/root_mounts.sh
+. "$HERE/root_mounts.sh"
+log() { echo "gui-test: $*" >&2; }
+T_START=$(date +%s)
+
+bash "$HERE/build_root.sh"
+
+# The extension zip, built by the project's own target (Blender's extension tool).
+# HPSO_GUI_ZIP=path skips the build and tests that zip instead.
+if [ -n "${HPSO_GUI_ZIP:-}" ]; then
+    ZIP=$HPSO_GUI_ZIP
+else
+    make -C "$REPO" --no-print-directory extension
+    ZIP=$(ls -t "$REPO"/dist/*.zip 2>/dev/null | head -n1 || true)
+fi
+[ -n "$ZIP" ] || { log "make extension produced no dist/*.zip"; exit 1; }
+EXT_ID=$(sed -nE 's/^id *= *"([^"]+)".*/\1/p' "$REPO/blender_manifest.toml" | head -n1)
+MODULE=bl_ext.user_default.$EXT_ID
+log "extension $ZIP (module $MODULE)"
+
+# The sample: a packed .npz sequence (cloud.npz or the only .npz in the folder), its subject if any.
+CLOUD=$SAMPLE/cloud.npz
+[ -e "$CLOUD" ] || CLOUD=$(ls "$SAMPLE"/*.npz 2>/dev/null | head -n1 || true)
+[ -n "$CLOUD" ] && [ -e "$CLOUD" ] || { log "no .npz sequence in $SAMPLE"; exit 1; }
+
+# A fresh run folder inside the root: the user folder (HOME) too, so every run installs anew.
+RUN_IN=/hpso-run
+RUN=$ROOT$RUN_IN
+trap 'unmount_root "$ROOT"' EXIT
+unmount_root "$ROOT"
+rm -rf --one-file-system "$RUN"
+mkdir -p "$RUN/sample"
+cp "$ZIP" "$RUN/extension.zip"
+cp "$HERE/driver.py" "$HERE/in_root.sh" "$RUN/"
+cp "$CLOUD" "$RUN/sample/cloud.npz"
+SUBJECT_ARG=()
+if [ -e "$SAMPLE/subject.json" ]; then
+    cp "$SAMPLE/subject.json" "$RUN/sample/subject.json"
+    SUBJECT_ARG=("$RUN_IN/sample/subject.json")
+fi
+
+mount_root "$ROOT"
+in_root "$ROOT" bash "$RUN_IN/in_root.sh" "$RUN_IN" "$RUN_IN/extension.zip" "$MODULE" \
+    "$RUN_IN/sample/cloud.npz" "${SUBJECT_ARG[@]}"
+unmount_root "$ROOT"
+assert_unmounted "$ROOT"
+
+rm -rf "$OUT"
+mkdir -p "$OUT"
+cp -r "$RUN/out/." "$OUT/"
+log "results in $OUT ($(($(date +%s) - T_START)) s so far)"
+"$HOST_PY" "$HERE/check.py" "$OUT"
+log "passed in $(($(date +%s) - T_START)) s"
