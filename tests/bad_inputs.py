@@ -204,6 +204,14 @@ def ply_wrong_endianness(d: Path) -> Path:
     return p
 
 
+def ply_wrong_endianness_big(d: Path) -> Path:
+    """Header says binary_big_endian, the data (float64) are little-endian."""
+    p = write_ply(d / "wrong_endian_be.ply", person(100), byte_order="<", dtype="f8")
+    data = p.read_bytes()
+    p.write_bytes(data.replace(b"binary_little_endian", b"binary_big_endian", 1))
+    return p
+
+
 def ply_count_too_big(d: Path) -> Path:
     p = write_ply(d / "count_lies.ply", person(10))
     p.write_bytes(p.read_bytes().replace(b"element vertex 10", b"element vertex 1000000", 1))
@@ -335,6 +343,8 @@ CASES = [
     Case("PLY without vertex element", ply_no_vertex, ("no 'vertex' element",)),
     Case("PLY wrong endianness", ply_wrong_endianness,
          ("binary_little_endian", "byte-swapped", "other byte order")),
+    Case("PLY wrong endianness (says big)", ply_wrong_endianness_big,
+         ("binary_big_endian", "byte-swapped")),
     Case("PLY vertex count beyond the data", ply_count_too_big, ("truncated", "early end-of-file")),
     Case("PCD truncated (binary)", pcd_truncated_binary, ("truncated PCD", "bytes")),
     Case("PCD truncated (ascii)", pcd_truncated_ascii, ("truncated", "header says 100 points, found 60")),
