@@ -17,6 +17,7 @@ from . import rig
 
 SUBJECT_PROP = "hpso_subject"
 RIG_PROP = "hpso_rig"
+LIMIT_CONSTRAINT = "HPSO limits"
 
 
 def _rest_matrix(spec: rig.BoneSpec) -> Matrix:
@@ -58,7 +59,7 @@ def build_armature(
     previous_mode = context.object.mode if context.object else "OBJECT"
     if previous_mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
-    for other in context.selected_objects:
+    for other in list(view_layer.objects.selected):
         other.select_set(False)
     view_layer.objects.active = obj
     obj.select_set(True)
@@ -113,8 +114,6 @@ def subject_of(obj: bpy.types.Object) -> dict | None:
 def is_rig(obj: bpy.types.Object | None) -> bool:
     return obj is not None and obj.type == "ARMATURE" and RIG_PROP in obj
 
-
-LIMIT_CONSTRAINT = "HPSO limits"
 
 
 def set_limits_enabled(obj: bpy.types.Object, enabled: bool) -> None:

@@ -156,14 +156,20 @@ class FitSession:
         """The run's error message, or None if it succeeded (or was cancelled)."""
         if self.run.cancelled:
             return None
+        message = None
         if self.errors:
-            return self.errors[-1]
-        code = self.run.returncode
-        if code not in (0, None):
-            return self.run.error_message()
-        if self.header is None and self.run.argv is not None:
-            return self.run.error_message() if self.run.stderr_text else "engine wrote no output"
-        return None
+            message = self.errors[-1]
+        elif self.run.returncode not in (0, None):
+            message = self.run.error_message()
+        elif self.header is None and self.run.argv is not None:
+            message = self.run.error_message() if self.run.stderr_text else "engine wrote no output"
+        if message is not None and self.run.argv and (
+            "No module named" in message or "ModuleNotFoundError" in message
+        ):
+            # The engine's Python lacks a dependency: say how to install it.
+            python = self.run.argv[self.run.argv.index("-m") - 1]
+            message += f'; fix: "{python}" -m pip install {client.ENGINE_REQUIREMENTS}'
+        return message
 
 
 def _subject_mismatch(rig_subject: dict | None, engine_lengths: object) -> list[str]:

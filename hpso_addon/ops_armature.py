@@ -43,6 +43,7 @@ class HPSO_OT_add_armature(bpy.types.Operator):
             if path:
                 subject = read_subject(path)
             rig.subject_lengths(subject)
+            rig.subject_radii(subject)
         except ValueError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

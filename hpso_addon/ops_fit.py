@@ -89,6 +89,10 @@ class _FitBase:
 
         if not _check_ready(self, context):
             return {"CANCELLED"}
+        problem = self._problem(context)
+        if problem is not None:
+            self.report({"ERROR"}, problem)
+            return {"CANCELLED"}
         session = self._session(context).start()
         ACTIVE.update(session=session, cancel=False)
         try:

@@ -70,9 +70,22 @@ def subject_lengths(subject: dict | None) -> dict[str, float]:
 
 
 def subject_radii(subject: dict | None) -> dict[str, float]:
+    """Limb radii from a subject mapping or the defaults (stored on the rig for the engine)."""
     radii = dict(sk.DEFAULT_RADII)
-    if isinstance(subject, dict) and isinstance(subject.get("radii"), dict):
-        radii.update({k: float(v) for k, v in subject["radii"].items() if k in radii})
+    section = subject.get("radii") if isinstance(subject, dict) else None
+    if section is None:
+        return radii
+    if not isinstance(section, dict):
+        raise ValueError("subject: 'radii' must be an object of limb: metres")
+    lo, hi = sk.RADIUS_BOUNDS
+    for name, value in section.items():
+        if name not in radii:
+            raise ValueError(f"subject: unknown limb {name!r} in radii")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+            math.isfinite(value) and lo <= value <= hi
+        ):
+            raise ValueError(f"subject: radii.{name} = {value!r} is not a radius in {lo}..{hi} m")
+        radii[name] = float(value)
     return radii
 
 

@@ -25,6 +25,24 @@ import psutil
 
 RESULT: dict = {"steps": []}
 
+# A Python where numba is not installed (the usual case for Blender's own Python): the
+# import fails exactly as it would there.
+NO_NUMBA = """#!{python}
+import runpy, sys
+
+class NoNumba:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "numba":
+            raise ModuleNotFoundError("No module named 'numba'", name="numba")
+
+sys.meta_path.insert(0, NoNumba())
+if sys.argv[1] == "-c":
+    exec(sys.argv[2])
+else:
+    sys.argv = sys.argv[2:]
+    runpy.run_module("engine", run_name="__main__")
+"""
+
 
 def step(name: str, **data) -> None:
     RESULT["steps"].append(name)
@@ -329,7 +347,26 @@ def main() -> None:
         pkg.fit.run_fit(ctx, arm3, bad, particles=10)
     except pkg.fit.FitError as exc:
         fail_message = str(exc)
-    step("failure", fail_message=fail_message)
+    # -- an engine Python without numba: a clear message and the one-line fix -------------
+    fake = work / "python-without-numba"
+    fake.write_text(NO_NUMBA.format(python=sys.executable))
+    fake.chmod(0o755)
+    nonumba_message = None
+    try:
+        pkg.fit.run_fit(ctx, arm3, args.cloud, particles=10, python=str(fake))
+    except pkg.fit.FitError as exc:
+        nonumba_message = str(exc)
+    prefs.python_path = str(fake)
+    try:
+        op_result = bpy.ops.hpso.fit_sequence()
+        op_report = None
+    except RuntimeError as exc:  # bpy.ops raises what the operator reported as ERROR
+        op_result, op_report = {"CANCELLED"}, str(exc)
+    prefs_problem = sys.modules[pkg_name + ".hpso_addon.preferences"].engine_check(str(fake))
+    prefs.python_path = ""
+    step("failure", fail_message=fail_message, nonumba_message=nonumba_message,
+         nonumba_op_result=sorted(op_result), nonumba_op_report=op_report,
+         nonumba_prefs_problem=prefs_problem)
 
     # -- save, reopen: the cloud still follows the timeline -------------------------------
     s.armature = arm

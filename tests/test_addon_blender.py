@@ -172,6 +172,14 @@ def test_engine_failure_is_reported(session):
     assert msg and "bad.npz" in msg and "\n" not in msg
 
 
+def test_engine_python_without_numba_says_how_to_fix(session):
+    for msg in (session["nonumba_message"], session["nonumba_prefs_problem"],
+                session["nonumba_op_report"]):
+        assert msg and "numba" in msg and "-m pip install numba==0.68.1" in msg, msg
+        assert "\n" not in msg.strip()
+    assert session["nonumba_op_result"] == ["CANCELLED"]
+
+
 def test_reopened_blend_still_plays(session):
     for f, (shown, truth) in session["reopened"].items():
         assert shown == truth, f"frame {f} after reopening"

@@ -268,6 +268,8 @@ def test_rig_rejects_bad_subjects():
         rig.bone_specs({"lengths": {"l_elbow": -0.3}})
     with pytest.raises(ValueError, match="unknown"):
         rig.bone_specs({"lengths": {"tail": 0.3}})
+    with pytest.raises(ValueError, match="radii.head"):
+        rig.subject_radii({"radii": {"head": "wide"}})
 
 
 # -- clouds --------------------------------------------------------------------------------
