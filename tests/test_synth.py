@@ -164,3 +164,35 @@ def test_legs_only_on_request(shared_mocap):
     near = np.linalg.norm(low[:, None] - wrists[None], axis=2).min(axis=1)
     assert np.all(near < dims.hand_length + 0.03)
     assert standing[:, 2].min() < -0.7        # the shins reach towards the floor
+
+
+def _point_segment_distance(p, a, b):
+    ab = b - a
+    t = np.clip(((p[:, None] - a) * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
+    return np.linalg.norm(p[:, None] - (a + t[..., None] * ab), axis=-1)
+
+
+def test_cloud_and_truth_agree_on_real_motion(shared_mocap, tmp_path):
+    """The yardstick itself: the rendered surface sits around the truth skeleton."""
+    from engine import evaluate
+
+    for path in (shared_mocap / "cmu" / "141_16.bvh",
+                 shared_mocap / "bandai_namco" / "dataset-1_bow_normal_001.bvh"):
+        if not path.exists():
+            pytest.skip(f"{path} absent")
+        out = tmp_path / path.stem
+        evaluate.synth_bvh(path, out, frames="0:120", stride=40, faults=synth.Faults.clean(),
+                           points=0)
+        from engine import io
+
+        seq = io.open_sequence(out / "cloud.npz")
+        truth = np.load(out / "truth.npz")["joints"]
+        heads = [sk.JOINTS.index(b["head_joint"]) for b in sk.BONES]
+        tails = [sk.JOINTS.index(b["name"]) for b in sk.BONES]
+        for k in range(len(seq)):
+            pts = seq.read(k).points.astype(np.float64)
+            d = _point_segment_distance(pts, truth[k, heads], truth[k, tails]).min(axis=1)
+            # Skin within a torso's half-width of the bones (hands reach ~20 cm past the
+            # wrist), and most of it within a limb's thickness.
+            assert d.max() < 0.25, (path.name, k, d.max())
+            assert 0.02 < np.median(d) < 0.12, (path.name, k, np.median(d))
