@@ -5,12 +5,14 @@
 set -euo pipefail
 RUN=$1 ZIP=$2 MODULE=$3 SAMPLE=$4 SUBJECT=${5:-}
 OUT=$RUN/out
-export HOME=$RUN/home DISPLAY=:99
+export HOME=$RUN/home
 mkdir -p "$OUT" "$HOME"
-log() { echo "gui-test: $*" >&2; }
+log() { echo "gui-test [$(date +%T)]: $*" >&2; }
 
 # 1920x1200: tall enough that the sidebar shows the Fit panel down to its progress bar.
-Xvfb :99 -screen 0 1920x1200x24 -nolisten tcp -noreset >"$OUT/xvfb.log" 2>&1 &
+# -displayfd lets Xvfb pick a free display: X's abstract sockets are shared with the host (and any
+# other run), so a fixed :99 could collide.
+Xvfb -displayfd 3 -screen 0 1920x1200x24 -nolisten tcp -noreset 3>"$OUT/display" >"$OUT/xvfb.log" 2>&1 &
 XVFB=$!
 BLENDER_PID=
 cleanup() {
@@ -19,8 +21,12 @@ cleanup() {
     wait 2>/dev/null || true
 }
 trap cleanup EXIT
-for _ in $(seq 100); do xdpyinfo >/dev/null 2>&1 && break; sleep 0.1; done
+for _ in $(seq 100); do [ -s "$OUT/display" ] && break; sleep 0.1; done
+DISPLAY=:$(head -n1 "$OUT/display" | tr -d ' \n')
+export DISPLAY
+for _ in $(seq 50); do xdpyinfo >/dev/null 2>&1 && break; sleep 0.1; done
 xdpyinfo >/dev/null 2>&1 || { log "Xvfb did not start"; cat "$OUT/xvfb.log" >&2; exit 1; }
+log "Xvfb on $DISPLAY"
 glxinfo -B >"$OUT/glxinfo.txt" 2>&1 || true
 log "$(grep -E 'renderer string|core profile version' "$OUT/glxinfo.txt" | tr -s ' ' | paste -sd';')"
 
@@ -50,6 +56,7 @@ set -e
 BLENDER_PID=
 log "Blender exited with $RC"
 echo "$RC" >"$OUT/blender_rc"
+log "checking for engine processes left behind, reading the screenshots (OCR)"
 # Engine processes still alive after Blender quit (there must be none).
 sleep 1
 for env in /proc/[0-9]*/environ; do
@@ -64,6 +71,7 @@ for png in "$OUT"/*.png; do
     [ -e "$png" ] || continue
     base=${png%.png}
     convert "$png" -format '%[fx:standard_deviation]' info: >"$base.stddev" 2>/dev/null || true
+    case $base in *running*|*before_esc*) ;; *) continue ;; esac  # only these are judged
     [ -e "$base.crops" ] || continue
     while read -r label geom; do
         # Tesseract's page segmentation misses lines of a UI now and then, differently per mode:
@@ -78,4 +86,5 @@ for png in "$OUT"/*.png; do
         rm -f "$base.$label.tif"
     done <"$base.crops"
 done
+log "done"
 exit 0

@@ -11,9 +11,14 @@ SAMPLE=${HPSO_GUI_SAMPLE:-$REPO/sample_scenes/wave}
 HOST_PY=${HOST_PYTHON:-python3}
 # shellcheck source=gui/root_mounts.sh
 . "$HERE/root_mounts.sh"
-log() { echo "gui-test: $*" >&2; }
+log() { echo "gui-test [$(date +%T)]: $*" >&2; }
 T_START=$(date +%s)
 
+log "root $ROOT"
+# One run at a time per root (they share its run folder); a second waits.
+mkdir -p "$(dirname "$ROOT")"
+exec 9>"$ROOT.lock"
+flock 9
 bash "$HERE/build_root.sh"
 
 # The extension zip, built by the project's own target (Blender's extension tool).

@@ -1,0 +1,155 @@
+"""gui/check.py (the judge of `make gui-test`) passes a good run and fails each kind of bad one.
+
+The GUI run itself needs root and a Debian root with Blender (`make gui-test`); this only checks
+that the judge's verdicts follow the observations, on a small made-up result folder.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import struct
+import sys
+import zlib
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "gui"))
+import check  # noqa: E402
+
+TOTAL = 10
+JOINTS = ("root", "clavicle", "l_wrist")
+
+
+def _png(w: int, h: int) -> bytes:
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr
+            + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr)))
+
+
+def _sample(t, keys, running=True, status=None):
+    return {"t": t, "gap": 0.3, "keys": keys, "engines": int(running),
+            "modal": ["HPSO_OT_fit_sequence"] if running else [],
+            "settings": {"status": status or f"HPSO fit: {keys}/{TOTAL} frames",
+                         "progress_done": keys}}
+
+
+def _frame(f):
+    return {"type": "frame", "frame": f, "joints": {j: [0.1 * f, 0.01 * k, 1.0]
+                                                   for k, j in enumerate(JOINTS)}}
+
+
+def _good() -> tuple[dict, dict]:
+    fit1 = [_sample(0.2, 0), _sample(0.4, 1), _sample(0.6, 2), _sample(0.8, 4),
+            _sample(1.0, 5, running=False, status="cancelled; 5 frames kept")]
+    fit2 = [_sample(0.2, 0), _sample(0.4, 3), _sample(0.6, 7), _sample(0.8, 10),
+            _sample(1.0, 10, running=False, status="done: 10 frames")]
+    shots = ["01_ready", "02_fit1_before_esc", "03_cancelled", "04a_fit2_running", "05_done"]
+    res = {
+        "driver_ok": True, "blender": "4.3.2",
+        "steps": [{"step": "sidebar", "category": "Mocap", "panel_registered": True},
+                  {"step": "import", "result": ["FINISHED"], "objects": ["cloud"],
+                   "frame_range": [0, 9]},
+                  {"step": "add_armature", "bones": [str(i) for i in range(9)]}],
+        "fit1": {"samples": fit1, "total_frames": TOTAL,
+                 "esc": {"t": 0.8, "keys": 4, "xdotool": [{"cmd": ["xdotool", "key", "Escape"],
+                                                           "rc": 0}]}},
+        "after_cancel": {"keys_right_after": 5, "keys_2s_later": 5,
+                         "keyed_frames": list(range(5)), "engine_processes": [],
+                         "modal_operators": [], "settings": {"status": "cancelled"}},
+        "fit2": {"samples": fit2, "total_frames": TOTAL, "esc": None},
+        "after_fit2": {"engine_processes": [], "modal_operators": [], "settings": {}},
+        "joints": {str(f): _frame(f)["joints"] for f in range(TOTAL)},
+        "screenshots": [f"/x/{n}.png" for n in shots],
+        "screenshot_state": {n: {"keys": 4 if "fit1" in n else 7} for n in shots},
+    }
+    files = {
+        "fit1_engine.jsonl": [_frame(f) for f in range(5)],
+        "fit2_engine.jsonl": [{"type": "header"}] + [_frame(f) for f in range(TOTAL)]
+        + [{"type": "end"}],
+        "02_fit1_before_esc.sidebar.ocr.txt": "Cancel Fit\n3/10 frames\n",
+        "02_fit1_before_esc.statusbar.ocr.txt": "HPSO fit: 3/10 frames, 1.0 frames/s\n",
+        "04a_fit2_running.sidebar.ocr.txt": "7/10 frames\n",
+        "04a_fit2_running.statusbar.ocr.txt": "HPSO fit: 6/10 frames\n",
+    }
+    for n in shots:
+        files[f"{n}.png"] = _png(1920, 1200)
+        files[f"{n}.stddev"] = "0.09"
+    files["blender_rc"] = "0\n"
+    files["leftover_after_quit.txt"] = ""
+    return res, files
+
+
+def _write(tmp: Path, res: dict, files: dict) -> Path:
+    (tmp / "result.json").write_text(json.dumps(res))
+    for name, content in files.items():
+        path = tmp / name
+        if isinstance(content, list):
+            path.write_text("".join(json.dumps(r) + "\n" for r in content))
+        elif isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            path.write_text(content)
+    return tmp
+
+
+def test_a_good_run_passes(tmp_path, capsys):
+    res, files = _good()
+    assert check.main(_write(tmp_path, res, files)) == 0
+    assert "FAIL" not in capsys.readouterr().out
+
+
+def _bad_all_keys_at_once(res, files):
+    for s in res["fit1"]["samples"][1:-1]:
+        s["keys"] = 0
+    res["fit1"]["samples"][-2]["keys"] = 4
+
+
+def _bad_joint_off(res, files):
+    res["joints"]["9"]["l_wrist"][0] += 0.002
+
+
+def _bad_engine_left(res, files):
+    res["after_cancel"]["engine_processes"] = [{"pid": 1, "argv": ["python", "-m", "engine"]}]
+
+
+def _bad_keys_lost(res, files):
+    res["after_cancel"]["keys_2s_later"] = 0
+
+
+def _bad_fit_finished_before_esc(res, files):
+    res["after_cancel"]["keys_right_after"] = res["after_cancel"]["keys_2s_later"] = TOTAL
+
+
+def _bad_progress_not_drawn(res, files):
+    files["04a_fit2_running.sidebar.ocr.txt"] = "Cancel Fit\n"
+
+
+def _bad_progress_ahead_of_keys(res, files):
+    files["04a_fit2_running.statusbar.ocr.txt"] = "HPSO fit: 9/10 frames\n"
+
+
+def _bad_blank_screenshot(res, files):
+    files["05_done.stddev"] = "0.0"
+
+
+def _bad_leftover_after_quit(res, files):
+    files["leftover_after_quit.txt"] = "1234 python -m engine fit x.npz"
+
+
+def _bad_driver_error(res, files):
+    res["error"] = "Traceback ...\nAttributeError: 'Scene' object has no attribute 'hpso'"
+
+
+@pytest.mark.parametrize("spoil", [
+    _bad_all_keys_at_once, _bad_joint_off, _bad_engine_left, _bad_keys_lost,
+    _bad_fit_finished_before_esc, _bad_progress_not_drawn, _bad_progress_ahead_of_keys,
+    _bad_blank_screenshot, _bad_leftover_after_quit, _bad_driver_error,
+])
+def test_each_bad_run_fails(tmp_path, capsys, spoil):
+    res, files = _good()
+    res, files = copy.deepcopy(res), dict(files)
+    spoil(res, files)
+    assert check.main(_write(tmp_path, res, files)) == 1
+    assert "FAIL" in capsys.readouterr().out
