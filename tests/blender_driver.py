@@ -164,6 +164,15 @@ def main() -> None:
     RESULT["engine_root"] = str(pkg.engine_link.ENGINE_ROOT)
     RESULT["prefs_found"] = ctx.preferences.addons[pkg_name].preferences is not None
     RESULT["panel_before"] = draw_panels(ctx)
+    menus = {}
+    for menu in ("TOPBAR_MT_file_import", "VIEW3D_MT_armature_add"):
+        mlog = {"operators": [], "bad_props": [], "labels": [], "progress": []}
+        fake = type("FakeMenu", (), {"layout": RecordingLayout(mlog)})()
+        for fn in getattr(bpy.types, menu)._dyn_ui_initialize():
+            if getattr(fn, "__module__", "").startswith(pkg_name):
+                fn(fake, ctx)
+        menus[menu] = mlog["operators"]
+    RESULT["menus"] = menus
     prefs = ctx.preferences.addons[pkg_name].preferences
     check = bpy.ops.hpso.check_engine()  # numba imports in this venv's Python
 

@@ -80,6 +80,11 @@ def test_installed_like_a_user(session):
     assert session["engine_root"].startswith(session["user_dir"])
 
 
+def test_menus(session):
+    assert session["menus"] == {"TOPBAR_MT_file_import": ["hpso.import_cloud"],
+                                "VIEW3D_MT_armature_add": ["hpso.add_armature"]}
+
+
 def test_preferences_check_the_engine_python(session):
     assert session["check_result"] == ["FINISHED"]
     assert session["prefs_operators"] == ["hpso.check_engine"] and session["prefs_bad_props"] == []

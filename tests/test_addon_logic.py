@@ -386,3 +386,30 @@ def test_cancel_under_mpiexec_leaves_no_rank_behind(tmp_path):
     assert alive == []
     frames += [r for r in run.poll() if r["type"] == "frame"]
     assert [r["frame"] for r in frames] == sorted({r["frame"] for r in frames})
+
+
+def test_without_plyfile_npz_still_reads_and_ply_says_how_to_fix(tmp_path):
+    """Blender's own Python usually lacks plyfile: engine.io cannot import there, so the
+    add-on's own reader takes over; a .ply names the missing package and the install."""
+    clouds = [np.full((5, 3), 0.5, np.float32)]
+    _write_npz(tmp_path / "s.npz", clouds)
+    (tmp_path / "f_1.ply").write_text("ply\nformat ascii 1.0\nend_header\n")
+    code = textwrap.dedent(f"""
+        import sys
+        class NoPly:
+            def find_spec(self, name, path=None, target=None):
+                if name == "plyfile":
+                    raise ModuleNotFoundError("No module named 'plyfile'", name="plyfile")
+        sys.meta_path.insert(0, NoPly())
+        from hpso_addon import cloud_io
+        seq = cloud_io.open_sequence({str(tmp_path / "s.npz")!r})
+        assert type(seq).__name__ == "NpzSequence" and cloud_io.engine_io() is None
+        assert seq.read(0).shape == (5, 3)
+        try:
+            cloud_io.open_sequence({str(tmp_path / "f_1.ply")!r}).read(0)
+        except cloud_io.InputError as exc:
+            print(exc)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert "f_1.ply" in out and "plyfile==1.1.3" in out and "\n" not in out
