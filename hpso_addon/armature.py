@@ -115,7 +115,6 @@ def is_rig(obj: bpy.types.Object | None) -> bool:
     return obj is not None and obj.type == "ARMATURE" and RIG_PROP in obj
 
 
-
 def set_limits_enabled(obj: bpy.types.Object, enabled: bool) -> None:
     """Turn the rig's Limit Rotation constraints on or off (IK limits always apply)."""
     for pb in obj.pose.bones:

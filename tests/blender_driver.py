@@ -347,6 +347,13 @@ def main() -> None:
          cancel_total=op.session.total, running_status=RESULT["panel_running"]["progress"], running_ops=ops_seen,
          children_after_cancel=engine_children(), active_after=pkg.ops_fit.ACTIVE["session"] is None)
 
+    # -- key a JSONL an earlier run wrote (replay) ------------------------------------------
+    arm_replay = pkg.armature.build_armature(ctx, pkg.armature.subject_of(arm), name="HPSO_Replay")
+    s.armature = arm_replay
+    res = bpy.ops.hpso.key_jsonl(filepath=str(work / "fit.jsonl"))
+    step("replay", replay_result=sorted(res),
+         replay_keyed=[f for f, _ in pkg.keying.keyed_costs(arm_replay)])
+
     # -- an engine failure keeps its keys and reports the message -------------------------
     bad = work / "bad.npz"
     np.savez(bad, points=np.zeros((3, 3), np.float32), offsets=np.array([0, 5]))

@@ -172,6 +172,11 @@ def test_cancel_half_way_keeps_frames_and_leaves_no_process(session):
     assert session["running_status"], "the panel shows progress while running"
 
 
+def test_key_an_earlier_jsonl(session):
+    assert session["replay_result"] == ["FINISHED"]
+    assert session["replay_keyed"] == session["frames"]
+
+
 def test_engine_failure_is_reported(session):
     msg = session["fail_message"]
     assert msg and "bad.npz" in msg and "\n" not in msg
