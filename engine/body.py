@@ -7,7 +7,8 @@ and the model lacks (the design notes measured 2-4 cm of bias from exactly these
 * a torso swept along the skeleton's own spine joints (it bends when the spine does),
   with a superelliptic cross-section wider than deep, a waist, a chest, and a shoulder
   cap reaching the shoulder joints;
-* a neck, and an ellipsoidal head that extends forward of the skull base (the face);
+* a neck, and an ellipsoidal head from the jaw (below the skull-base joint) to the
+  head-top joint, deeper than wide, extending forward of the skull base (the face);
 * tapered upper arms and forearms with rounded joints;
 * flat hands that extend ~18 cm beyond the wrist joint;
 * legs only on request: the default is a speaker seated behind a desk, nothing below
@@ -28,6 +29,8 @@ from . import model
 from . import skeleton as sk
 from .roles import Posed, _unit
 
+HEAD_BELOW_SKULL_BASE = 0.05   # m: the jaw reaches this far below the skull-base joint
+
 
 @dataclass(frozen=True)
 class Dimensions:
@@ -36,7 +39,7 @@ class Dimensions:
     chest_half_width: float
     chest_half_depth: float
     neck_radius: float
-    head_axes: tuple[float, float, float]     # lateral, forward, vertical semi-axes
+    head_axes: tuple[float, float, float]     # lateral, forward, vertical (a default) semi-axes
     upper_arm_radii: tuple[float, float]      # at the shoulder, at the elbow
     forearm_radii: tuple[float, float]        # at the elbow, at the wrist
     hand_length: float
@@ -209,8 +212,13 @@ def surface(posed: Posed, f: int, dim: Dimensions, spacing: float = 0.004,
     fwd = posed.head_forward[f] - up * (posed.head_forward[f] @ up)
     fwd = _unit(fwd) if np.linalg.norm(fwd) > 1e-6 else _frame(up, np.array([0, -1.0, 0]))[0]
     lat = np.cross(up, fwd)
-    ha = dim.head_axes
-    centre = j["head"] - up * ha[2] + fwd * 0.02
+    # The skull spans from a little below the skull-base joint (the jaw) to the head-top
+    # joint, so its height follows the rig's own head length (10 cm End Sites in some
+    # Bandai-Namco files, 15 cm extrapolated, 21 cm in our default model).
+    length = float(np.linalg.norm(j["head"] - j["neck_top"]))
+    half_height = float(np.clip(0.5 * (length + HEAD_BELOW_SKULL_BASE), 0.08, 0.125))
+    ha = (dim.head_axes[0], dim.head_axes[1], half_height)
+    centre = j["head"] - up * half_height + fwd * 0.02
     parts.append(ellipsoid(centre, np.stack([lat, fwd, up]), ha, spacing))
     for side in ("l", "r"):
         sh, el, wr = j[f"{side}_shoulder"], j[f"{side}_elbow"], j[f"{side}_wrist"]

@@ -77,7 +77,7 @@ class Runner:
         synth_key = {"bvh": str(bvh), "mtime": bvh.stat().st_mtime, "faults": asdict(faults),
                      "sensors": sensors, "frames": self.args.frames,
                      "stride": self.args.stride, "seed": self.args.seed,
-                     "points": self.args.points, "version": 1}
+                     "points": self.args.points, "version": 2}
         fit_key = {"particles": particles, "flat": flat, "seed": self.args.seed,
                    "threads": self.args.threads, "extra": self.args.fit_arg,
                    "cmd": self.cmd[1:]}
