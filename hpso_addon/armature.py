@@ -40,7 +40,9 @@ def build_armature(
 ) -> bpy.types.Object:
     """Create and link the rig; ``subject`` is ``{"lengths": {...}, "radii": {...}}`` or None.
 
-    ``enforce_limits`` turns the Limit Rotation constraints on (see ``set_limits_enabled``).
+    Every bone gets a Limit Rotation constraint with the engine's limits; it is enabled
+    where it provably never changes a legal pose (``rig.limit_constraint_exact``: neck,
+    head, collars, elbows) and, with ``enforce_limits``, on the trunk and shoulders too.
     The subject used (defaults filled in) is stored as JSON in the object's
     ``hpso_subject`` custom property, so fits and exports know the lengths.
     """
@@ -88,11 +90,10 @@ def build_armature(
         con.owner_space = "LOCAL"
         con.euler_order = spec.order
         con.use_transform_limit = True
-        # Off by default: the constraint re-decomposes the evaluated rotation into Euler
-        # angles and, where two decompositions exist (wide shoulder ranges, the trunk near
-        # its 90 degree lean), may pick the out-of-range one and clamp a legal pose.  The
-        # fit's keys are inside the limits by construction; enable for hand posing.
-        con.enabled = enforce_limits
+        # On the trunk and shoulders the constraint may clamp a legal pose (it keeps one
+        # of two Euler decompositions, see rig.limit_constraint_exact), so there it is on
+        # only on request; the fit's keys are inside the limits by construction.
+        con.enabled = enforce_limits or rig.limit_constraint_exact(spec)
         for k, axis in enumerate(rig.AXES):
             setattr(con, f"use_limit_{axis}", True)
             setattr(con, f"min_{axis}", spec.lo[k])
@@ -116,16 +117,10 @@ def is_rig(obj: bpy.types.Object | None) -> bool:
 
 
 def set_limits_enabled(obj: bpy.types.Object, enabled: bool) -> None:
-    """Turn the rig's Limit Rotation constraints on or off (IK limits always apply)."""
+    """``True``: every Limit Rotation constraint on (hand posing); ``False``: back to the
+    default, on only where it is exact (IK limits always apply)."""
+    specs = {s.name: s for s in rig.bone_specs(subject_of(obj))}
     for pb in obj.pose.bones:
         con = pb.constraints.get(LIMIT_CONSTRAINT)
-        if con is not None:
-            con.enabled = enabled
-
-
-def limits_enabled(obj: bpy.types.Object) -> bool:
-    return any(
-        pb.constraints.get(LIMIT_CONSTRAINT) is not None
-        and pb.constraints[LIMIT_CONSTRAINT].enabled
-        for pb in obj.pose.bones
-    )
+        if con is not None and pb.name in specs:
+            con.enabled = enabled or rig.limit_constraint_exact(specs[pb.name])

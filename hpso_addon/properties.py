@@ -68,9 +68,11 @@ class HPSO_PG_settings(bpy.types.PropertyGroup):
     output_path: StringProperty(name="Output", subtype="FILE_PATH", default="",
                                 description="Keep the engine's JSON Lines here (empty = temporary)")
     enforce_limits: BoolProperty(
-        name="Limit Constraints", default=False, update=_limits_update,
-        description="Enable the rig's Limit Rotation constraints for hand posing (they may "
-        "clamp legal poses where an Euler rotation has two decompositions)",
+        name="Limit Trunk and Shoulders", default=False, update=_limits_update,
+        description="Also enable the Limit Rotation constraints of the trunk and shoulders "
+        "(for hand posing). Their ranges are so wide that Blender may read a legal pose "
+        "back as the other Euler decomposition and clamp it; the other bones' constraints "
+        "are always on",
     )
     # Progress of the running fit (written by the operator, shown by the panel).
     is_running: BoolProperty(default=False, options={"SKIP_SAVE"})

@@ -108,6 +108,21 @@ def bone_specs(subject: dict | None = None) -> list[BoneSpec]:
     return list(specs.values())
 
 
+def limit_constraint_exact(spec: BoneSpec) -> bool:
+    """Whether Blender's Limit Rotation constraint leaves every legal pose of this bone alone.
+
+    The constraint turns the evaluated rotation back into Euler angles.  Every rotation has
+    two decompositions, (a1, a2, a3) and (a1 + 180, 180 - a2, a3 + 180) (angles in the
+    order's sequence, a2 the middle axis, wrapped to +-180), whose
+    absolute sums are S and 540 - S degrees; Blender keeps the smaller, so it recovers the
+    keyed angles exactly when S < 270.  Where the limits allow S >= 270 (the trunk's
+    free yaw with its lean, the shoulders' wide ranges) a legal pose can come back as the
+    other decomposition, out of range, and be clamped.  The margin keeps away from the tie.
+    """
+    reach = sum(max(abs(a), abs(b)) for a, b in zip(spec.lo, spec.hi))
+    return math.degrees(reach) < 260.0
+
+
 ROOT_BONE = sk.BONES[0]["name"]
 TRANS_DOF = tuple(sk.dof_index(f"root_t{a}") for a in AXES)
 

@@ -136,18 +136,18 @@ def test_fit_keys_every_frame_on_the_engine_joints(session):
 def test_random_poses_match_engine_fk(session):
     worst, over = session["random_worst"]["False"]
     assert worst < 1e-3 and over == 0, f"{over} of 200 poses off, worst {worst * 1000:.3f} mm"
-    # With the Limit Rotation constraints on, a few legal poses get clamped (Blender picks
-    # one of two Euler decompositions); measured, not asserted, and reported here if it fails.
+    # With the trunk's and shoulders' constraints on too, a few legal poses get clamped
+    # (Blender keeps one of two Euler decompositions); measured, not asserted.
     on_worst, on_over = session["random_worst"]["True"]
     print(f"constraints on: worst {on_worst * 1000:.1f} mm, {on_over} of 200 poses > 1 mm")
 
 
 def test_limit_constraints_toggle(session):
-    # Off by default (they may clamp legal poses with two Euler decompositions; see
-    # hpso_addon/armature.py); the panel toggle turns all nine on and off.
-    assert session["constraints_default_on"] == 0
+    # On by default where exact (neck, head, collars, elbows; see
+    # rig.limit_constraint_exact); the panel toggle adds the trunk and shoulders.
+    assert session["constraints_default_on"] == 6
     assert session["constraints_toggled_on"] == 9
-    assert session["constraints_after_off"] == 0
+    assert session["constraints_after_off"] == 6
 
 
 def test_fit_current_frame_warm_starts(session):

@@ -263,6 +263,26 @@ def test_rig_rest_is_engine_tpose_and_channels_round_trip():
     np.testing.assert_allclose(back, p, atol=1e-9)
 
 
+def test_limit_constraint_exact_where_euler_decomposition_is_unique():
+    specs = {s.name: s for s in rig.bone_specs()}
+    exact = {n for n, s in specs.items() if rig.limit_constraint_exact(s)}
+    assert exact == {"neck_top", "head", "l_shoulder", "r_shoulder", "l_wrist", "r_wrist"}
+    # The rule behind it, checked numerically: of the two decompositions of a rotation,
+    # the one with the smaller absolute sum is the keyed one whenever that sum < 270.
+    rng = np.random.default_rng(5)
+    for name, s in specs.items():
+        for _ in range(300):
+            a = rng.uniform(s.lo, s.hi)
+            alt = np.array([a[0] + np.pi, np.pi - a[1], a[2] + np.pi])
+            alt = (alt + np.pi) % (2 * np.pi) - np.pi
+            if s.order == "ZXY":  # middle axis X: (x, y, z) ~ (180 - x, y + 180, z + 180)
+                alt = np.array([np.pi - a[0], a[1] + np.pi, a[2] + np.pi])
+                alt = (alt + np.pi) % (2 * np.pi) - np.pi
+            np.testing.assert_allclose(_euler(a, s.order), _euler(alt, s.order), atol=1e-9)
+            if name in exact:
+                assert np.abs(a).sum() < np.abs(alt).sum()
+
+
 def test_rig_rejects_bad_subjects():
     with pytest.raises(ValueError, match="l_elbow"):
         rig.bone_specs({"lengths": {"l_elbow": -0.3}})
