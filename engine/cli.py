@@ -29,12 +29,15 @@ lines already written to OUT stay valid (an ``error`` record is appended when po
 
 from __future__ import annotations
 
+import _thread
 import argparse
 import dataclasses
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import IO
@@ -49,7 +52,10 @@ from .hierarchy import StopRule
 from .tracker import FitSettings, FrameFit, Tracker
 
 PROG = "python -m engine fit"
-FAULT_ENV = "HPSO_FAULT"  # test hook: "RANK:INDEX" raises on that rank at that frame index
+FAULT_ENV = "HPSO_FAULT"  # test hook: "RANK:INDEX[:KIND]" at that frame index on that rank:
+# KIND "raise" (default: an exception, the usual one-line failure), "exit" (os._exit(3):
+# the rank vanishes without a word) or "kill" (SIGKILL): a rank dying under MPI.
+_PARENT_GONE = threading.Event()  # set by the --parent-watch thread
 
 
 class UsageError(EngineError):
@@ -94,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunks", type=int, default=1, metavar="K",
                    help="fit K stretches of the sequence in parallel (default 1)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    p.add_argument("--parent-watch", action="store_true",
+                   help="stop when stdin reaches end of file: the program that started the "
+                   "engine holds a pipe to it, so the engine ends when that program does")
     return p
 
 
@@ -296,13 +305,40 @@ class Progress:
 def _fault(comm, index: int) -> None:
     spec = os.environ.get(FAULT_ENV)
     if spec:
-        rank, _, at = spec.partition(":")
+        rank, _, rest = spec.partition(":")
+        at, _, kind = rest.partition(":")
         if int(rank) == comm.rank and int(at) == index:
+            if kind == "exit":
+                os._exit(3)
+            if kind == "kill":
+                os.kill(os.getpid(), signal.SIGKILL)
             raise RuntimeError(f"injected fault ({FAULT_ENV}) on rank {comm.rank} "
                                f"at frame index {index}")
 
 
+def _watch_parent() -> None:
+    """``--parent-watch``: whoever started us holds our stdin open (a pipe it never writes
+    to); end of file means it has gone -- Blender quit or was killed -- so stop the way
+    Ctrl-C does (one line, an error record, every MPI rank ends) instead of fitting on as
+    an orphan.  Under mpiexec only rank 0 has the launcher's stdin."""
+
+    def watch() -> None:
+        try:
+            while sys.stdin.buffer.read(65536):  # what arrives is ignored; only EOF counts
+                pass
+        except (AttributeError, OSError, ValueError):
+            pass
+        _PARENT_GONE.set()
+        _thread.interrupt_main()
+        time.sleep(10.0)  # still here: the main thread is stuck (a long kernel, a dead peer)
+        os._exit(130)
+
+    threading.Thread(target=watch, name="hpso-parent-watch", daemon=True).start()
+
+
 def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
+    if args.parent_watch and comm.rank == 0:
+        _watch_parent()
     settings, cost_kw = settings_from(args)
     frames = parse_frames(args.frames) if args.frames else None
     set_threads(args.threads, comm)
@@ -346,49 +382,93 @@ def _open_output(args, comm, out_holder: list) -> IO[str] | None:
         out = sys.stdout
     else:
         try:
-            out = open(args.output, "w", encoding="utf-8")  # noqa: SIM115 (closed in main)
+            out = OutputFile(open(args.output, "w", encoding="utf-8"),  # noqa: SIM115
+                             args.output)  # closed in main
         except OSError as exc:
             raise InputError(args.output, f"cannot write: {exc.strerror or exc}") from None
     out_holder[0] = out
     return out
 
 
-def fit_frames(seq, todo: list[int], tracker: Tracker, comm: SerialComm,
-               out: IO[str] | None, progress: Progress) -> tuple[int, int]:
-    """Fit the frames at positions ``todo`` in order, writing records on rank 0."""
-    from .errors import InputError as _IE
+class OutputFile:
+    """The output file: a failed write (disk full, quota, file-size limit) becomes one
+    ``InputError`` naming the file (one line, exit 1), and closing after it -- which retries
+    the flush -- is not a second error.  The lines written before it stay valid."""
 
-    n_fit = n_skip = 0
-    for done, i in enumerate(todo, 1):
+    def __init__(self, fh: IO[str], name: str):
+        self._fh, self.name = fh, str(name)
+
+    def _failed(self, exc: OSError) -> InputError:
+        return InputError(self.name, f"cannot write: {exc.strerror or exc}")
+
+    def write(self, text: str) -> int:
+        try:
+            return self._fh.write(text)
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def flush(self) -> None:
+        try:
+            self._fh.flush()
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def close(self) -> None:
+        try:
+            self._fh.close()
+        except OSError:
+            pass  # the write that failed has said so
+
+
+def iter_records(seq, todo: list[int], tracker: Tracker, comm: SerialComm):
+    """Fit the frames at positions ``todo`` in order; yields each ``frame``/``skip``
+    record (on rank 0; ``None`` on the others, which only lend their particles)."""
+    for i in todo:
         number = int(seq.frames[i])
-        msg = None
+        msg = fr = None
         if comm.rank == 0:
             try:
                 fr = seq.read(i)
                 msg = ("ok", fr.notes)
-            except _IE as exc:
+            except InputError as exc:
                 msg = ("skip", exc.problem)
-        msg = comm.bcast(msg)
+        msg = comm.bcast(msg)  # rank 0 reads; one decision for all
         _fault(comm, i)
         if msg[0] == "skip":
             tracker.skip()
             reason = msg[1]
         else:
-            pts = comm.bcast_array(fr.points if comm.rank == 0 else None)
+            pts = comm.bcast_array(fr.points if comm.rank == 0 else None)  # once per frame
             result = tracker.fit(pts, i)
             reason = getattr(result, "reason", None)
-        if reason is not None:
-            n_skip += 1
-            if comm.rank == 0:
-                wire.write(out, {"type": "skip", "frame": number, "index": i,
-                                 "reason": reason})
-                progress(done, f"frame {number}: skipped ({reason})")
+        if comm.rank != 0:
+            yield None
+        elif reason is not None:
+            yield {"type": "skip", "frame": number, "index": i, "reason": reason}
+        else:
+            yield frame_record(result, number, i, msg[1])
+
+
+def progress_text(rec: dict) -> str:
+    if rec["type"] == "skip":
+        return f"frame {rec['frame']}: skipped ({rec['reason']})"
+    return (f"frame {rec['frame']}: cost {rec['cost']:.4f}, {rec['iterations']} it, "
+            f"{rec['seconds'] * 1e3:.1f} ms, {rec['mode']}")
+
+
+def fit_frames(seq, todo: list[int], tracker: Tracker, comm: SerialComm,
+               out: IO[str] | None, progress: Progress) -> tuple[int, int]:
+    """Fit the frames at positions ``todo`` in order, writing records on rank 0."""
+    n_fit = n_skip = 0
+    for done, rec in enumerate(iter_records(seq, todo, tracker, comm), 1):
+        if rec is None:
             continue
-        n_fit += 1
-        if comm.rank == 0:
-            wire.write(out, frame_record(result, number, i, msg[1]))
-            progress(done, f"frame {number}: cost {result.cost:.4f}, {result.iterations} it, "
-                     f"{result.seconds * 1e3:.1f} ms, {result.mode}")
+        wire.write(out, rec)
+        if rec["type"] == "skip":
+            n_skip += 1
+        else:
+            n_fit += 1
+        progress(done, progress_text(rec))
     return n_fit, n_skip
 
 
@@ -409,7 +489,9 @@ def main(argv: list[str] | None = None) -> int:
     except EngineError as exc:
         code = _fail(comm, f"error: {exc}", out_holder, 1)
     except KeyboardInterrupt:
-        code = _fail(comm, "interrupted", out_holder, 130)
+        code = _fail(comm, "stopped: the program that started the engine has gone (stdin "
+                     "closed; --parent-watch)" if _PARENT_GONE.is_set() else "interrupted",
+                     out_holder, 130)
     except MemoryError:
         code = _fail(comm, "error: out of memory", out_holder, 1)
     except Exception as exc:  # never a traceback; HPSO_DEBUG=1 shows one
@@ -432,7 +514,7 @@ def _fail(comm: SerialComm, message: str, out_holder: list, code: int) -> int:
     if out is not None:
         try:
             wire.write(out, {"type": "error", "message": message})
-        except (OSError, ValueError):
+        except (OSError, ValueError, EngineError):  # e.g. the disk that failed is still full
             pass
     if comm.size > 1:
         if out is not None and out is not sys.stdout:

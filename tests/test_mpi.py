@@ -96,3 +96,17 @@ def test_a_bad_input_under_mpi_fails_fast_with_its_message(tmp_path):
     r = run(2, tmp_path / "missing.npz", tmp_path / "o.jsonl")
     assert r.returncode != 0
     assert "missing.npz" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_chunks_in_a_pool_and_over_ranks_give_the_same_records(seq, tmp_path):
+    a, b = tmp_path / "pool.jsonl", tmp_path / "ranks.jsonl"
+    ra = run(1, seq, a, "--chunks", "2")
+    rb = run(2, seq, b, "--chunks", "2")
+    assert ra.returncode == 0, ra.stderr
+    assert rb.returncode == 0, rb.stderr
+    fa, fb = fits(a), fits(b)
+    assert [x.get("frame") for x in fa] == [0, 1, 2, 3, 4]  # every frame once, in order
+    assert [x["type"] for x in fa] == [x["type"] for x in fb]
+    for x, y in zip(fa, fb):
+        if x["type"] == "frame":
+            assert x["params"] == y["params"]
