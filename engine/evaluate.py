@@ -228,8 +228,10 @@ def _add_report(sub) -> None:
         "clouds from one and two sensors, fit each with 'python -m engine fit' (a "
         "subprocess), score it. Then on the first file: the paper's Table 3 (particles "
         "25/50/100/200 against iterations and seconds), its Figure 6 (hierarchical "
-        "against flat, cost against iteration with phase changes marked, from the fit's "
-        "per-phase records), accuracy against particles and against noise level. "
+        "against flat, cost against iteration on the bootstrap frame with phase changes "
+        "marked: per-iteration costs recorded in-process through the tracker's API, "
+        "beside the JSONL per-phase totals), accuracy against particles and against "
+        "noise level. Runs are cached under OUT/runs by their settings. "
         "Writes OUT/report.md, OUT/*.png, OUT/results.json.")
     p.add_argument("folder", help="folder of BVH files (e.g. ../shared/mocap)")
     p.add_argument("--out", default="build/report", help="output folder (build/report)")
@@ -247,7 +249,8 @@ def _add_report(sub) -> None:
                    help="only the accuracy table (no Table 3, Figure 6, sweeps)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per fit")
     p.add_argument("--fit-arg", action="append", default=[], metavar="ARG",
-                   help="extra argument passed to every fit (repeatable)")
+                   help="extra argument passed to every fit (repeatable; write "
+                   "--fit-arg=--max-iter --fit-arg=20 for dashed values)")
     p.add_argument("--fit-command", dest="fit_command", metavar="JSON",
                    help="the fit program as a JSON list (default: [python, -m, engine, fit]);"
                    " for testing the report with a stand-in")
