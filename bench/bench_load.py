@@ -164,7 +164,7 @@ def write_big_frames(work: Path, n: int) -> dict[str, Path]:
 def run_fit(seq_path: Path, work: Path, threads: int) -> dict:
     import psutil
 
-    out = work / "fit.jsonl"
+    out = work / f"fit-{seq_path.stem}.jsonl"
     cmd = [sys.executable, "-m", "engine", "fit", str(seq_path), "--output", str(out),
            "--particles", "24", "--starts", "1", "--max-iter", "6", "--local-search", "0",
            "--threads", str(threads), "--quiet"]
@@ -206,6 +206,7 @@ def run_fit(seq_path: Path, work: Path, threads: int) -> dict:
     err = proc.stderr.read()
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     res = {"cmd": " ".join(cmd[1:]), "returncode": proc.returncode, "wall_seconds": wall,
+           "frames_per_second": len(stamps) / wall,
            "records": kinds, "peak_rss_mb": peak, "sampled_peak_rss_mb": sampled,
            "stderr_tail": err.strip().splitlines()[-3:]}
     if len(stamps) > 2000:
@@ -214,6 +215,11 @@ def run_fit(seq_path: Path, work: Path, threads: int) -> dict:
         res["fit_only_first_1000_fps"] = k / sum(seconds[:k])
         res["fit_only_last_1000_fps"] = k / sum(seconds[-k:])
     return res
+
+
+def run_fit_isolated(seq_path: Path, work: Path, threads: int) -> dict:
+    """``run_fit`` in a child, so RUSAGE_CHILDREN's peak belongs to this fit alone."""
+    return run_child("fit", str(seq_path), str(work), str(threads))
 
 
 def main() -> None:
@@ -232,7 +238,8 @@ def main() -> None:
         fn = {"write": lambda: child_write(rest[0], int(rest[1])),
               "lazy": lambda: child_read_lazy(rest[0]),
               "naive": lambda: child_read_naive(rest[0]),
-              "big": lambda: child_big(rest[0])}[kind]
+              "big": lambda: child_big(rest[0]),
+              "fit": lambda: run_fit(Path(rest[0]), Path(rest[1]), int(rest[2]))}[kind]
         print(json.dumps(fn()))
         return
 
@@ -264,7 +271,14 @@ def main() -> None:
             fit_seq = seq if args.fit_frames == args.frames else work / "fit.npz"
             if fit_seq != seq:
                 run_child("write", str(fit_seq), str(args.fit_frames))
-            f = run_fit(fit_seq, work, args.threads)
+            # A short run first, in its own process tree, for the baseline peak RSS: the long
+            # run's peak should match it if memory does not grow with the sequence.
+            short_seq = work / "short.npz"
+            run_child("write", str(short_seq), "300")
+            s = run_fit_isolated(short_seq, work, args.threads)
+            print(f"fit, 300 frames: exit {s['returncode']}, peak RSS {s['peak_rss_mb']:.0f} MB, "
+                  f"{s['frames_per_second']:.1f} frames/s overall (wall, incl. start-up)")
+            f = run_fit_isolated(fit_seq, work, args.threads)
             print(f"fit: {f['cmd']}")
             print(f"  exit {f['returncode']}, {f['wall_seconds']:.0f} s wall, records "
                   f"{f['records']}, peak RSS {f['peak_rss_mb']:.0f} MB (psutil samples: "
