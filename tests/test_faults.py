@@ -1,0 +1,341 @@
+"""Engine faults, each in a real ``python -m engine fit`` process: killed mid-sequence, a
+rank dying under MPI, the disk full (``/dev/full``, a file-size limit mid-run, a writer
+that fails after k lines), its parent gone (``--parent-watch``), bad subject files.
+
+What every case proves: the run ends (a timeout guards each one), the user gets one line
+naming the file, and the JSON Lines written before the fault read back as valid records.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from engine import cli, wire
+from engine import io as eio
+
+ROOT = Path(__file__).resolve().parents[1]
+WAVE = ROOT / "sample_scenes" / "wave" / "cloud.npz"
+MPIEXEC = Path(sys.executable).with_name("mpiexec")
+FAST = ["--particles", "10", "--max-iter", "4", "--starts", "1", "--local-search", "0",
+        "--threads", "1", "--quiet"]
+TIMEOUT = 60  # no case may hang: each run is bounded
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **extra)
+    env.pop("HPSO_FAULT", None)
+    env.update(extra)
+    return env
+
+
+@pytest.fixture(scope="module")
+def long_seq(tmp_path_factory) -> Path:
+    """300 frames: the wave sample's 60 played five times (long enough to be killed in)."""
+    if not WAVE.exists():
+        pytest.skip(f"{WAVE} missing (make samples)")
+    seq = eio.open_sequence(WAVE)
+    clouds = [seq.read(i).points for i in range(len(seq))]
+    path = tmp_path_factory.mktemp("faults") / "long take.npz"
+    eio.save_npz(path, (clouds[k % len(clouds)] for k in range(300)), fps=30.0,
+                 viewpoints=seq.viewpoints)
+    return path
+
+
+def _engine(seq: Path, out: Path | str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "engine", "fit", str(seq), "--output", str(out), *FAST,
+            *extra]
+
+
+def _records(path: Path) -> list[dict]:
+    with open(path, encoding="utf-8") as fh:
+        return list(wire.read(fh))  # raises on any malformed line but a torn last one
+
+
+def _frame_lines(path: Path) -> int:
+    if not path.exists():
+        return 0
+    return path.read_text(encoding="utf-8").count('"type":"frame"')
+
+
+def _wait_for_frames(proc: subprocess.Popen, out: Path, n: int) -> None:
+    deadline = time.monotonic() + TIMEOUT
+    while _frame_lines(out) < n:
+        assert proc.poll() is None, f"engine ended early: {proc.returncode}"
+        assert time.monotonic() < deadline, "engine wrote no frames in time"
+        time.sleep(0.01)
+
+
+def _assert_partial(recs: list[dict], *, first_missing: int | None = None) -> list[int]:
+    """header, then frames with consecutive indices from 0, and no ``end``."""
+    assert recs and recs[0]["type"] == "header"
+    frames = [r for r in recs if r["type"] == "frame"]
+    assert [r["index"] for r in frames] == list(range(len(frames)))
+    assert not [r for r in recs if r["type"] == "end"], "a run that died cannot have ended"
+    if first_missing is not None:
+        assert len(frames) == first_missing
+    return [r["frame"] for r in frames]
+
+
+def _one_line(stderr: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, stderr
+    assert "Traceback" not in stderr
+    return lines[0]
+
+
+# ---------------------------------------------------------------------------- SIGKILL
+def test_engine_killed_mid_sequence_leaves_valid_jsonl(long_seq, tmp_path):
+    out = tmp_path / "killed.jsonl"
+    proc = subprocess.Popen(_engine(long_seq, out), cwd=ROOT, env=_env(),
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_frames(proc, out, 3)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL
+    recs = _records(out)
+    frames = _assert_partial(recs)
+    assert 3 <= len(frames) < 300
+    header, loaded = wire.load(str(out))  # the add-on's and scripts' reader agree
+    assert header is not None and [r["frame"] for r in loaded] == frames
+
+
+def test_a_line_torn_anywhere_in_the_last_record_is_dropped_alone(tmp_path):
+    """Wherever a SIGKILL cuts the last line, the records before it stay."""
+    good = [{"type": "header", "version": wire.VERSION, "dofs": [], "joints": [], "limbs": [],
+             "lengths": {}, "radii": {}},
+            {"type": "frame", "frame": 7, "index": 0, "joints": {"root": [0.0, 0.0, 1.0]},
+             "params": [0.5] * 24, "cost": 0.01, "iterations": 3, "seconds": 0.1,
+             "mode": "track"}]
+    text = "".join(wire.encode(r) + "\n" for r in good)
+    last = wire.encode({**good[1], "frame": 8, "index": 1})
+    for cut in range(1, len(last)):  # every byte position inside the torn line
+        path = tmp_path / "torn.jsonl"
+        path.write_text(text + last[:cut], encoding="utf-8")
+        assert _records(path) == good, cut
+
+
+# ---------------------------------------------------------------------------- MPI
+needs_mpi = pytest.mark.skipif(not MPIEXEC.exists(), reason=f"no mpiexec beside {sys.executable}")
+
+
+@needs_mpi
+@pytest.mark.parametrize("kind", ["exit", "kill"])
+def test_a_rank_dying_under_mpi_ends_the_job(long_seq, tmp_path, kind):
+    """Rank 1 vanishes at frame index 3 (``os._exit(3)`` or SIGKILL): the launcher ends
+    rank 0 too -- no hang -- with a non-zero status; frames 0..2 stay valid."""
+    out = tmp_path / f"rank_{kind}.jsonl"
+    t0 = time.monotonic()
+    r = subprocess.run([str(MPIEXEC), "-n", "2", *_engine(long_seq, out)], cwd=ROOT,
+                       env=_env(HPSO_FAULT=f"1:3:{kind}"), capture_output=True, text=True,
+                       timeout=TIMEOUT)
+    assert time.monotonic() - t0 < TIMEOUT
+    assert r.returncode != 0
+    _assert_partial(_records(out), first_missing=3)
+    if kind == "exit":
+        # MPICH's launcher passes the rank's status on and prints nothing of its own; the
+        # rank said nothing either (that is the fault).  The status is what the user gets.
+        assert r.returncode == 3
+    else:
+        said = r.stdout + r.stderr  # MPICH's launcher prints its banner on stdout
+        assert "BAD TERMINATION" in said and "signal 9" in said, said
+
+
+# ---------------------------------------------------------------------------- disk full
+def test_disk_full_at_the_first_write_is_one_line_naming_the_file(tmp_path):
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full on this system")
+    r = subprocess.run(_engine(WAVE, "/dev/full"), cwd=ROOT, env=_env(), capture_output=True,
+                       text=True, timeout=TIMEOUT)
+    assert r.returncode == 1
+    line = _one_line(r.stderr)
+    assert "/dev/full" in line and "no space left" in line.lower(), line
+
+
+def _limit_file_size(limit: int):
+    def preexec() -> None:  # runs in the child only; Python ignores SIGXFSZ -> EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return preexec
+
+
+def test_a_write_failing_mid_run_keeps_the_frames_before_it(long_seq, tmp_path):
+    """A file-size limit stops the writes after a few frames (as a full disk does, with
+    EFBIG instead of ENOSPC): one line, exit 1, every complete line valid."""
+    out = tmp_path / "limited out.jsonl"
+    r = subprocess.run(_engine(long_seq, out), cwd=ROOT, env=_env(), capture_output=True,
+                       text=True, timeout=TIMEOUT, preexec_fn=_limit_file_size(12_000))
+    assert r.returncode == 1
+    line = _one_line(r.stderr)
+    assert line == f"error: {out}: cannot write: File too large", line
+    frames = _assert_partial(_records(out))
+    assert 1 <= len(frames) < 300
+    assert out.stat().st_size == 12_000  # filled to the limit: the last line is torn
+
+
+class FullDisk:
+    """A buffered text file on a disk with room for ``k`` flushes: the next flush writes
+    half of what is pending (a torn line, as a real partial write leaves) and fails with
+    ENOSPC, and so does every later flush, including the one ``close`` retries."""
+
+    def __init__(self, k: int):
+        self.k, self.disk, self.pending, self.closed = k, "", "", False
+
+    def write(self, s: str) -> int:
+        self.pending += s
+        return len(s)
+
+    def flush(self) -> None:
+        if self.k <= 0:
+            self.disk += self.pending[: len(self.pending) // 2]
+            self.pending = self.pending[len(self.pending) // 2:]
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.k -= 1
+        self.disk, self.pending = self.disk + self.pending, ""
+
+    def close(self) -> None:
+        self.closed = True
+        self.flush()
+
+
+def test_the_writer_turns_enospc_after_k_lines_into_one_error(tmp_path):
+    fake = FullDisk(k=3)
+    out = cli.OutputFile(fake, "take 1/out.jsonl")
+    recs = [{"type": "log", "message": f"line {i}"} for i in range(10)]
+    written = 0
+    with pytest.raises(cli.InputError) as info:
+        for rec in recs:
+            wire.write(out, rec)
+            written += 1
+    assert written == 3
+    assert str(info.value) == "take 1/out.jsonl: cannot write: No space left on device"
+    out.close()  # the retried flush fails again: not a second error
+    assert fake.closed
+    path = tmp_path / "back.jsonl"
+    path.write_text(fake.disk, encoding="utf-8")
+    assert not fake.disk.endswith("\n")  # the 4th line is torn on "disk"
+    assert _records(path) == recs[:3]
+
+
+def test_the_error_record_after_a_full_disk_is_not_a_second_failure(monkeypatch, capsys):
+    """``_fail`` tries to append an error record to the full output: it must not raise."""
+    fake = FullDisk(k=0)
+    holder = [cli.OutputFile(fake, "out.jsonl"), 0.0]
+    code = cli._fail(cli.SerialComm(), "error: out.jsonl: cannot write: No space left on device",
+                     holder, 1)
+    assert code == 1
+    assert capsys.readouterr().err.strip().endswith("No space left on device")
+
+
+# ---------------------------------------------------------------------------- parent gone
+def test_parent_watch_stops_the_engine_when_its_stdin_closes(long_seq, tmp_path):
+    out = tmp_path / "orphan.jsonl"
+    proc = subprocess.Popen(_engine(long_seq, out, "--parent-watch"), cwd=ROOT, env=_env(),
+                            stdin=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_frames(proc, out, 2)
+        proc.stdin.close()  # what the kernel does when the parent dies
+        t0 = time.monotonic()
+        proc.wait(timeout=15)
+        stopped_in = time.monotonic() - t0
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stderr.close()
+    assert proc.returncode == 130 and stopped_in < 5, (proc.returncode, stopped_in)
+    assert "program that started the engine has gone" in _one_line(err)
+    recs = _records(out)
+    _assert_partial(recs)
+    assert recs[-1]["type"] == "error"
+    assert len([r for r in recs if r["type"] == "frame"]) < 300
+
+
+@needs_mpi
+def test_parent_watch_under_mpi_ends_every_rank(long_seq, tmp_path):
+    """mpiexec forwards its stdin to rank 0: when the parent goes, rank 0 stops and MPI
+    aborts the others."""
+    import psutil
+
+    out = tmp_path / "orphan_mpi.jsonl"
+    proc = subprocess.Popen([str(MPIEXEC), "-n", "2", *_engine(long_seq, out, "--parent-watch")],
+                            cwd=ROOT, env=_env(), stdin=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _wait_for_frames(proc, out, 2)
+        ranks = [p for p in psutil.Process(proc.pid).children(recursive=True)
+                 if "engine" in p.cmdline()]
+        assert len(ranks) == 2
+        proc.stdin.close()
+        proc.wait(timeout=20)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.stderr.close()
+    assert proc.returncode != 0
+    assert "program that started the engine has gone" in err
+    gone, alive = psutil.wait_procs(ranks, timeout=5)
+    assert not alive
+    _assert_partial(_records(out))
+
+
+# ---------------------------------------------------------------------------- subject
+SUBJECT_CASES = {
+    "missing limb": ({"lengths": {"clavicle": 0.2}}, "is missing limb(s)"),
+    "zero length": ({"l_elbow": 0.0}, "lengths.l_elbow = 0.0 m is outside the plausible"),
+    "negative length": ({"r_wrist": -0.25}, "lengths.r_wrist = -0.25 m is outside"),
+    "huge length": ({"head": 40.0}, "lengths.head = 40.0 m is outside the plausible"),
+    "not a number": ({"neck_top": "long"}, "lengths.neck_top = 'long' is not a finite number"),
+}
+
+
+def _subject_file(tmp_path: Path, change: dict) -> Path:
+    from engine import skeleton as sk
+
+    if "lengths" in change:
+        data = change
+    else:
+        data = {"lengths": {**sk.DEFAULT_LENGTHS, **change}, "radii": dict(sk.DEFAULT_RADII)}
+    path = tmp_path / "subjéct file.json"
+    path.write_text(json.dumps(data), encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("case", sorted(SUBJECT_CASES))
+def test_bad_subject_file_is_one_line_naming_it(tmp_path, case, capsys):
+    """``cli.main`` in this process (what ``python -m engine fit`` runs, minus the start-up
+    the next test pays for) stops before fitting anything."""
+    change, problem = SUBJECT_CASES[case]
+    subject = _subject_file(tmp_path, change)
+    out = tmp_path / "out.jsonl"
+    code = cli.main([str(WAVE), "--output", str(out), *FAST, "--subject", str(subject)])
+    assert code == 1
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"error: {subject}: ") and problem in line, line
+    assert not out.exists() or not [r for r in _records(out) if r["type"] == "frame"]
+
+
+def test_missing_or_broken_subject_file(tmp_path):
+    out = tmp_path / "out.jsonl"
+    for path, problem in ((tmp_path / "absent.json", "no such file"),
+                          (tmp_path / "broken.json", "not valid JSON")):
+        if path.name == "broken.json":
+            path.write_text('{"lengths": {', encoding="utf-8")
+        r = subprocess.run(_engine(WAVE, out, "--subject", str(path)), cwd=ROOT, env=_env(),
+                           capture_output=True, text=True, timeout=TIMEOUT)
+        assert r.returncode == 1
+        assert _one_line(r.stderr).startswith(f"error: {path}: {problem}"), r.stderr
