@@ -324,9 +324,12 @@ def _watch_parent() -> None:
 
     def watch() -> None:
         try:
-            while sys.stdin.buffer.read(65536):  # what arrives is ignored; only EOF counts
+            # os.read on the descriptor, not sys.stdin: a daemon thread blocked inside a
+            # buffered reader's lock aborts the interpreter at exit ("could not acquire
+            # lock ... at interpreter shutdown").  What arrives is ignored; only EOF counts.
+            while os.read(0, 65536):
                 pass
-        except (AttributeError, OSError, ValueError):
+        except OSError:
             pass
         _PARENT_GONE.set()
         _thread.interrupt_main()
