@@ -1,5 +1,16 @@
 """HPSO Mocap add-on: import point-cloud sequences, add the 24-dof rig, fit and key.
 
+In Blender: File > Import > Point Cloud Sequence (one object whose points follow the
+timeline), then in the 3D viewport's sidebar tab "Mocap": Add HPSO Armature, Fit Sequence
+(the engine runs as a separate process; keys stream in; Esc or Cancel keeps what is keyed),
+Fit Current Frame, exports.  From scripts (``blender --background --python ...``) call
+the workers directly: ``cloud_import.load``, ``armature.build_armature``, ``fit.run_fit``,
+``keying.key_record``.
+
+Layers: ``rig``, ``client``, ``cloud_io``, ``engine_link`` need no bpy (tested in plain
+Python); ``armature``, ``keying``, ``cloud_import``, ``fit`` hold the bpy work; ``ops_*``,
+``panel``, ``properties``, ``preferences`` are the thin UI over them.
+
 This file imports nothing from Blender at module level, so the bpy-free modules
 (``client``, ``cloud_io``, ``rig``, ``engine_link``) import in plain Python for tests; the
 Blender classes are imported and registered in ``register()``.
@@ -19,6 +30,7 @@ def _classes() -> tuple:
         ops_fit.HPSO_OT_fit_sequence,
         ops_fit.HPSO_OT_fit_current_frame,
         ops_fit.HPSO_OT_cancel_fit,
+        ops_fit.HPSO_OT_resume_fit,
         ops_fit.HPSO_OT_key_jsonl,
         ops_fit.HPSO_OT_check_engine,
         # -- export / retarget classes (helper H6's modules) go here ----------------------

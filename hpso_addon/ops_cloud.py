@@ -39,10 +39,8 @@ class HPSO_OT_import_cloud(bpy.types.Operator, ImportHelper):
         if path.suffix.lower() != ".npz" and path.is_file() and self.whole_folder:
             path = path.parent
         try:
-            obj = cloud_import.load(
-                context, str(path), set_scene_range=self.set_scene_range,
-                point_radius=self.point_radius, report=self.report,
-            )
+            keywords = self.as_keywords(ignore=("filepath", "filter_glob", "whole_folder"))
+            obj = cloud_import.load(context, str(path), report=self.report, **keywords)
         except cloud_io.InputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
