@@ -297,8 +297,11 @@ class Progress:
             return
         self.t_last = now
         rate = done / max(now - self.t0, 1e-9)
-        print(f"fit: {done}/{self.total} frames ({rate:.1f}/s) {text}", file=sys.stderr,
-              flush=True)
+        try:
+            print(f"fit: {done}/{self.total} frames ({rate:.1f}/s) {text}", file=sys.stderr,
+                  flush=True)
+        except OSError:  # stderr closed with the program that read it: fit on
+            pass
 
 
 # ---------------------------------------------------------------------------- running
@@ -512,7 +515,10 @@ def _fail(comm: SerialComm, message: str, out_holder: list, code: int) -> int:
     message = " ".join(str(message).split())  # one line
     if comm.size > 1:
         message = f"[rank {comm.rank}] {message}"
-    print(message, file=sys.stderr, flush=True)
+    try:
+        print(message, file=sys.stderr, flush=True)
+    except OSError:  # stderr gone with its reader: the error record below still says it
+        pass
     out = out_holder[0]
     if out is not None:
         try:
