@@ -375,9 +375,18 @@ def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
         tracker.set_pose(init)
     n_fit, n_skip = fit_frames(seq, todo, tracker, comm, out, Progress(len(todo), args.quiet
                                                                          or comm.rank != 0))
+    end = {"type": "end", "frames": n_fit, "skipped": n_skip,
+           "seconds": round(time.perf_counter() - out_holder[1], 3),
+           "swarm_iterations": tracker.swarm_iterations}
+    if comm.is_mpi:
+        # What the split cost: every rank's time inside collectives and bytes it sent.
+        stats = comm.comm.gather((comm.comm_seconds, comm.bytes_sent), root=0)
+        if comm.rank == 0:
+            end["mpi"] = {"ranks": comm.size,
+                          "comm_seconds": [round(s_[0], 4) for s_ in stats],
+                          "bytes_sent": [int(s_[1]) for s_ in stats]}
     if comm.rank == 0:
-        wire.write(out, {"type": "end", "frames": n_fit, "skipped": n_skip,
-                         "seconds": round(time.perf_counter() - out_holder[1], 3)})
+        wire.write(out, end)
     return 0
 
 

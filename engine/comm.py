@@ -123,7 +123,9 @@ class MPIComm(SerialComm):
         x = np.ascontiguousarray(local_x, dtype=np.float64) if self.rank == owner \
             else np.empty(local_x.shape[-1], np.float64)
         self.comm.Bcast(x, root=owner)
-        self.bytes_sent += 16 + 8 + (x.nbytes if self.rank == owner else 0)
+        # MINLOC sends a (float64, int64) pair per rank (pickled by mpi4py, ~40 bytes);
+        # counted here as the 16 bytes of payload.
+        self.bytes_sent += 16 + (x.nbytes * (self.size - 1) if self.rank == owner else 0)
         self.comm_seconds += time.perf_counter() - t
         return float(f), int(pid), x
 
@@ -134,12 +136,18 @@ class MPIComm(SerialComm):
         width = int(np.prod(rows.shape[1:], dtype=np.int64))
         out = np.empty((sum(counts),) + rows.shape[1:], dtype=rows.dtype)
         self.comm.Allgatherv(rows, [out, [c * width for c in counts]])
-        self.bytes_sent += rows.nbytes
+        self.bytes_sent += rows.nbytes * (self.size - 1)
         self.comm_seconds += time.perf_counter() - t
         return out
 
     def decide(self, flag: bool) -> bool:
-        return bool(self.bcast(bool(flag) if self.rank == 0 else None, root=0))
+        t = time.perf_counter()
+        buf = np.array([bool(flag) if self.rank == 0 else False], dtype=np.bool_)
+        self.comm.Bcast(buf, root=0)
+        if self.rank == 0:
+            self.bytes_sent += self.size - 1
+        self.comm_seconds += time.perf_counter() - t
+        return bool(buf[0])
 
     def barrier(self) -> None:
         self.comm.Barrier()

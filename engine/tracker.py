@@ -195,7 +195,11 @@ class Tracker:
         self.state: SwarmState | None = None
         self.limb_hist: deque = deque(maxlen=settings.lost_window)
         self.cost_hist: deque = deque(maxlen=settings.lost_window)
-        self.evaluations = 0
+        self.evaluations = 0  # cost evaluations by this process (particles x calls)
+        self.swarm_iterations = 0  # PSO iterations (each one global-best collective)
+        # When a list: one (phase number, best cost, best pose) per PSO iteration, for
+        # convergence plots (bench/bench_fit.py); None in normal runs.
+        self.trace: list | None = None
         self._fd = None
         self._index = 0
 
@@ -393,6 +397,9 @@ class Tracker:
                 st.f = self._eval(st.x)
                 update_bests(st)
                 best_f, best_x = self._gbest(st)
+                self.swarm_iterations += 1
+                if self.trace is not None:
+                    self.trace.append((phase.number, best_f, best_x.copy()))
                 if self.comm.decide(mon.record(best_f)):
                     break
             log.append({"phase": phase.number, "iterations": mon.iterations,

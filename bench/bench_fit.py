@@ -1,0 +1,236 @@
+"""Fitter benchmark (not a test): tracking speed and accuracy on clouds from real mocap,
+the paper's Table 3, its Figure 6 (hierarchical vs flat convergence), and ablations.
+
+    .venv/bin/python bench/bench_fit.py [--quick] [--threads N] [--out build/bench]
+
+Clouds: ``engine.evaluate.synth_bvh`` turns BVH files in ../shared/mocap (or
+$HPSO_SHARED) into noisy single-sensor depth clouds with per-frame joint truth (cached
+under OUT/synth/).  Everything printed is measured in this run; results also go to
+OUT/bench_fit.json and the convergence plot to OUT/fig6_convergence.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from engine import cost, io, model  # noqa: E402
+from engine.tracker import FitSettings, FrameFit, Tracker  # noqa: E402
+
+SEQUENCES = [  # (name, BVH path under the shared folder, BVH frames)
+    ("bandai_bye", "bandai_namco/dataset-1_bye_normal_001.bvh", "0:240"),
+    ("cmu_141_16", "cmu/141_16.bvh", "0:240"),
+]
+
+
+def shared() -> Path:
+    env = os.environ.get("HPSO_SHARED")
+    return Path(env) if env else ROOT.parent / "shared" / "mocap"
+
+
+def make_clouds(name: str, rel: str, frames: str, out: Path) -> Path:
+    from engine import evaluate
+
+    folder = out / "synth" / name
+    if not (folder / "truth.npz").exists():
+        src = shared() / rel
+        if not src.exists():
+            raise SystemExit(f"bench_fit: {src} not found (set HPSO_SHARED)")
+        evaluate.synth_bvh(src, folder, frames=frames)
+    return folder
+
+
+class Data:
+    def __init__(self, folder: Path):
+        self.seq = io.open_sequence(folder / "cloud.npz")
+        self.subject = model.Subject.load(folder / "subject.json")
+        t = np.load(folder / "truth.npz", allow_pickle=False)
+        self.truth = {int(f): j for f, j in zip(t["frames"], t["joints"])}
+        self.frames = [self.seq.read(i) for i in range(len(self.seq))]
+
+    def error_mm(self, number: int, joints: np.ndarray) -> float:
+        return float(np.linalg.norm(joints - self.truth[number], axis=1).mean() * 1000)
+
+
+def track(data: Data, settings: FitSettings, n: int | None = None) -> dict:
+    """Fit the frames in order; per-frame seconds include prepare_frame (not file reading)."""
+    tr = Tracker(data.subject, settings, viewpoints=data.seq.viewpoints)
+    errs, secs, its, modes = [], [], [], []
+    for fr in data.frames[:n]:
+        t0 = time.perf_counter()
+        fit = tr.fit(fr.points, fr.index)
+        dt = time.perf_counter() - t0
+        if not isinstance(fit, FrameFit):
+            continue
+        errs.append(data.error_mm(fr.number, fit.joints))
+        secs.append(dt)
+        its.append(fit.iterations)
+        modes.append(fit.mode)
+    secs_t = np.array(secs[1:])
+    return {
+        "frames": len(errs), "mean_mm": float(np.mean(errs)),
+        "median_frame_mm": float(np.median(errs)),
+        "bootstrap_s": float(secs[0]), "bootstrap_mm": float(errs[0]),
+        "track_fps": float(len(secs_t) / secs_t.sum()) if len(secs_t) else None,
+        "track_iterations": float(np.mean(its[1:])) if len(its) > 1 else None,
+        "recovered_frames": modes.count("recover"),
+    }
+
+
+def table3(data: Data, picks: list[int]) -> list[dict]:
+    """The paper's Table 3: one hierarchical run from scratch (its algorithm: 1 start, no
+    refinements) per frame, for 25/50/100/200 particles."""
+    rows = []
+    for p in (25, 50, 100, 200):
+        s = FitSettings(particles=p, starts=1, arm_refine=False, local_search=0)
+        its, secs, errs = [], [], []
+        for k in picks:
+            fr = data.frames[k]
+            tr = Tracker(data.subject, s, viewpoints=data.seq.viewpoints)
+            t0 = time.perf_counter()
+            fit = tr.fit(fr.points, fr.index)
+            secs.append(time.perf_counter() - t0)
+            its.append(fit.iterations)
+            errs.append(data.error_mm(fr.number, fit.joints))
+        rows.append({"particles": p, "iterations": float(np.mean(its)),
+                     "seconds": float(np.mean(secs)), "mean_mm": float(np.mean(errs))})
+    return rows
+
+
+def figure6(data: Data, k: int, out: Path, seeds: int = 3) -> dict:
+    """Best cost and joint error against iteration, hierarchical vs flat, from scratch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fr = data.frames[k]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    summary = {}
+    for flat, colour in ((False, "tab:blue"), (True, "tab:red")):
+        finals = []
+        for seed in range(seeds):
+            s = FitSettings(seed=seed, flat=flat, starts=1, arm_refine=False, local_search=0)
+            tr = Tracker(data.subject, s, viewpoints=data.seq.viewpoints)
+            tr.trace = []
+            tr.fit(fr.points, fr.index)
+            phase = np.array([t[0] for t in tr.trace])
+            best = np.array([t[1] for t in tr.trace])
+            joints = model.forward_kinematics(np.array([t[2] for t in tr.trace]), data.subject)
+            err = np.linalg.norm(joints - data.truth[fr.number][None], axis=2).mean(1) * 1000
+            label = ("flat" if flat else "hierarchical") if seed == 0 else None
+            axes[0].plot(best, color=colour, alpha=0.8, label=label)
+            axes[1].plot(err, color=colour, alpha=0.8, label=label)
+            if not flat and seed == 0:
+                for i in np.flatnonzero(np.diff(phase)) + 1:
+                    for ax in axes:
+                        ax.axvline(i, color="grey", lw=0.6, ls="--")
+            finals.append((len(best), float(best[-1]), float(err[-1])))
+        summary["flat" if flat else "hierarchical"] = {
+            "iterations": float(np.mean([f[0] for f in finals])),
+            "final_cost": float(np.mean([f[1] for f in finals])),
+            "final_mm": float(np.mean([f[2] for f in finals]))}
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("iteration")
+    axes[0].set_ylabel("best cost")
+    axes[1].set_xlabel("iteration")
+    axes[1].set_ylabel("mean joint error of the best (mm)")
+    axes[1].set_ylim(0, 300)
+    for ax in axes:
+        ax.legend()
+    fig.suptitle(f"From scratch, frame {fr.number}: hierarchical (phase changes dashed) vs "
+                 f"flat, {seeds} seeds each")
+    fig.tight_layout()
+    fig.savefig(out / "fig6_convergence.png", dpi=110)
+    plt.close(fig)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(ROOT / "build" / "bench"))
+    ap.add_argument("--quick", action="store_true", help="fewer frames (a smoke run)")
+    ap.add_argument("--threads", type=int, help="numba threads")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.threads:
+        import numba
+
+        numba.set_num_threads(args.threads)
+    n = 40 if args.quick else None
+    results: dict = {"threads": args.threads, "quick": args.quick}
+    datas = {}
+    for name, rel, frames in SEQUENCES:
+        datas[name] = Data(make_clouds(name, rel, frames, out))
+    first = datas[SEQUENCES[0][0]]
+    # Warm the kernels (numba compile / cache load) outside every timing.
+    Tracker(first.subject, FitSettings(particles=10, starts=1),
+            viewpoints=first.seq.viewpoints).fit(first.frames[0].points, 0)
+
+    print("== Tracking, default settings (noisy single-sensor clouds from real mocap) ==")
+    results["tracking"] = {}
+    for name, data in datas.items():
+        r = track(data, FitSettings(), n)
+        results["tracking"][name] = r
+        print(f"{name:12s} {r['frames']:4d} frames  mean joint error {r['mean_mm']:6.1f} mm  "
+              f"tracking {r['track_fps']:6.1f} frames/s ({r['track_iterations']:.0f} it/frame)"
+              f"  bootstrap {r['bootstrap_s']:.2f} s / {r['bootstrap_mm']:.1f} mm"
+              f"  recovered {r['recovered_frames']}")
+    allm = np.mean([r["mean_mm"] for r in results["tracking"].values()])
+    print(f"target: >= 60 frames/s, <= 30 mm; measured mean over sequences {allm:.1f} mm")
+
+    print("\n== Table 3: particles vs iterations and seconds to converge (1 HPSO run) ==")
+    picks = [0, len(first.frames) // 3, 2 * len(first.frames) // 3]
+    results["table3"] = table3(first, picks)
+    print(f"{'particles':>9} {'iterations':>10} {'seconds':>8} {'error mm':>9}")
+    for r in results["table3"]:
+        print(f"{r['particles']:9d} {r['iterations']:10.0f} {r['seconds']:8.3f} "
+              f"{r['mean_mm']:9.1f}")
+
+    print("\n== Figure 6: hierarchical vs flat from scratch ==")
+    results["figure6"] = figure6(first, picks[1], out)
+    for k, v in results["figure6"].items():
+        print(f"{k:13s} {v['iterations']:5.0f} it  final cost {v['final_cost']:.5f}  "
+              f"final error {v['final_mm']:.1f} mm")
+    print(f"plot: {out / 'fig6_convergence.png'}")
+
+    print("\n== Ablations (tracking, mean joint error; every other setting default) ==")
+    base_cost = cost.CostSettings()
+    variants = {
+        "default": FitSettings(),
+        "model_weight 0 (paper's one-sided cost)": FitSettings(
+            cost=dataclasses.replace(base_cost, model_weight=0.0)),
+        "endpoints distance": FitSettings(
+            cost=dataclasses.replace(base_cost, kind="endpoints")),
+        "flat tracking": FitSettings(flat=True),
+        "no local search": FitSettings(local_search=0),
+        "no lost-limb recovery": FitSettings(lost_factor=1e9),
+    }
+    results["ablation"] = {}
+    for label, s in variants.items():
+        row = {}
+        for name, data in datas.items():
+            r = track(data, s, 40 if args.quick else 120)
+            row[name] = r
+        results["ablation"][label] = row
+        cells = "  ".join(f"{nm} {r['mean_mm']:6.1f} mm {r['track_fps']:5.1f} f/s"
+                          for nm, r in row.items())
+        print(f"{label:40s} {cells}")
+    (out / "bench_fit.json").write_text(json.dumps(results, indent=2) + "\n")
+    print(f"\nresults: {out / 'bench_fit.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
