@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -25,6 +26,7 @@ from pathlib import Path
 
 from .engine_link import ENGINE_ROOT, wire
 
+_PROGRESS = re.compile(r"fit: \d+/\d+ frames ")  # the engine's progress lines, not errors
 ENGINE_REQUIREMENTS = "numba==0.68.1 numpy==1.26.4 scipy==1.17.1 plyfile==1.1.3"
 COSTS = ("cylinder", "endpoints")
 
@@ -42,6 +44,7 @@ class FitOptions:
     threads: int | None = None
     frames: tuple[int, int] | None = None
     init: str | None = None
+    parent_watch: bool = False  # the engine ends when our end of its stdin pipe closes
     extra: list[str] = field(default_factory=list)
 
     def argv(self) -> list[str]:
@@ -71,6 +74,8 @@ class FitOptions:
             out += ["--frames", f"{int(a)}:{int(b)}"]
         if self.init:
             out += ["--init", str(self.init)]
+        if self.parent_watch:
+            out.append("--parent-watch")
         return out + list(self.extra)
 
 
@@ -224,7 +229,9 @@ class EngineRun:
             else:
                 kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
             self.process = subprocess.Popen(
-                self.argv, cwd=self.cwd, env=self.env, stdin=subprocess.DEVNULL,
+                # stdin: a pipe we never write to; it closes when this process ends, however
+                # it ends, so an engine started with --parent-watch never outlives Blender.
+                self.argv, cwd=self.cwd, env=self.env, stdin=subprocess.PIPE,
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                 encoding="utf-8", errors="replace", **kwargs,
             )
@@ -255,6 +262,8 @@ class EngineRun:
                 self._queue.put(rec)
         finally:
             follower.close()
+            if self.process is not None and self.process.stdin is not None:
+                self.process.stdin.close()  # the engine has exited: free the pipe
             self._done.set()
 
     # -- state ---------------------------------------------------------------------------
@@ -275,10 +284,20 @@ class EngineRun:
 
     def error_message(self) -> str:
         """The most useful one line about a failed run: the engine's own last stderr line."""
-        lines = [ln for ln in self._stderr if ln.strip()]
+        code = self.returncode
+        if code is not None and code < 0:  # a signal: what it printed last was not about that
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            return f"the engine was killed by {name} (exit status {code})"
+        lines = [ln for ln in self._stderr if ln.strip() and not _PROGRESS.match(ln)]
         if lines:
             return lines[-1].strip()
-        return f"engine exited with status {self.returncode}"
+        if self.argv and "mpiexec" in Path(self.argv[0]).name:
+            return (f"engine exited with status {code} (under mpiexec: the status of the rank "
+                    "that ended, or the number of the signal that killed it)")
+        return f"engine exited with status {code}"
 
     def poll(self, limit: int | None = None) -> list[dict]:
         """Records that arrived since the last call (never blocks)."""

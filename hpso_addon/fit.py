@@ -80,6 +80,7 @@ class FitSession:
                     path = self.workdir / "subject.json"
                     path.write_text(json.dumps(subject), encoding="utf-8")
                     self.options.subject = str(path)
+            self.options.parent_watch = True  # no engine left behind if Blender goes
             argv = client.engine_command(
                 python or client.default_python(), Path(input_path).resolve(), self.output_path,
                 self.options, ranks=ranks, mpiexec=mpiexec,

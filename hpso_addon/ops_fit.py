@@ -38,6 +38,35 @@ def _settings_options(context, frames=None, init=None):
     return options, ranks
 
 
+def _sequence_end(context) -> int:
+    """One past the last frame a fit covers (the scene range's or the sequence's end)."""
+    s = context.scene.hpso
+    if s.use_scene_range or s.cloud is None or "hpso_cloud_last" not in s.cloud:
+        return context.scene.frame_end + 1
+    return int(s.cloud["hpso_cloud_last"]) + 1
+
+
+def resume_from(context) -> int | None:
+    """The frame a resumed fit starts at -- the one after the last keyed frame -- or None
+    when nothing is keyed or no frame is left after it."""
+    from . import keying
+    from .armature import is_rig
+
+    s = context.scene.hpso
+    if s.cloud is None or not is_rig(s.armature):
+        return None
+    keyed = keying.keyed_costs(s.armature)
+    if not keyed:
+        return None
+    start = max(f for f, _ in keyed) + 1
+    return start if start < _sequence_end(context) else None
+
+
+def _resume_hint(context) -> str:
+    start = resume_from(context)
+    return "" if start is None else f"; Resume Fit continues from frame {start}"
+
+
 def _check_ready(op, context) -> bool:
     from .armature import is_rig
 
@@ -169,12 +198,14 @@ class _FitBase:
         s = context.scene.hpso
         message = session.failure()
         if message is not None:
-            s.status = f"failed after {session.done} frames: {message}"
-            self.report({"ERROR"}, f"Engine: {message} ({session.done} frames kept)")
+            hint = _resume_hint(context)
+            s.status = f"failed after {session.done} frames: {message}{hint}"
+            self.report({"ERROR"}, f"Engine: {message} ({session.done} frames kept{hint})")
             return {"CANCELLED"}
         if session.run.cancelled:
-            s.status = f"cancelled; {session.done} frames kept"
-            self.report({"WARNING"}, f"Fit cancelled; {session.done} frames keyed")
+            hint = _resume_hint(context)
+            s.status = f"cancelled; {session.done} frames kept{hint}"
+            self.report({"WARNING"}, f"Fit cancelled; {session.done} frames keyed{hint}")
             return {"CANCELLED"}
         for warning in session.warnings:
             self.report({"WARNING"}, warning)
@@ -227,6 +258,39 @@ class HPSO_OT_fit_current_frame(_FitBase, bpy.types.Operator):
                 Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, frame - 1
             )
         return _settings_options(context, frames=(frame, frame + 1), init=str(init) if init else None)
+
+
+class HPSO_OT_resume_fit(_FitBase, bpy.types.Operator):
+    """Continue a stopped fit (cancelled, failed, engine killed) from the frame after the last keyed one, warm-started from its pose; the frames keyed so far stay as they are"""
+
+    bl_idname = "hpso.resume_fit"
+    bl_label = "Resume Fit"
+
+    @classmethod
+    def poll(cls, context):
+        return ACTIVE["session"] is None and resume_from(context) is not None
+
+    def _output_path(self, context) -> str | None:
+        # Beside the stopped run's output, which stays as it was.
+        path = super()._output_path(context)
+        if path is None:
+            return None
+        p = Path(path)
+        return str(p.with_name(f"{p.stem}_from{self.start}{p.suffix or '.jsonl'}"))
+
+    def _fit_args(self, context):
+        from . import fit, keying
+
+        self.start = resume_from(context)
+        if self.start is None:
+            raise ValueError("nothing to resume: no keyed frame with frames after it")
+        last = self.start - 1  # the last keyed frame: its pose warm-starts the engine
+        params = keying.params_at_frame(context.scene.hpso.armature, last)
+        init = fit.write_init_pose(
+            Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, last
+        )
+        return _settings_options(context, frames=(self.start, _sequence_end(context)),
+                                 init=str(init))
 
 
 class HPSO_OT_cancel_fit(bpy.types.Operator):

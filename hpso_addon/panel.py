@@ -63,7 +63,7 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
     bl_parent_id = "HPSO_PT_main"
 
     def draw(self, context):
-        from . import keying
+        from . import keying, ops_fit
         from .armature import is_rig
 
         layout = self.layout
@@ -95,6 +95,9 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
         else:
             row.operator("hpso.fit_sequence", icon="PLAY")
             row.operator("hpso.fit_current_frame", icon="KEYFRAME")
+            start = ops_fit.resume_from(context)
+            if start is not None:  # a fit stopped short: carry on where its keys end
+                layout.operator("hpso.resume_fit", text=f"Resume from Frame {start}", icon="FF")
             layout.operator("hpso.key_jsonl", icon="FILE")
         if s.status:
             layout.label(text=s.status)
