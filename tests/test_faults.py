@@ -130,7 +130,9 @@ def test_a_line_torn_anywhere_in_the_last_record_is_dropped_alone(tmp_path):
 
 
 # ---------------------------------------------------------------------------- MPI
-needs_mpi = pytest.mark.skipif(not MPIEXEC.exists(), reason=f"no mpiexec beside {sys.executable}")
+def needs_mpi(test):
+    skip = pytest.mark.skipif(not MPIEXEC.exists(), reason=f"no mpiexec beside {sys.executable}")
+    return pytest.mark.mpi(skip(test))
 
 
 @needs_mpi
@@ -339,3 +341,25 @@ def test_missing_or_broken_subject_file(tmp_path):
                            capture_output=True, text=True, timeout=TIMEOUT)
         assert r.returncode == 1
         assert _one_line(r.stderr).startswith(f"error: {path}: {problem}"), r.stderr
+
+
+@needs_mpi
+def test_the_addon_client_names_a_rank_that_died_under_mpi(long_seq, tmp_path):
+    """What the add-on shows when a rank vanishes: MPICH prints nothing, so the client
+    explains the launcher's status; the frames before it arrive as records."""
+    from hpso_addon import client
+
+    out = tmp_path / "client_mpi.jsonl"
+    cmd = client.engine_command(sys.executable, long_seq, out,
+                                client.FitOptions(particles=10, threads=1, parent_watch=True,
+                                                  extra=FAST[2:8]),
+                                ranks=2, mpiexec=str(MPIEXEC))
+    run = client.EngineRun(cmd, out, env=client.engine_env(_env(HPSO_FAULT="1:3:exit"))).start()
+    try:
+        assert run.wait(TIMEOUT), "the client never saw the run end"
+    finally:
+        run.cancel()
+    recs = run.poll()
+    assert [r["frame"] for r in recs if r["type"] == "frame"] == [0, 1, 2]
+    msg = run.error_message()
+    assert msg.startswith("engine exited with status 3 (under mpiexec:"), msg
