@@ -93,6 +93,12 @@ class MPIComm(SerialComm):
         self.comm = comm
         self.rank = comm.Get_rank()
         self.size = comm.Get_size()
+        # MPI_DOUBLE_INT's layout: struct {double; int} padded to 16 bytes.
+        pair = np.dtype([("f", "<f8"), ("i", "<i4")], align=True)
+        if pair.itemsize != MPI.DOUBLE_INT.Get_extent()[1]:
+            raise RuntimeError("MPI_DOUBLE_INT layout differs from numpy's aligned pair")
+        self._pair_in = np.zeros(1, dtype=pair)
+        self._pair_out = np.zeros(1, dtype=pair)
 
     def bcast(self, obj: object, root: int = 0) -> object:
         t = time.perf_counter()
@@ -116,15 +122,18 @@ class MPIComm(SerialComm):
                     n_total: int) -> tuple[float, int, np.ndarray]:
         MPI = self._MPI
         t = time.perf_counter()
-        # MINLOC on (cost, global index): ties go to the lower index, as argmin does
-        # serially.  An empty share reports +inf so it never wins.
-        f, pid = self.comm.allreduce((float(local_f), int(local_pid)), op=MPI.MINLOC)
+        # MINLOC on (cost, global index) as MPI_DOUBLE_INT buffers (no pickling): ties go
+        # to the lower index, as argmin does serially.  An empty share reports +inf.
+        self._pair_in["f"] = local_f
+        self._pair_in["i"] = local_pid
+        self.comm.Allreduce([self._pair_in, MPI.DOUBLE_INT], [self._pair_out, MPI.DOUBLE_INT],
+                            op=MPI.MINLOC)
+        f, pid = float(self._pair_out["f"][0]), int(self._pair_out["i"][0])
         owner = owner_of(pid, n_total, self.size)
         x = np.ascontiguousarray(local_x, dtype=np.float64) if self.rank == owner \
             else np.empty(local_x.shape[-1], np.float64)
         self.comm.Bcast(x, root=owner)
-        # MINLOC sends a (float64, int64) pair per rank (pickled by mpi4py, ~40 bytes);
-        # counted here as the 16 bytes of payload.
+        # MINLOC: one (double, int) pair, 16 bytes with padding, per rank.
         self.bytes_sent += 16 + (x.nbytes * (self.size - 1) if self.rank == owner else 0)
         self.comm_seconds += time.perf_counter() - t
         return float(f), int(pid), x
