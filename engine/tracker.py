@@ -92,12 +92,14 @@ class FitSettings:
     bootstrap_stop: StopRule = field(
         default_factory=lambda: StopRule(window=10, rel_slope=1e-3, min_iter=20, cap=80))
     track_stop: StopRule = field(
-        default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=4, cap=8))
+        default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=4, cap=6))
     starts: int = 3
     warm_fraction: float = 0.6
     track_spread: float = 0.4
     explore_scale: float = 3.0
-    local_search: int = 8
+    # Off by default: on clouds from real mocap it lowered the cost but raised the joint
+    # error (the cost's minimum is biased there; bench/bench_fit.py measures it).
+    local_search: int = 0
     arm_refine: bool = True
     min_points: int = 30
     max_points: int = 1500

@@ -67,7 +67,9 @@ def test_a_seed_reproduces_its_result_exactly():
 
 @pytest.mark.parametrize("k", [0, 6])
 def test_clean_frame_recovered_from_scratch(k):
-    tr = Tracker(S, FitSettings(seed=1), viewpoints=VIEW[None])
+    # With the optional final local search (--local-search): without it the swarm alone
+    # ends ~8-9 mm off on these frames.
+    tr = Tracker(S, FitSettings(seed=1, local_search=8), viewpoints=VIEW[None])
     fit = tr.fit(_cloud(k, n=1000), 0)
     assert fit.mode == "bootstrap"
     assert _err_mm(fit, POSES[k]) < 8.0  # a few millimetres on a noise-free cloud
