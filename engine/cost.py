@@ -186,25 +186,31 @@ def _depth_buffer(pts: np.ndarray, origin: np.ndarray, centroid: np.ndarray, spa
     return rec, depth
 
 
-def virtual_viewpoint(pts: np.ndarray, centroid: np.ndarray | None = None) -> np.ndarray:
+def virtual_viewpoint(
+    pts: np.ndarray, centroid: np.ndarray | None = None, *, neighbours: int = 192, probes: int = 150
+) -> np.ndarray:
     """A sensor position for a cloud without one (see the module docstring), (3,) float64.
 
     Axis: a single sensor sees surfaces roughly face-on, so the dominant direction of the
     cloud's surface normals (principal eigenvector of sum n n^T over local-PCA normals of
     12 neighbours) is the viewing axis e (sign fixed: largest component positive).  This
     beats the least-variance axis of the points, which is wrong for a subject seen from
-    the side.  Side: the visible surface of a body is convex towards the sensor; each
-    point's depth along e over its 24 nearest neighbours in the plane across e is fitted
-    with a quadratic ``s = c + b.x + x^T A x`` and the median of trace(A) votes: negative
-    (bulging towards +e) puts the sensor at +e.  The sensor goes 2.5 m out from the centroid.
+    the side.  Side: the visible surface of a body is convex towards the sensor; the depth
+    along e around each of ~300 strided points, over about ``neighbours`` points' worth of
+    area in the plane across e, is fitted with a quadratic ``s = c + b.x + x^T A x`` and
+    the median of trace(A) votes: negative (bulging towards +e) puts the sensor at +e.
+    The scale matters: at ~24 neighbours 2 cm of noise flipped 11 of 30 synthetic views,
+    at ~192 none (of 90, noise 0-2 cm).  The sensor goes 2.5 m out from the centroid.
+    ``probes``: how many points get a normal for the axis.  For a segmented person;
+    background walls (concave when seen from inside a room) mislead the side vote.
     """
     pts = np.asarray(pts, dtype=np.float64)
     c = pts.mean(axis=0) if centroid is None else np.asarray(centroid, dtype=np.float64)
     rel = pts - c
     if pts.shape[0] < 24:  # too few points for normals: the canonical sensor in front (-Y)
         return c + VIRTUAL_DISTANCE * np.array([0.0, -1.0, 0.0])
-    # Every point is a neighbour, but only ~400 evenly strided ones are fitted (speed).
-    probe = np.arange(0, pts.shape[0], max(1, pts.shape[0] // 400))
+    # Every point is a neighbour, but only ~``probes`` evenly strided ones get a normal.
+    probe = np.arange(0, pts.shape[0], max(1, pts.shape[0] // probes))
     _, nb = cKDTree(pts).query(pts[probe], k=12)
     local = pts[nb] - pts[nb].mean(axis=1, keepdims=True)
     _, vec = np.linalg.eigh(local.transpose(0, 2, 1) @ local)
@@ -213,11 +219,15 @@ def virtual_viewpoint(pts: np.ndarray, centroid: np.ndarray | None = None) -> np
     e, across = axes[:, 2], axes[:, :2]
     if e[np.argmax(np.abs(e))] < 0:
         e = -e
-    s = rel @ e
-    xy = rel @ across
-    _, nb = cKDTree(xy).query(xy[probe], k=24)
-    dx = xy[nb] - xy[probe, None, :]  # (M,k,2)
-    ds = s[nb] - s[probe, None]
+    # The fit's scale matters more than its sample count: fit on an evenly strided subset
+    # (<= 300 points) so ``neighbours`` of the full cloud's worth of area costs little.
+    sub = np.arange(0, pts.shape[0], max(1, pts.shape[0] // 300))
+    s = rel[sub] @ e
+    xy = rel[sub] @ across
+    k = int(min(max(8, neighbours * sub.shape[0] // pts.shape[0]), sub.shape[0]))
+    _, nb = cKDTree(xy).query(xy, k=k)
+    dx = xy[nb] - xy[:, None, :]  # (M,k,2)
+    ds = s[nb] - s[:, None]
     x, y = dx[..., 0], dx[..., 1]
     design = np.stack([x, y, x * x, x * y, y * y], axis=-1)  # (M,k,5)
     ata = design.transpose(0, 2, 1) @ design

@@ -177,11 +177,11 @@ def test_true_pose_beats_perturbations(kind, weight):
 
 def test_virtual_viewpoint_is_on_the_sensor_side():
     rng = np.random.default_rng(5)
-    for trial in range(6):
+    for trial in range(9):
         p = random_pose(rng)
         yaw = rng.uniform(0, 2 * np.pi)
         vp = np.array([2.5 * np.sin(yaw), -2.5 * np.cos(yaw), 1.2 + rng.normal(0, 0.3)])
-        pts = naive.render_model_cloud(p, S, vp, 1500, rng, noise=0.008 * (trial % 2))
+        pts = naive.render_model_cloud(p, S, vp, 1500, rng, noise=(0.0, 0.01, 0.02)[trial % 3])
         frame = cost.prepare_frame(pts, None)
         assert frame.viewpoints is None and frame.sensors.shape == (1, 3)
         toward = (frame.sensors[0] - frame.centroid) @ (vp - frame.centroid)
