@@ -23,6 +23,7 @@ pytest.importorskip("bpy", reason="the Blender tests need the bpy module (make s
 psutil = pytest.importorskip("psutil")
 
 from engine import io as eio  # noqa: E402
+from engine import wire  # noqa: E402
 
 pytestmark = pytest.mark.blender
 ROOT = Path(__file__).resolve().parents[1]
@@ -148,6 +149,7 @@ def test_blender_quitting_during_a_fit_leaves_no_engine(faults):
     assert faults["steps"][-1] == "quitting" and faults["returncode"] == 0
     assert len(faults["quit_tree"]) == 1 and "engine fit" in faults["quit_tree"][0]["cmd"]
     assert faults["quit_alive"] == [], f"left running {faults['quit_waited']:.1f} s after quit"
+    print(f"engine gone {faults['quit_waited']:.2f} s after Blender quit")
     recs = faults["quit_records"]
     frames = [r for r in recs if r["type"] == "frame"]
     assert 1 <= len(frames) < 600  # stopped, not finished
@@ -181,6 +183,11 @@ def test_blender_killed_during_a_fit_leaves_no_engine(clouds, tmp_path, ranks):
         _kill_tree(tree)
         proc.stdout.close()
     assert alive == [], f"still running {waited:.1f} s after Blender was killed: {alive}"
-    lines = (tmp_path / "hold.jsonl").read_text().splitlines()
-    last = json.loads(lines[-1])
-    assert last["type"] == "error" and "has gone" in last["message"]
+    print(f"{ranks} rank(s): engine gone {waited:.2f} s after Blender was killed")
+    with open(tmp_path / "hold.jsonl", encoding="utf-8") as fh:
+        recs = list(wire.read(fh))  # valid, whichever way the engine ended
+    assert recs[0]["type"] == "header" and recs[1]["type"] == "frame"
+    if ranks == 1:
+        assert recs[-1]["type"] == "error" and "has gone" in recs[-1]["message"]
+    # Under mpiexec the launcher may go first (its stderr pipe broke with Blender), and it
+    # kills the ranks before rank 0 writes its error record: no orphan either way.
