@@ -191,7 +191,7 @@ class ParticleStreams:
 
     MAX_ATTEMPTS = 64
 
-    def __init__(self, seed: int, pid: np.ndarray, dim: int = 24, block: int = 40):
+    def __init__(self, seed: int, pid: np.ndarray, dim: int = 24, block: int = 32):
         self.pid = np.asarray(pid, dtype=np.int64)
         self.gens = [
             np.random.Generator(np.random.PCG64(np.random.SeedSequence(
@@ -211,15 +211,18 @@ class ParticleStreams:
         for g, base in zip(self.gens, self._base):
             g.bit_generator.state = base
             g.bit_generator.advance(jump)
-        self._init = self._draw(init_rows)
+        # One draw per particle for the phase initialisations and the first PSO block.
+        buf = self._draw(init_rows + 2 * self.block)
+        self._init = buf[:, :init_rows]
         self._ti = 0
-        self._pso = self._draw(2 * self.block).reshape(len(self.gens), self.block, 2, self.dim)
+        self._pso = buf[:, init_rows:].reshape(len(self.gens), self.block, 2, self.dim)
         self._tp = 0
 
     def _draw(self, rows: int) -> np.ndarray:
-        if not self.gens:
-            return np.empty((0, rows, self.dim))
-        return np.stack([g.random((rows, self.dim)) for g in self.gens])
+        buf = np.empty((len(self.gens), rows, self.dim))
+        for g, row in zip(self.gens, buf):
+            g.random(out=row)
+        return buf
 
     def uniform(self) -> np.ndarray:
         """The next (P, D) uniform [0, 1) row, one from each particle's stream."""

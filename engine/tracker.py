@@ -295,29 +295,40 @@ class Tracker:
         f, _, x = self.comm.global_best(f, pid, x, self.s.particles)
         return f, np.array(x, dtype=np.float64)
 
-    def _yaw_prior(self) -> float | None:
-        if self.viewpoints is None or len(self.viewpoints) == 0:
-            return None
-        d = self.viewpoints.mean(axis=0) - np.asarray(self._fd.centroid, np.float64)
+    def _yaw_prior(self) -> tuple[float | None, bool]:
+        """(yaw facing the sensor, whether the sensor is known).
+
+        Without known sensors, the cost's virtual viewpoint (engine.cost: the side the
+        one-sided surface bulges towards) gives a guess, which may be the wrong side."""
+        known = self.viewpoints is not None and len(self.viewpoints) > 0
+        views = self.viewpoints if known else getattr(self._fd, "sensors", None)
+        if views is None or len(views) == 0:
+            return None, False
+        d = np.asarray(views, np.float64).mean(axis=0) - np.asarray(self._fd.centroid,
+                                                                    np.float64)
         if math.hypot(d[0], d[1]) < 1e-6:
-            return None
-        return yaw_facing(d)
+            return None, False
+        return yaw_facing(d), known
 
     def _bootstrap(self, bounds: Bounds, attempt0: int) -> tuple[np.ndarray, float, list]:
-        prior = self._yaw_prior()
+        prior, known = self._yaw_prior()
         c = np.asarray(self._fd.centroid, np.float64)
         best_x, best_f, logs = None, np.inf, []
         for a in range(self.s.starts):
             b = Bounds(bounds.lo.copy(), bounds.hi.copy(), vmax_frac=self.s.pso.vmax_frac)
             centre = model.CANONICAL.copy()
             centre[:3] = np.clip([c[0], c[1], c[2] - 0.3], b.lo[:3], b.hi[:3])
-            if prior is not None:
+            if known:
                 # Faces the sensor: yaw kept within the window around the prior.
                 yaw = prior + (0.0, 25.0, -25.0, 50.0, -50.0, 12.0, -12.0, 37.0)[a]
                 b.lo[YAW] = max(model.LO[YAW], prior - self.s.yaw_window)
                 b.hi[YAW] = min(model.HI[YAW], prior + self.s.yaw_window)
             else:
-                yaw = -180.0 + 360.0 * (a + 0.5) / self.s.starts
+                # Unknown sensor: the guess, its back side, then the rest of the circle;
+                # full yaw range, the cost picks (a one-sided cloud fits both ways).
+                yaw = (0.0 if prior is None else prior) + \
+                    (0.0, 180.0, 90.0, -90.0, 45.0, -135.0, 135.0, -45.0)[a]
+                yaw = (yaw + 180.0) % 360.0 - 180.0
             b.vmax = self.s.pso.vmax_frac * (b.hi - b.lo)
             centre[YAW] = np.clip(yaw, b.lo[YAW], b.hi[YAW])
             self.streams.start(self._index, attempt0 + a)
