@@ -14,14 +14,21 @@
     ``| |p-a| + |p-b| - sqrt(L^2 + 4 r^2) | / 2`` (without the offset, truncation would cut
     every point of a long limb).
 
-* model -> data (ours; the paper's cost only pulls the model towards the data):
-  ``samples_per_limb`` points on each limb's side (cylinder, or the spheroid for
-  ``endpoints``) (a golden-angle spiral, fixed) are
-  checked against a per-view depth buffer of the cloud.  A sample that faces a sensor and
-  lies in front of the data (free space), or projects onto an empty pixel, pays up to
-  ``tau``; a sample behind the data (occluded, or inside the body) pays nothing.  The term
-  is the mean over limbs x samples x views (samples facing away count as 0), so it lies in
+* model -> data (ours; the paper's cost only pulls the model towards the data): a fixed
+  golden-angle spiral of ``samples_per_limb`` points on each limb's side (the cylinder, or
+  the spheroid for ``endpoints``) is checked against a per-view depth buffer of the cloud
+  (built once per frame in ``prepare_frame``: a pinhole at the sensor looking at the
+  centroid, pixels of twice the cloud's median point spacing, empty pixels filled from
+  their 3x3 neighbours).  A sample that faces a sensor (radial normal . (sensor - sample)
+  > 0) pays ``clip(z_buffer - z_sample, 0, tau)`` if its pixel holds data, ``tau`` if the
+  pixel is empty or outside the image, so a sample in free space in front of the data
+  pays, and one behind the data (occluded, or inside the body, which the data->model term
+  already punishes) pays nothing.  We chose this one-sided rule over
+  ``min(|z_buffer - z_sample|, tau)``: a limb occluded by another (an arm in front of the
+  trunk) would otherwise pay for the trunk samples just behind the arm.  The term is the
+  mean over limbs x samples x views (samples facing away count as 0), so it lies in
   ``[0, tau]`` like the data term; a limb in free space costs about ``tau / 2`` per sample.
+  Every limb has the same number of samples (forearms weigh as much as the trunk).
 
 Sensors: ``FrameData.viewpoints`` (C,3) are the sensor positions.  Without them a virtual
 viewpoint is used (:func:`virtual_viewpoint`): 2.5 m out from the centroid along the
@@ -32,11 +39,21 @@ costs a few ms per frame: a tracker with a static unknown sensor can compute it 
 (``virtual_viewpoint(points)``) and pass it as ``viewpoints`` afterwards.
 
 Cost scale: both terms are in metres, each in [0, tau]; a perfect fit of clean data is
-~0, noise of sigma adds ~0.8 sigma to the data term.
+~0 (the model->data term of the true pose on its own rendered surface is < 0.002 tau),
+noise of sigma adds ~0.8 sigma to the data term.  Twists about the axis of the neck and
+head (clavicle_ry, neck_ry) are invisible to either term (axially symmetric limbs with a
+coaxial child).
+
+Speed (bench/bench_kernels.py): the whole ``evaluate`` is one numba call, parallel over
+particles: FK, the data->model term (limbs outside, points inside, float32 x/y/z arrays,
+vectorised) and the model->data term.  Its cost is linear in the number of points, so
+``max_points`` is the knob.
 """
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,11 +90,15 @@ class CostSettings:
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"cost kind must be one of {sorted(KINDS)}; got {self.kind!r}")
-        if not (np.isfinite(self.tau) and self.tau > 0):
+        def real(v: object) -> bool:
+            return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+        if not (real(self.tau) and self.tau > 0):
             raise ValueError(f"tau must be a positive number of metres; got {self.tau!r}")
-        if not (np.isfinite(self.model_weight) and self.model_weight >= 0):
+        if not (real(self.model_weight) and self.model_weight >= 0):
             raise ValueError(f"model_weight must be >= 0; got {self.model_weight!r}")
-        if int(self.samples_per_limb) != self.samples_per_limb or self.samples_per_limb < 1:
+        if not (isinstance(self.samples_per_limb, numbers.Integral)
+                and not isinstance(self.samples_per_limb, bool) and self.samples_per_limb >= 1):
             raise ValueError(f"samples_per_limb must be a positive integer; got {self.samples_per_limb!r}")
 
 

@@ -244,6 +244,14 @@ def test_bad_arguments_rejected(scene):
         cost.CostSettings(kind="sphere")
     with pytest.raises(ValueError, match="tau"):
         cost.CostSettings(tau=0.0)
+    with pytest.raises(ValueError, match="tau"):
+        cost.CostSettings(tau="0.1")
+    with pytest.raises(ValueError, match="model_weight"):
+        cost.CostSettings(model_weight=-1.0)
+    with pytest.raises(ValueError, match="samples_per_limb"):
+        cost.CostSettings(samples_per_limb=2.5)
+    with pytest.raises(ValueError, match="FrameData"):
+        cost.evaluate(model.CANONICAL, S, "frame")
     a = np.zeros((2, 9, 3), np.float32)
     x = np.zeros(5, np.float32)
     r = np.full(9, 0.05, np.float32)
