@@ -363,3 +363,21 @@ def test_the_addon_client_names_a_rank_that_died_under_mpi(long_seq, tmp_path):
     assert [r["frame"] for r in recs if r["type"] == "frame"] == [0, 1, 2]
     msg = run.error_message()
     assert msg.startswith("engine exited with status 3 (under mpiexec:"), msg
+
+
+def test_the_addon_client_does_not_mistake_a_progress_line_for_the_error(long_seq, tmp_path):
+    """A serial engine vanishing after progress lines: the status, not the last progress."""
+    from hpso_addon import client
+
+    out = tmp_path / "client.jsonl"
+    opts = [a for a in FAST if a != "--quiet"]  # progress lines on stderr
+    cmd = client.engine_command(sys.executable, long_seq, out,
+                                client.FitOptions(extra=opts, parent_watch=True))
+    run = client.EngineRun(cmd, out, env=client.engine_env(_env(HPSO_FAULT="0:40:exit"))).start()
+    try:
+        assert run.wait(TIMEOUT)
+    finally:
+        run.cancel()
+    assert "fit: " in run.stderr_text  # it did print progress
+    assert run.error_message() == "engine exited with status 3"
+    assert len([r for r in run.poll() if r["type"] == "frame"]) == 40
