@@ -39,8 +39,9 @@ costs a few ms per frame: a tracker with a static unknown sensor can compute it 
 (``virtual_viewpoint(points)``) and pass it as ``viewpoints`` afterwards.
 
 Cost scale: both terms are in metres, each in [0, tau]; a perfect fit of clean data is
-~0 (the model->data term of the true pose on its own rendered surface is < 0.002 tau),
-noise of sigma adds ~0.8 sigma to the data term.  Twists about the axis of the neck and
+~0 (the model->data term of the true pose on its own rendered surface: median 0.006 tau,
+at most 0.015 tau over 12 poses with the sensor known; up to 0.05 tau with the virtual
+one), noise of sigma adds ~0.8 sigma to the data term (0.0077 at 1 cm).  Twists about the axis of the neck and
 head (clavicle_ry, neck_ry) are invisible to either term (axially symmetric limbs with a
 coaxial child).
 
