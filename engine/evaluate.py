@@ -245,6 +245,9 @@ def _add_report(sub) -> None:
                    help="a smoke-test version (5 frames per file): --frames 0:60 --stride 12 "
                    "unless given; two-sensor runs on the first file only; noise levels "
                    "0, 1, 4 only")
+    p.add_argument("--focus", metavar="NAME",
+                   help="file (name or part of it) for Table 3, Figure 6 and the sweeps; "
+                   "also the one given two-sensor runs by --quick (default: the first)")
     p.add_argument("--skip-extras", action="store_true",
                    help="only the accuracy table (no Table 3, Figure 6, sweeps)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per fit")

@@ -290,6 +290,13 @@ def main(args) -> int:
     files = sorted(folder.rglob("*.bvh"))
     if not files:
         raise InputError(str(folder), "holds no .bvh files")
+    focus = files[0]
+    if getattr(args, "focus", None):
+        hits = [f for f in files if args.focus in f.name]
+        if not hits:
+            raise InputError("--focus", f"no file under {folder} matches {args.focus!r}")
+        focus = hits[0]
+        files = [focus] + [f for f in files if f != focus]
     if args.quick:
         args.frames = args.frames or "0:60"
         args.stride = args.stride if args.stride != 1 else 12
@@ -307,7 +314,7 @@ def main(args) -> int:
             results.append(runner.run(f, f"{name}-{sensors}s", faults[name], sensors,
                                       args.particles))
     extras: dict = {}
-    first = files[0]
+    first = focus
     if not args.skip_extras:
         print(f"Table 3 and sweeps on {first.name}", flush=True)
         table3 = [runner.run(first, "noisy-1s" if p == args.particles else f"noisy-1s-p{p}",

@@ -139,7 +139,9 @@ def test_report_plumbing_with_a_standin_fitter(tmp_path):
     script = tmp_path / "standin_fit.py"
     script.write_text(STANDIN)
     out = tmp_path / "report"
+    assert evaluate.main(["report", str(folder), "--out", str(out), "--focus", "nope"]) == 1
     rc = evaluate.main(["report", str(folder), "--out", str(out), "--skip-extras",
+                        "--focus", "human",
                         "--points", "300", "--fit-command", json.dumps([sys.executable,
                                                                         str(script)])])
     assert rc == 0
