@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", "-o", required=True, metavar="OUT.jsonl",
                    help="output JSON Lines ('-' for stdout)")
     p.add_argument("--subject", metavar="SUBJECT.json", help="limb lengths and radii (metres)")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="without --subject, fit with the default lengths instead of "
+                   "calibrating the subject from the recording first")
     p.add_argument("--particles", type=int, default=100, help="swarm size (default 100)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--cost", choices=("cylinder", "endpoints"), default="cylinder",
@@ -261,7 +264,7 @@ def header_record(args, seq, subject, settings, n_frames, comm) -> dict:
         "settings": dict(settings.to_json(), threads=args.threads, ranks=comm.size,
                          chunks=args.chunks, frames=args.frames,
                          init=args.init, scale=args.scale),
-        "subject_source": args.subject or "default",
+        "subject_source": getattr(args, "subject_source", None) or args.subject or "default",
     }
 
 
@@ -360,6 +363,8 @@ def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
 
     seq = io.open_sequence(args.input, scale=args.scale)
     todo = select(seq, frames, seq.source)
+    if not args.subject and not args.no_calibrate:
+        subject = calibrated_subject(args, seq, todo, comm)
     from .cost import CostSettings
 
     settings = dataclasses.replace(settings, cost=CostSettings(**cost_kw))
@@ -388,6 +393,30 @@ def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
     if comm.rank == 0:
         wire.write(out, end)
     return 0
+
+
+def calibrated_subject(args, seq, todo: list[int], comm) -> model.Subject:
+    """Without --subject: the subject estimated from the first seconds of the selected
+    frames (``engine.calibrate``), on rank 0 and shared; ``--no-calibrate`` skips it."""
+    from . import calibrate
+
+    data = None
+    if comm.rank == 0:
+        print("fit: no --subject given: calibrating the subject from the recording first "
+              "(--no-calibrate for the default lengths)", file=sys.stderr, flush=True)
+        nums = seq.frames[todo]
+        n = max(1, int(round(calibrate.CalibrationSettings().seconds * (seq.fps or 30.0))))
+        vp = [parse_viewpoint(args.viewpoint)] if args.viewpoint else None
+        res = calibrate.calibrate(
+            seq, frames=(int(nums[0]), int(nums[min(n, len(nums)) - 1]) + 1), viewpoints=vp,
+            seed=args.seed, report=(lambda line: None) if args.quiet else
+            (lambda line: print(line, file=sys.stderr, flush=True)))
+        if not args.quiet:
+            print(res.table(), file=sys.stderr, flush=True)
+        data = res.to_json()
+    data = comm.bcast(data)
+    args.subject_source = data["source"]
+    return model.Subject.from_mapping(data, "calibration")
 
 
 def _open_output(args, comm, out_holder: list) -> IO[str] | None:
@@ -489,6 +518,10 @@ def fit_frames(seq, todo: list[int], tracker: Tracker, comm: SerialComm,
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    # numba's OpenMP threads spin while they wait by default; on a machine shared with
+    # Blender or other ranks that made the 2-thread fit 3x slower than 1 thread
+    # (measured: 159 vs 47 ms/frame under load).  Must be set before OpenMP starts.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     comm: SerialComm = SerialComm()
     out_holder: list = [None, time.perf_counter()]
     code = 0
