@@ -82,7 +82,9 @@ def _fcurves(obj: bpy.types.Object):
     legacy = getattr(action, "fcurves", None)
     if legacy is not None and len(legacy):
         return list(legacy)
-    slot = obj.animation_data.action_slot
+    # AnimData.action_slot is Blender 4.4+; on 4.2/4.3 an action with no F-curves left
+    # (every key deleted) ends here and has no slots either.
+    slot = getattr(obj.animation_data, "action_slot", None)
     out = []
     for layer in getattr(action, "layers", ()):
         for strip in layer.strips:
