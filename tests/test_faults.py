@@ -26,8 +26,9 @@ from engine import io as eio
 ROOT = Path(__file__).resolve().parents[1]
 WAVE = ROOT / "sample_scenes" / "wave" / "cloud.npz"
 MPIEXEC = Path(sys.executable).with_name("mpiexec")
+# The wave's own subject: no calibration pass before the fit (it is not what is tested).
 FAST = ["--particles", "10", "--max-iter", "4", "--starts", "1", "--local-search", "0",
-        "--threads", "1", "--quiet"]
+        "--threads", "1", "--quiet", "--subject", str(WAVE.with_name("subject.json"))]
 TIMEOUT = 60  # no case may hang: each run is bounded
 
 
@@ -352,7 +353,7 @@ def test_the_addon_client_names_a_rank_that_died_under_mpi(long_seq, tmp_path):
     out = tmp_path / "client_mpi.jsonl"
     cmd = client.engine_command(sys.executable, long_seq, out,
                                 client.FitOptions(particles=10, threads=1, parent_watch=True,
-                                                  extra=FAST[2:8]),
+                                                  subject=FAST[-1], extra=FAST[2:8]),
                                 ranks=2, mpiexec=str(MPIEXEC))
     run = client.EngineRun(cmd, out, env=client.engine_env(_env(HPSO_FAULT="1:3:exit"))).start()
     try:
