@@ -161,7 +161,21 @@ def _plots():
     return plt
 
 
-def _iteration_curves(where: Path, particles: int, seed: int, flat: bool) -> dict:
+def _fit_settings(where: Path, particles: int, seed: int, flat: bool, extra: list[str]):
+    """The FitSettings the fit CLI would use for these options (its own parser)."""
+    import dataclasses
+
+    from . import cli
+    from .cost import CostSettings
+
+    argv = [str(where / "cloud.npz"), "--output", str(where / "unused.jsonl"),
+            "--particles", str(particles), "--seed", str(seed)] + (["--flat"] if flat else [])
+    settings, cost_kw = cli.settings_from(cli.build_parser().parse_args(argv + list(extra)))
+    return dataclasses.replace(settings, cost=CostSettings(**cost_kw))
+
+
+def _iteration_curves(where: Path, particles: int, seed: int, flat: bool,
+                      extra: list[str] = ()) -> dict:
     """Best cost at every iteration of the first frame, via the tracker's API."""
     from . import hierarchy, io, model, tracker
 
@@ -181,9 +195,8 @@ def _iteration_curves(where: Path, particles: int, seed: int, flat: bool) -> dic
     original = tracker.PhaseMonitor
     tracker.PhaseMonitor = Recording
     try:
-        tr = tracker.Tracker(subject, tracker.FitSettings(particles=particles, seed=seed,
-                                                          flat=flat),
-                             viewpoints=seq.viewpoints)
+        settings = _fit_settings(where, particles, seed, flat, extra)
+        tr = tracker.Tracker(subject, settings, viewpoints=seq.viewpoints)
         res = tr.fit(frame.points, 0)
     finally:
         tracker.PhaseMonitor = original
@@ -330,14 +343,23 @@ def main(args) -> int:
         try:
             curves = {
                 "hierarchical": _iteration_curves(out / "runs" / first.stem / "noisy-1s",
-                                                  args.particles, args.seed, False),
+                                                  args.particles, args.seed, False,
+                                                  args.fit_arg),
                 "flat": _iteration_curves(out / "runs" / first.stem / "noisy-1s",
-                                          args.particles, args.seed, True),
+                                          args.particles, args.seed, True, args.fit_arg),
             }
             from .score import load_truth
 
             truth0 = load_truth(out / "runs" / first.stem / "noisy-1s" / "truth.npz").joints[0]
             extras["figure6_rows"] = _figure6(curves, truth0, out / "figure6.png")
+
+            def runs(phases):
+                return [(p["phase"], p["iterations"]) for p in phases or []
+                        if p.get("phase") != "local"]
+
+            for row, r in zip(extras["figure6_rows"], (hier, flat)):
+                same = runs(r.get("phases")) == runs(curves[row[0]]["phases"])
+                row.append("identical" if same else "differs")
         except Exception as exc:   # the tracker API moved: say so in the report
             extras["figure6_error"] = f"{type(exc).__name__}: {exc}"
         extras["hier"] = hier
@@ -411,12 +433,16 @@ def write_report(args, out: Path, files, results, extras, wall: float) -> None:
         lines += ["## Figure 6: hierarchical against flat", ""]
         if "figure6_rows" in extras:
             lines += ["Best cost against iteration on the bootstrap frame, recorded through the "
-                      "tracker's API on the same cloud and settings (every start drawn; the best "
-                      "one bold, its phase changes dotted).", "",
+                      "tracker's API on the same cloud with the fit CLI's own settings for the "
+                      "same options (every start drawn; the best one bold, its phase changes "
+                      "dotted). The search is seeded, so this re-run should repeat the "
+                      "subprocess fit's first frame: the last column compares its phase "
+                      "iteration counts with the JSONL record.", "",
                       "![Figure 6](figure6.png)", "",
                       _md_table(["search", "starts", "refinement runs", "iterations",
                                  "best start's cost",
-                                 "frame-0 mean joint error mm", "seconds"],
+                                 "frame-0 mean joint error mm", "seconds",
+                                 "phase iterations vs the JSONL fit"],
                                 extras["figure6_rows"]), ""]
         else:
             lines += [f"Per-iteration curves unavailable ({extras.get('figure6_error')}); "
