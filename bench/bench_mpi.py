@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['bootstrap_s']:7.2f} {r['swarm_iterations'] / r['frames']:8.1f} "
                       f"{comm:>22} {byt:>9}", flush=True)
     (out / "bench_mpi.json").write_text(json.dumps(rows, indent=2) + "\n")
-    print("per iteration a rank sends: MINLOC pair 16 B (+ pickle framing), the owner "
+    print("per iteration a rank sends: MINLOC (double, int) pair 16 B, the owner "
           "192 B (24 float64) to each other rank, rank 0 a 1-byte decision; per frame "
           "rank 0 sends 12 B/point to each other rank")
     print(f"results: {out / 'bench_mpi.json'}")

@@ -23,6 +23,15 @@ Under ``mpiexec -n P`` the same command splits the swarm over P ranks (rank 0 re
 writes; see ``engine.comm``); ``--chunks K`` instead fits K stretches of the sequence in
 parallel (``engine.chunks``).  ``--threads N`` sets numba's threads per process.
 
+Records (engine.wire): a ``header`` (dofs, limits, joints, limbs, the lengths and radii
+used, every setting), one ``frame`` per fitted frame, flushed as it is done (``mode``
+"bootstrap" | "track" | "recover"; ``phases`` lists what ran: ``phase`` 1-5 the paper's
+phases, 0 the flat phase, -1 a re-exploration of one dof group (``recover``/``refine``
+names it), "local" the local search; ``start`` numbers a bootstrap's independent runs),
+``skip`` for a frame that cannot be fitted (unreadable, all NaN, fewer than 30 points)
+with its reason, and ``end`` (counts, wall seconds, swarm iterations, and under MPI every
+rank's communication seconds and bytes sent).
+
 Every failure is one line on stderr naming the file (and frame) and a non-zero exit;
 lines already written to OUT stay valid (an ``error`` record is appended when possible).
 """
