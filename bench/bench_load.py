@@ -84,6 +84,7 @@ def _rates(stamps: list[float]) -> dict:
         "first_1000_fps": k / (stamps[k] - stamps[0]),
         "last_1000_fps": k / (stamps[n] - stamps[n - k]),
         "overall_fps": n / (stamps[n] - stamps[0]),
+        "block_fps": [k / (stamps[min(a + k, n)] - stamps[a]) for a in range(0, n - k + 1, k)],
     }
 
 
@@ -175,6 +176,7 @@ def run_fit(seq_path: Path, work: Path, threads: int) -> dict:
     sampled = 0.0
     stamps: list[float] = []
     seconds: list[float] = []
+    iters: list[int] = []
     kinds: dict[str, int] = {}
     pos = 0
     pending = ""
@@ -199,6 +201,7 @@ def run_fit(seq_path: Path, work: Path, threads: int) -> dict:
                     stamps.append(now)
                 if rec["type"] == "frame":
                     seconds.append(rec["seconds"])
+                    iters.append(rec["iterations"])
         if done:
             break
         time.sleep(0.05)
@@ -214,6 +217,13 @@ def run_fit(seq_path: Path, work: Path, threads: int) -> dict:
         k = 1000
         res["fit_only_first_1000_fps"] = k / sum(seconds[:k])
         res["fit_only_last_1000_fps"] = k / sum(seconds[-k:])
+        # Per block of 1000: frames/s from the records' seconds, iterations per frame and
+        # ms per iteration, to tell a trend with sequence length from machine load.
+        res["blocks"] = [
+            {"fps": len(sb) / sum(sb), "iterations": sum(ib) / len(ib),
+             "ms_per_iteration": 1e3 * sum(sb) / max(1, sum(ib))}
+            for sb, ib in ((seconds[a:a + k], iters[a:a + k]) for a in range(0, len(seconds), k))
+        ]
     return res
 
 
@@ -256,7 +266,8 @@ def main() -> None:
               f"{lazy['rss_after_open_mb']:.0f} MB, peak {lazy['peak_rss_mb']:.0f} MB; "
               f"tracemalloc peak while iterating {lazy['tracemalloc_peak_mb']:.2f} MB")
         print(f"  frames/s: first 1000 {lazy['first_1000_fps']:.0f}, last 1000 "
-              f"{lazy['last_1000_fps']:.0f}, overall {lazy['overall_fps']:.0f}")
+              f"{lazy['last_1000_fps']:.0f}, overall {lazy['overall_fps']:.0f}; per 1000: "
+              + " ".join(f"{r:.0f}" for r in lazy["block_fps"]))
         naive = run_child("naive", str(seq))
         print(f"naive np.load for contrast: RSS after imports {naive['rss_after_imports_mb']:.0f}"
               f" MB, peak {naive['peak_rss_mb']:.0f} MB; frames/s overall "
@@ -290,6 +301,10 @@ def main() -> None:
                 print(f"  frames/s by the records' own seconds: first 1000 "
                       f"{f['fit_only_first_1000_fps']:.1f}, last 1000 "
                       f"{f['fit_only_last_1000_fps']:.1f}")
+            for n, blk in enumerate(f.get("blocks", [])):
+                print(f"    frames {n * 1000:5d}-{n * 1000 + 999:5d}: {blk['fps']:5.1f} frames/s, "
+                      f"{blk['iterations']:.1f} iterations/frame, "
+                      f"{blk['ms_per_iteration']:.2f} ms/iteration")
             if f["returncode"] != 0:
                 print("  stderr:", *f["stderr_tail"], sep="\n    ")
     finally:
