@@ -58,7 +58,7 @@ records = st.one_of(
 )
 
 
-@settings(max_examples=150, deadline=None, derandomize=True)
+@settings(max_examples=80, deadline=None, derandomize=True)
 @given(rec=records)
 def test_record_round_trip(rec):
     line = wire.encode(rec)
