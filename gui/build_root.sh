@@ -18,7 +18,16 @@ PACKAGES=(
 # shellcheck source=gui/root_mounts.sh
 . "$HERE/root_mounts.sh"
 
-log() { echo "gui-root: $*" >&2; }
+log() { echo "gui-root [$(date +%T)]: $*" >&2; }
+BUILD_LOG=$ROOT.build.log
+# The package managers' chatter goes to BUILD_LOG; on failure its end is shown.
+quiet() {
+    if ! "$@" >>"$BUILD_LOG" 2>&1; then
+        log "failed: $* (last lines of $BUILD_LOG:)"
+        tail -n 40 "$BUILD_LOG" >&2
+        return 1
+    fi
+}
 
 if [ "$(id -u)" != 0 ]; then
     log "must run as root (debootstrap, chroot and mount need it)"; exit 1
@@ -47,31 +56,35 @@ if [ -e "$STAMP" ]; then
 fi
 
 trap 'unmount_root "$ROOT"' EXIT
+mkdir -p "$(dirname "$ROOT")"
+: >"$BUILD_LOG"
+log "building $ROOT (details in $BUILD_LOG)"
 unmount_root "$ROOT"   # leftovers of an interrupted earlier run
 assert_unmounted "$ROOT"
 
 if [ ! -e "$ROOT/.hpso-debootstrap-done" ]; then
     if ! command -v debootstrap >/dev/null; then
         log "installing debootstrap on the host"
-        apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap
+        quiet apt-get update -q
+        quiet env DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap
     fi
     log "debootstrap $SUITE from $MIRROR into $ROOT"
     # A half-built root from a killed run is discarded; --one-file-system so a mount we failed to
     # notice can never be followed into the host.
     rm -rf --one-file-system "$ROOT"
-    debootstrap --variant=minbase "$SUITE" "$ROOT" "$MIRROR"
+    quiet debootstrap --variant=minbase "$SUITE" "$ROOT" "$MIRROR"
     touch "$ROOT/.hpso-debootstrap-done"
 fi
 
 mount_root "$ROOT"
 log "installing ${PACKAGES[*]}"
-in_root "$ROOT" DEBIAN_FRONTEND=noninteractive apt-get update -q
-in_root "$ROOT" DEBIAN_FRONTEND=noninteractive \
+quiet in_root "$ROOT" DEBIAN_FRONTEND=noninteractive apt-get update -q
+quiet in_root "$ROOT" DEBIAN_FRONTEND=noninteractive \
     apt-get install -y -q --no-install-recommends "${PACKAGES[@]}"
-in_root "$ROOT" apt-get clean
+quiet in_root "$ROOT" apt-get clean
 
 log "engine venv $ENGINE_VENV"
-in_root "$ROOT" python3 -m venv "$ENGINE_VENV"
+quiet in_root "$ROOT" python3 -m venv "$ENGINE_VENV"
 cp "$HERE/requirements-engine.txt" "$ROOT$ENGINE_VENV/requirements.txt"
 # The wheels are fetched by the HOST's pip for the root's Python (3.13, manylinux x86_64) and
 # installed offline: the host's pip is already set up for this network, while Python 3.13's
@@ -79,12 +92,12 @@ cp "$HERE/requirements-engine.txt" "$ROOT$ENGINE_VENV/requirements.txt"
 WHEELS=$ROOT$ENGINE_VENV/wheels
 mkdir -p "$WHEELS"
 HOST_PY=${HOST_PYTHON:-python3}
-"$HOST_PY" -m pip download -q --no-deps --only-binary=:all: --dest "$WHEELS" \
+quiet "$HOST_PY" -m pip download -q --no-deps --only-binary=:all: --dest "$WHEELS" \
     --python-version 3.13 --implementation cp --abi cp313 --abi abi3 --abi none \
     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
     --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform any \
     -r "$HERE/requirements-engine.txt"
-in_root "$ROOT" PIP_CONFIG_FILE=/dev/null "$ENGINE_VENV/bin/python" -m pip install -q \
+quiet in_root "$ROOT" PIP_CONFIG_FILE=/dev/null "$ENGINE_VENV/bin/python" -m pip install -q \
     --disable-pip-version-check --no-index --find-links "$ENGINE_VENV/wheels" \
     -r "$ENGINE_VENV/requirements.txt"
 in_root "$ROOT" "$ENGINE_VENV/bin/python" -c \

@@ -93,6 +93,12 @@ def main(out: Path) -> int:
     if fit2:
         check_fit2(ok, out, res, fit2)
     check_screens(ok, out, res)
+    check_cancel_drawn(ok, out)
+    log = out / "blender.log"
+    text = log.read_text(errors="replace") if log.exists() else ""
+    errors = [ln for ln in text.splitlines() if re.match(r"\w*(Error|Exception)\b.*:", ln)]
+    ok("Traceback" not in text, "no Python traceback in Blender's log (panel draws, timers)",
+       "; ".join(dict.fromkeys(errors))[:300] or f"{len(text.splitlines())} lines read")
     left = (out / "leftover_after_quit.txt")
     text = left.read_text().strip() if left.exists() else "<not checked>"
     ok(text == "", "no engine process left after Blender quit", text or "none")
@@ -128,6 +134,9 @@ def check_fit1(ok: Checks, out: Path, res: dict, fit1: dict) -> None:
        f"still running: {after['modal_operators']}")
     ok(not after["engine_processes"], "no engine process left after Esc",
        json.dumps(after["engine_processes"])[:300])
+    status = str(after["settings"].get("status", ""))
+    ok("cancel" in status and "fail" not in status, "the panel says the fit was cancelled",
+       repr(status))
     kept = after["keys_right_after"]
     ok(esc["keys"] <= kept == after["keys_2s_later"] and 0 < kept < total,
        "the keys stay after Esc (and the fit really stopped early)",
@@ -147,15 +156,17 @@ def check_fit2(ok: Checks, out: Path, res: dict, fit2: dict) -> None:
     ok(sum(b > a for a, b in zip(counts, counts[1:])) >= 1, "fit 2 also streams its keys",
        compress(counts))
     after = res["after_fit2"]
-    ok(not after["modal_operators"] and not after["engine_processes"],
-       "fit 2 finished: operator ended, engine exited",
-       f"status {after['settings'].get('status')!r}")
+    status = str(after["settings"].get("status", ""))
+    ok(not after["modal_operators"] and not after["engine_processes"]
+       and status.startswith("done") and "fail" not in status,
+       "fit 2 finished: operator ended, engine exited, the panel says done",
+       f"status {status!r}")
     jsonl = out / "fit2_engine.jsonl"
     if not ok(jsonl.exists(), "fit 2's engine output captured", str(jsonl)):
         return
     records = read_jsonl(jsonl)
     frames = {str(r["frame"]): r for r in records if r.get("type") == "frame"}
-    ok(records and records[-1].get("type") == "end" or len(frames) == total,
+    ok(bool(records) and records[-1].get("type") == "end" and len(frames) == total,
        "the engine ran to the end", f"{len(frames)} frame records of {total}")
     joints = res.get("joints", {})
     ok(set(joints) == set(frames), "every engine frame is keyed, nothing else",
@@ -214,6 +225,14 @@ def check_screens(ok: Checks, out: Path, res: dict) -> None:
             line = next((ln.strip() for ln in text.splitlines() if PROGRESS.search(ln)), "")
             ok(bool(good), f"{name}: progress drawn in {where}",
                f"OCR {line!r}; {keys} frames keyed when grabbed, of {total}")
+
+
+def check_cancel_drawn(ok: Checks, out: Path) -> None:
+    f = out / "03_cancelled.sidebar.ocr.txt"
+    text = f.read_text(errors="replace") if f.exists() else ""
+    line = next((ln.strip() for ln in text.splitlines() if "cancel" in ln.lower()
+                 and "esc to cancel" not in ln.lower() and "cancel fit" not in ln.lower()), "")
+    ok(bool(line), "03_cancelled: the panel shows the fit was cancelled (OCR)", repr(line))
 
 
 def compress(counts: list[int]) -> str:

@@ -332,6 +332,19 @@ def script():
     }
     RESULT["joints"] = evaluated_joints(armature())
     RESULT["frame_range"] = [bpy.context.scene.frame_start, bpy.context.scene.frame_end]
+
+    # A user deletes every key (the action stays assigned, now empty): the panel, which lists
+    # the keyed frames' errors, must still draw.  check.py reads blender.log for tracebacks.
+    action = armature().animation_data.action
+    legacy = getattr(action, "fcurves", None)
+    if legacy is not None:
+        for fc in list(legacy):
+            legacy.remove(fc)
+    print("gui-driver: MARK all keys deleted", flush=True)
+    for _ in range(3):
+        view3d()[1].tag_redraw()
+        yield 0.5
+    step("keys_deleted", keys=len(keyed_frames(armature())))
     for p in SHOTS:
         p.wait(timeout=60)
     RESULT["screenshot_rc"] = [p.returncode for p in SHOTS]

@@ -71,18 +71,23 @@ for png in "$OUT"/*.png; do
     [ -e "$png" ] || continue
     base=${png%.png}
     convert "$png" -format '%[fx:standard_deviation]' info: >"$base.stddev" 2>/dev/null || true
-    case $base in *running*|*before_esc*) ;; *) continue ;; esac  # only these are judged
+    case $base in *running*|*before_esc*|*cancelled*) ;; *) continue ;; esac  # the judged ones
     [ -e "$base.crops" ] || continue
     while read -r label geom; do
-        # Tesseract's page segmentation misses lines of a UI now and then, differently per mode:
-        # read each rectangle in three modes and keep all the text.
+        # Light text on Blender's dark theme: enlarge and invert; the white-on-blue of a progress
+        # bar reads only after a threshold, which in turn loses the status bar's grey text. Page
+        # segmentation misses lines now and then, differently per mode. So: both images, two
+        # modes each, all the text kept.
         : >"$base.$label.ocr.txt"
-        if convert "$png" -crop "$geom" +repage -resize 300% -colorspace Gray -negate \
-                "$base.$label.tif" 2>/dev/null; then
-            for psm in 3 6 11; do
-                tesseract "$base.$label.tif" - --psm "$psm" 2>/dev/null >>"$base.$label.ocr.txt" || true
+        for pre in "" "-threshold 50%"; do
+            # shellcheck disable=SC2086  # $pre is two words or none
+            convert "$png" -crop "$geom" +repage -resize 300% -colorspace Gray -negate $pre \
+                "$base.$label.tif" 2>/dev/null || continue
+            for psm in 6 11; do
+                OMP_THREAD_LIMIT=1 tesseract "$base.$label.tif" - --psm "$psm" 2>/dev/null \
+                    >>"$base.$label.ocr.txt" || true
             done
-        fi
+        done
         rm -f "$base.$label.tif"
     done <"$base.crops"
 done

@@ -57,9 +57,11 @@ def _good() -> tuple[dict, dict]:
                                                            "rc": 0}]}},
         "after_cancel": {"keys_right_after": 5, "keys_2s_later": 5,
                          "keyed_frames": list(range(5)), "engine_processes": [],
-                         "modal_operators": [], "settings": {"status": "cancelled"}},
+                         "modal_operators": [],
+                         "settings": {"status": "cancelled; 5 frames kept"}},
         "fit2": {"samples": fit2, "total_frames": TOTAL, "esc": None},
-        "after_fit2": {"engine_processes": [], "modal_operators": [], "settings": {}},
+        "after_fit2": {"engine_processes": [], "modal_operators": [],
+                       "settings": {"status": "done: 10 frames"}},
         "joints": {str(f): _frame(f)["joints"] for f in range(TOTAL)},
         "screenshots": [f"/x/{n}.png" for n in shots],
         "screenshot_state": {n: {"keys": 4 if "fit1" in n else 7} for n in shots},
@@ -72,6 +74,7 @@ def _good() -> tuple[dict, dict]:
         "02_fit1_before_esc.statusbar.ocr.txt": "HPSO fit: 3/10 frames, 1.0 frames/s\n",
         "04a_fit2_running.sidebar.ocr.txt": "7/10 frames\n",
         "04a_fit2_running.statusbar.ocr.txt": "HPSO fit: 6/10 frames\n",
+        "03_cancelled.sidebar.ocr.txt": "Fit Sequence\ncancelled; 5 frames kept\n",
     }
     for n in shots:
         files[f"{n}.png"] = _png(1920, 1200)
@@ -138,6 +141,18 @@ def _bad_leftover_after_quit(res, files):
     files["leftover_after_quit.txt"] = "1234 python -m engine fit x.npz"
 
 
+def _bad_engine_crashed_at_exit(res, files):
+    res["after_fit2"]["settings"]["status"] = "failed after 10 frames: killed by SIGABRT"
+
+
+def _bad_traceback_in_log(res, files):
+    files["blender.log"] = "Traceback (most recent call last):\nAttributeError: 'AnimData'\n"
+
+
+def _bad_cancel_not_drawn(res, files):
+    files["03_cancelled.sidebar.ocr.txt"] = "Cancel Fit\nHPSO fit: 4/10 (Esc to cancel)\n"
+
+
 def _bad_driver_error(res, files):
     res["error"] = "Traceback ...\nAttributeError: 'Scene' object has no attribute 'hpso'"
 
@@ -146,6 +161,7 @@ def _bad_driver_error(res, files):
     _bad_all_keys_at_once, _bad_joint_off, _bad_engine_left, _bad_keys_lost,
     _bad_fit_finished_before_esc, _bad_progress_not_drawn, _bad_progress_ahead_of_keys,
     _bad_blank_screenshot, _bad_leftover_after_quit, _bad_driver_error,
+    _bad_engine_crashed_at_exit, _bad_traceback_in_log, _bad_cancel_not_drawn,
 ])
 def test_each_bad_run_fails(tmp_path, capsys, spoil):
     res, files = _good()
