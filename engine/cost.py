@@ -63,9 +63,11 @@ from scipy.spatial import cKDTree
 
 from . import kernels as K
 from . import model
+from . import skeleton as sk
 from .fk_kernel import TABLES
 from .model import Subject
 
+LIMBS = sk.LIMBS
 KINDS = {"cylinder": K.KIND_CYLINDER, "endpoints": K.KIND_ENDPOINTS}
 VIRTUAL_DISTANCE = 2.5  # metres from the centroid to the virtual sensor
 MAX_IMAGE = 256  # depth buffers are at most this many pixels a side
@@ -81,12 +83,19 @@ class CostSettings:
     smaller is more robust to outliers but gives a flatter landscape far from the pose).
     model_weight: weight of the model->data term (0 disables it: the paper's cost).
     samples_per_limb: surface samples per limb for the model->data term.
+    limb_weights: None (all 1) or 9 weights >= 0, in ``skeleton.LIMBS`` order, multiplying
+    each limb's model->data term (on top of model_weight).  For hierarchical fitting, give
+    weight only to limbs whose dofs are being fitted (:func:`phase_limb_weights`): a limb
+    left at its canonical pose hangs in free space, and its penalty (much the same for
+    every candidate of the active dofs, or lower where the idle limb happens to overlap
+    data) drowns the active limbs' signal.
     """
 
     kind: str = "cylinder"
     tau: float = 0.10
     model_weight: float = 1.0
     samples_per_limb: int = 24
+    limb_weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -101,6 +110,28 @@ class CostSettings:
         if not (isinstance(self.samples_per_limb, numbers.Integral)
                 and not isinstance(self.samples_per_limb, bool) and self.samples_per_limb >= 1):
             raise ValueError(f"samples_per_limb must be a positive integer; got {self.samples_per_limb!r}")
+        if self.limb_weights is not None:
+            w = self.limb_weights
+            if (not isinstance(w, (tuple, list, np.ndarray)) or len(w) != model.N_LIMB
+                    or not all(real(v) and v >= 0 for v in w)):
+                raise ValueError(f"limb_weights must be None or {model.N_LIMB} numbers >= 0 "
+                                 f"(limbs {list(LIMBS)}); got {w!r}")
+            object.__setattr__(self, "limb_weights", tuple(float(v) for v in w))
+
+    def m2d_weights(self) -> np.ndarray:
+        """Per-limb weight of the model->data term: model_weight * limb_weights, (9,)."""
+        w = np.ones(model.N_LIMB) if self.limb_weights is None else np.array(self.limb_weights)
+        return np.ascontiguousarray(self.model_weight * w, dtype=np.float64)
+
+
+def phase_limb_weights(phase: int) -> tuple[float, ...]:
+    """limb_weights for hierarchical phase ``phase`` (1-5): 1 for a limb that has a dof
+    active in that phase (trunk from phase 1, neck and head from 3, collars and upper arms
+    from 4, forearms from 5), else 0."""
+    if isinstance(phase, bool) or phase not in range(1, sk.N_PHASES + 1):
+        raise ValueError(f"phase must be 1..{sk.N_PHASES}; got {phase!r}")
+    active = {d["bone"] for d in sk.DOFS if d["phase"] <= phase}
+    return tuple(1.0 if name in active else 0.0 for name in LIMBS)
 
 
 @dataclass
@@ -385,7 +416,7 @@ def _args(params, subject, frame, settings):
         frame.px, frame.py, frame.pz,
         KINDS[settings.kind],
         float(settings.tau),
-        float(settings.model_weight),
+        settings.m2d_weights(),
         st, sc, ss,
         frame.cams,
         frame.depth,

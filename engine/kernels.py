@@ -195,7 +195,7 @@ def d2m_batch(a, b, radii, px, py, pz, kind, tau, out):
 
 # ---------------------------------------------------------------- model -> data
 @njit(**JIT)
-def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, per_limb):
+def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, lw, per_limb):
     """Sum over limbs, surface samples and views of the free-space penalty (float64).
 
     Sample k of limb li sits at head + st[k] L Y + rho (sc[k] X + ss[k] Z) with radial
@@ -206,8 +206,9 @@ def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, per_
     (n . (o - q) > 0) it is projected into that view's depth buffer: an empty pixel or a
     pixel outside the image costs tau; otherwise the penalty is clip(zbuf - zq, 0, tau), i.e.
     a sample in front of the data (in free space) pays, one behind it (occluded, or inside
-    the body, which the data->model term already punishes) does not.  ``per_limb`` (L,)
-    receives each limb's sum when it has length > 0.
+    the body, which the data->model term already punishes) does not.  Limb li's sum is
+    weighted by ``lw[li]`` (a limb of weight 0 is skipped); ``per_limb`` (L,) receives each
+    limb's weighted sum when it has length > 0.
     """
     nv = cams.shape[0]
     h = depth.shape[1]
@@ -216,6 +217,10 @@ def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, per_
     total = 0.0
     for li in range(head.shape[0]):
         lsum = 0.0
+        if lw[li] == 0.0:
+            if track:
+                per_limb[li] = 0.0
+            continue
         ln = lengths[li]
         r = radii[li]
         inv_s = ln / np.sqrt(ln * ln + 4.0 * r * r)
@@ -266,9 +271,9 @@ def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, per_
                 zb = depth[c, vi, ui]
                 pen = min(max(zb - qz, 0.0), tau) if (inside and zb > 0.0) else tau
                 lsum += pen if facing else 0.0
-        total += lsum
+        total += lw[li] * lsum
         if track:
-            per_limb[li] = lsum
+            per_limb[li] = lw[li] * lsum
     return total
 
 
@@ -277,22 +282,23 @@ def m2d_batch(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, out
     """out[p] = model->data mean penalty of particle p (sum / (L * S * C))."""
     norm = rot.shape[1] * st.shape[0] * cams.shape[0]
     nolimb = np.empty(0)
+    ones = np.ones(rot.shape[1])
     for p in prange(rot.shape[0]):
         out[p] = _m2d_one(rot[p], head[p], lengths, radii, kind, st, sc, ss, cams, depth, tau,
-                          nolimb) / norm
+                          ones, nolimb) / norm
 
 
 # ---------------------------------------------------------------- the whole cost
 @njit(parallel=True, **JIT)
 def evaluate_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
-                   px, py, pz, kind, tau, model_weight, st, sc, ss, cams, depth, out):
-    """out[p] = data->model mean + model_weight * model->data mean, FK included."""
+                   px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, out):
+    """out[p] = data->model mean + model->data mean (limb li weighted by m2d_w[li])."""
     nl = lengths.shape[0]
     n = px.shape[0]
     tau32 = np.float32(tau)
     r32 = radii.astype(np.float32)
     norm = nl * st.shape[0] * cams.shape[0]
-    use_m2d = model_weight != 0.0 and norm > 0
+    use_m2d = norm > 0 and np.any(m2d_w != 0.0)
     noarg = np.empty(0, np.int64)
     nolimb = np.empty(0)
     for p in prange(params.shape[0]):
@@ -305,15 +311,15 @@ def evaluate_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, tr
         best = np.empty(n, np.float32)
         cost = _d2m_one(a, b, r32, px, py, pz, kind, tau32, best, noarg)
         if use_m2d:
-            cost += model_weight * _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth,
-                                            tau, nolimb) / norm
+            cost += _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, m2d_w,
+                             nolimb) / norm
         out[p] = cost
 
 
 @njit(parallel=True, **JIT)
 def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
-                         px, py, pz, kind, tau, model_weight, st, sc, ss, cams, depth, out):
-    """out[p, li] = limb li's share: its points' truncated D / N + weight * its m2d / norm.
+                         px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, out):
+    """out[p, li] = limb li's share: its points' truncated D / N + m2d_w[li] * its m2d / norm.
 
     Each point belongs to the limb attaining its min (the first such limb on ties); the
     rows sum to ``evaluate_batch``'s costs.
@@ -323,7 +329,7 @@ def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, ord
     tau32 = np.float32(tau)
     r32 = radii.astype(np.float32)
     norm = nl * st.shape[0] * cams.shape[0]
-    use_m2d = model_weight != 0.0 and norm > 0
+    use_m2d = norm > 0 and np.any(m2d_w != 0.0)
     for p in prange(params.shape[0]):
         rot = np.empty((nl, 3, 3))
         head = np.empty((nl, 3))
@@ -342,6 +348,6 @@ def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, ord
             out[p, li] /= n
         if use_m2d:
             per = np.zeros(nl)
-            _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, per)
+            _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, m2d_w, per)
             for li in range(nl):
-                out[p, li] += model_weight * per[li] / norm
+                out[p, li] += per[li] / norm

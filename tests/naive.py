@@ -93,9 +93,17 @@ def evaluate(params, subject, frame, settings):
     cost = data_to_model(a, b, subject.radii, pts, settings.kind, settings.tau)
     if settings.model_weight:
         rot, head = model.bone_frames(params, subject)
-        cost = cost + settings.model_weight * model_to_data(
-            rot, head, subject, frame, settings.samples_per_limb, settings.tau, settings.kind)
+        pen = model_to_data_samples(rot, head, subject, frame, settings.samples_per_limb,
+                                    settings.tau, settings.kind)
+        per_limb = pen.mean(axis=(2, 3)) * _limb_w(settings)  # (P,L)
+        cost = cost + settings.model_weight * per_limb.mean(axis=1)
     return cost
+
+
+def _limb_w(settings):
+    if settings.limb_weights is None:
+        return np.ones(model.N_LIMB)
+    return np.array(settings.limb_weights)
 
 
 def evaluate_limbs(params, subject, frame, settings):
@@ -113,7 +121,7 @@ def evaluate_limbs(params, subject, frame, settings):
         rot, head = model.bone_frames(params, subject)
         pen = model_to_data_samples(rot, head, subject, frame, settings.samples_per_limb,
                                     settings.tau, settings.kind)
-        out += settings.model_weight * pen.sum(axis=(2, 3)) / (pen[0].size)
+        out += settings.model_weight * _limb_w(settings) * pen.sum(axis=(2, 3)) / pen[0].size
     return out
 
 

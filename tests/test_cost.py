@@ -71,8 +71,10 @@ def test_data_to_model_kernel_matches_numpy(seed, n, p, kind, tau):
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(KINDS),
        weight=st.sampled_from([0.0, 1.0, 2.5]), samples=st.integers(1, 40),
-       views=st.integers(0, 3), n=st.integers(2, 800))
-def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n):
+       views=st.integers(0, 3), n=st.integers(2, 800),
+       limb_w=st.one_of(st.none(), st.integers(1, 5).map(cost.phase_limb_weights),
+                        st.lists(st.floats(0, 3), min_size=9, max_size=9)))
+def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w):
     rng = np.random.default_rng(seed)
     truth = random_pose(rng)
     a, b = model.segments(truth[None], S)
@@ -83,7 +85,8 @@ def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n):
     pts[: n // 10] = rng.uniform(-1.5, 1.5, (n // 10, 3)) + [0, 0, 1]
     vps = None if views == 0 else rng.normal(0, 1, (views, 3)) * [1, 0.3, 0.3] + [0, -2.5, 1.2]
     frame = cost.prepare_frame(pts.astype(np.float32), vps, max_points=500, seed=seed % 97)
-    s = cost.CostSettings(kind=kind, tau=0.08, model_weight=weight, samples_per_limb=samples)
+    s = cost.CostSettings(kind=kind, tau=0.08, model_weight=weight, samples_per_limb=samples,
+                          limb_weights=limb_w)
     params = np.stack([truth] + [random_pose(rng) for _ in range(5)])
     got = cost.evaluate(params, S, frame, s)
     np.testing.assert_allclose(got, naive.evaluate(params, S, frame, s), rtol=1e-4, atol=1e-6)
@@ -302,3 +305,35 @@ def test_evaluate_limbs_points_at_the_moved_arm(scene):
     moved = cost.evaluate_limbs(q, S, frame)[0]
     assert sk.LIMBS[int(np.argmax(moved - base))] in ("l_elbow", "l_wrist")
     np.testing.assert_allclose(moved[6:], base[6:])  # the right arm is untouched
+
+
+def test_phase_limb_weights():
+    assert cost.phase_limb_weights(1) == cost.phase_limb_weights(2) == (1.0,) + (0.0,) * 8
+    w3, w4, w5 = (dict(zip(sk.LIMBS, cost.phase_limb_weights(k))) for k in (3, 4, 5))
+    assert w3["head"] == w3["neck_top"] == 1 and w3["l_elbow"] == 0
+    assert w4["l_shoulder"] == w4["r_elbow"] == 1 and w4["l_wrist"] == w4["r_wrist"] == 0
+    assert all(v == 1 for v in w5.values())
+    with pytest.raises(ValueError, match="phase"):
+        cost.phase_limb_weights(6)
+    with pytest.raises(ValueError, match="limb_weights"):
+        cost.CostSettings(limb_weights=(1.0,) * 8)
+    with pytest.raises(ValueError, match="limb_weights"):
+        cost.CostSettings(limb_weights=(1.0,) * 8 + (-1.0,))
+
+
+def test_idle_limbs_weighted_out_sharpen_the_trunk(scene):
+    # with the arms left at their canonical pose (as in the early phases), their free-space
+    # penalty swamps the trunk's; weighting them out restores the trunk's signal
+    p, _, frame = scene
+    trunk = model.CANONICAL.copy()
+    trunk[:12] = p[:12]
+    off = trunk.copy()
+    off[sk.dof_index("root_rz")] += 15.0
+    full = cost.evaluate(np.stack([trunk, off]), S, frame, cost.CostSettings(model_weight=1.0))
+    only = cost.evaluate(np.stack([trunk, off]), S, frame,
+                         cost.CostSettings(limb_weights=cost.phase_limb_weights(3)))
+    assert only[1] - only[0] > 0  # the true trunk still wins
+    limbs = cost.evaluate_limbs(trunk, S, frame, cost.CostSettings(limb_weights=cost.phase_limb_weights(3)))
+    base = cost.evaluate_limbs(trunk, S, frame, cost.CostSettings(model_weight=0.0))
+    np.testing.assert_allclose(limbs[0, 3:], base[0, 3:])  # idle limbs: data share only
+    assert full[0] > only[0]
