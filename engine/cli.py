@@ -58,6 +58,7 @@ from . import skeleton as sk
 from .comm import SerialComm, get_comm
 from .errors import EngineError, InputError
 from .hierarchy import StopRule
+from .swarm import PSOParams
 from .tracker import FitSettings, FrameFit, Tracker
 
 PROG = "python -m engine fit"
@@ -97,7 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="numba threads per process (default: all)")
     p.add_argument("--frames", metavar="A:B", help="frame numbers A (incl.) to B (excl.)")
     p.add_argument("--init", metavar="POSE.json", help="warm-start the first frame from a pose")
-    p.add_argument("--topology", choices=("global", "ring"), default="global")
+    p.add_argument("--topology", choices=("global", "ring"), default="global",
+                   help="neighbourhood of the velocity update (default global)")
+    p.add_argument("--pso", choices=("constriction", "inertia"), default="constriction",
+                   help="Clerc's constriction (default) or a decreasing inertia weight")
     p.add_argument("--max-iter", type=int, help="iteration cap per phase (bootstrap and track)")
     p.add_argument("--starts", type=int, default=FitSettings.starts,
                    help=f"independent runs when fitting from scratch (default {FitSettings.starts})")
@@ -215,6 +219,7 @@ def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
                          args.max_iter)
     return dataclasses.replace(base,
         particles=args.particles, seed=args.seed, topology=args.topology, flat=args.flat,
+        pso=PSOParams(kind=args.pso),
         bootstrap_stop=boot, track_stop=track, starts=args.starts,
         local_search=args.local_search, max_points=args.max_points,
         viewpoint=parse_viewpoint(args.viewpoint) if args.viewpoint else None,

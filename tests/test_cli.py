@@ -17,7 +17,7 @@ from tests.synthetic import VIEW, sample_surface, wave_sequence
 ROOT = Path(__file__).resolve().parents[1]
 S = model.Subject()
 POSES = wave_sequence(8)
-FAST = ["--particles", "24", "--starts", "1", "--quiet"]
+FAST = ["--particles", "24", "--starts", "1", "--no-calibrate", "--quiet"]
 
 
 def fit(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -119,7 +119,8 @@ def test_bad_inputs_give_one_line_errors(seq, tmp_path):
     _one_line_error(fit(seq, "--output", out, "--init", bad_init), "init.json", "24")
     bad_init.write_text(json.dumps({"params": [0.0] * 17 + [500.0] + [0.0] * 6}))
     _one_line_error(fit(seq, "--output", out, "--init", bad_init), "l_elbow_rx", "limits")
-    _one_line_error(fit(seq, "--output", tmp_path / "no" / "dir" / "o.jsonl"), "o.jsonl")
+    _one_line_error(fit(seq, "--output", tmp_path / "no" / "dir" / "o.jsonl", "--no-calibrate"),
+                    "o.jsonl")
 
 
 def test_object_array_npz_is_refused_without_unpickling(tmp_path):

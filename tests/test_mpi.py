@@ -20,7 +20,7 @@ pytestmark = pytest.mark.mpi
 ROOT = Path(__file__).resolve().parents[1]
 MPIEXEC = Path(sys.executable).parent / "mpiexec"
 S = model.Subject()
-ARGS = ["--particles", "24", "--starts", "2", "--quiet", "--threads", "1"]
+ARGS = ["--particles", "24", "--starts", "2", "--no-calibrate", "--quiet", "--threads", "1"]
 
 if not MPIEXEC.exists():
     pytest.skip(f"mpiexec not found at {MPIEXEC} (pip install mpich, as requirements.txt "
