@@ -23,6 +23,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+# As the fit command does (engine.cli.main): OpenMP threads wait passively.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from engine import cost, io, model  # noqa: E402
 from engine.tracker import FitSettings, FrameFit, Tracker  # noqa: E402
