@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from engine import cost, model  # noqa: E402
+from engine import cost, fk_kernel, model  # noqa: E402
 from engine import skeleton as sk  # noqa: E402
 from tests import naive  # noqa: E402
 
@@ -59,7 +59,7 @@ def main(argv=None) -> None:
     radii = subject.radii.astype(np.float32)
     pairs = p * n * nl
     print(f"cloud {n} points, {p} particles, {nl} limbs: {pairs:,} point-limb distances per call; "
-          f"numba {numba.__version__}, threading layer after first call below")
+          f"numba {numba.__version__}, {numba.config.NUMBA_NUM_THREADS} threads available")
     for kind in ("cylinder", "endpoints"):
         ref_t, _ = timed(lambda kind=kind: naive.data_to_model(a, b, radii, frame.points, kind), max(3, args.repeat // 50))
         ref_rate = pairs / ref_t
@@ -73,6 +73,12 @@ def main(argv=None) -> None:
             print(f"[{kind}] kernel, {threads} thread(s): {pairs / best:.3g} distances/s "
                   f"(median {pairs / med:.3g}), x{ref_t / best:.0f} the reference; "
                   f"evaluate(): {ev_best * 1e3:.3f} ms/call (median {ev_med * 1e3:.3f})")
+    numba.set_num_threads(1)
+    np_fk, _ = timed(lambda: model.segments(params, subject), max(3, args.repeat // 10))
+    nb_fk, _ = timed(lambda: fk_kernel.segments(params, subject.lengths), args.repeat)
+    print(f"FK of {p} particles, 1 thread: numpy model.segments {np_fk * 1e3:.3f} ms, "
+          f"numba fk_kernel.segments {nb_fk * 1e3:.3f} ms (inside evaluate() it is fused)")
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     print(f"threading layer: {numba.threading_layer()}")
 
 
