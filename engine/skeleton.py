@@ -107,9 +107,13 @@ DOFS: tuple[dict, ...] = (
     {"name": "neck_ry", "bone": "head", "kind": "r", "axis": "y", "lo": -30.0, "hi": 30.0, "canonical": 0.0, "phase": 3},
     {"name": "neck_rz", "bone": "head", "kind": "r", "axis": "z", "lo": -20.0, "hi": 20.0, "canonical": 0.0, "phase": 3},
     # Left collar (sternoclavicular, Norkin & White): x +protraction 15 / retraction 15-30;
-    # z +elevation 45 / depression 5-10.
+    # z +elevation 45 / depression 5-10.  Our collar runs from the base of the neck (C7,
+    # where motion capture puts the neck joint) to the glenohumeral centre, which sits
+    # 5-10 cm lower: at rest it points ~20 deg below horizontal (measured 19-28 deg on
+    # the Bandai-Namco rigs), so the SC range is centred on -20: -20-10 .. -20+45, widened
+    # by 5 at the bottom for rigs whose shoulders sit lower still.
     {"name": "l_collar_rx", "bone": "l_shoulder", "kind": "r", "axis": "x", "lo": -25.0, "hi": 15.0, "canonical": 0.0, "phase": 4},
-    {"name": "l_collar_rz", "bone": "l_shoulder", "kind": "r", "axis": "z", "lo": -10.0, "hi": 45.0, "canonical": 0.0, "phase": 4},
+    {"name": "l_collar_rz", "bone": "l_shoulder", "kind": "r", "axis": "z", "lo": -35.0, "hi": 25.0, "canonical": -20.0, "phase": 4},
     # Left shoulder (glenohumeral, from the T-pose): x +horizontal flexion 135 /
     # horizontal extension 45 (AAOS); y axial rotation, internal 70 / external 90 (AAOS);
     # z abduction: -90 is the arm at the side, +90 straight up (180 of abduction, AAOS),
@@ -121,7 +125,7 @@ DOFS: tuple[dict, ...] = (
     {"name": "l_elbow_rx", "bone": "l_wrist", "kind": "r", "axis": "x", "lo": 0.0, "hi": 145.0, "canonical": 20.0, "phase": 5},
     # Right side: the same ranges, with z (and y) mirrored by the mirrored rest frame.
     {"name": "r_collar_rx", "bone": "r_shoulder", "kind": "r", "axis": "x", "lo": -25.0, "hi": 15.0, "canonical": 0.0, "phase": 4},
-    {"name": "r_collar_rz", "bone": "r_shoulder", "kind": "r", "axis": "z", "lo": -45.0, "hi": 10.0, "canonical": 0.0, "phase": 4},
+    {"name": "r_collar_rz", "bone": "r_shoulder", "kind": "r", "axis": "z", "lo": -25.0, "hi": 35.0, "canonical": 20.0, "phase": 4},
     {"name": "r_shoulder_rx", "bone": "r_elbow", "kind": "r", "axis": "x", "lo": -45.0, "hi": 135.0, "canonical": 10.0, "phase": 4},
     {"name": "r_shoulder_ry", "bone": "r_elbow", "kind": "r", "axis": "y", "lo": -70.0, "hi": 90.0, "canonical": 0.0, "phase": 4},
     {"name": "r_shoulder_rz", "bone": "r_elbow", "kind": "r", "axis": "z", "lo": -90.0, "hi": 95.0, "canonical": 70.0, "phase": 4},

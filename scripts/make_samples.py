@@ -45,7 +45,7 @@ def wave_params(n: int = 60) -> np.ndarray:
     p[:, ix("r_shoulder_rx")] = 10 + (20 - 10) * up
     p[:, ix("r_shoulder_ry")] = 0 + 80 * up
     p[:, ix("r_elbow_rx")] = 20 + (85 - 20) * up + 25 * wave
-    p[:, ix("r_collar_rz")] = -8 * up
+    p[:, ix("r_collar_rz")] = model.CANONICAL[ix("r_collar_rz")] - 8 * up  # raise it a little
     # The rest of the body moves a little, as people do.
     p[:, ix("root_rz")] = 3 * np.sin(2 * np.pi * 0.4 * t)
     p[:, ix("root_rx")] = 4 + 2 * np.sin(2 * np.pi * 0.3 * t)
