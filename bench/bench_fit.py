@@ -215,8 +215,9 @@ def main(argv: list[str] | None = None) -> int:
             cost=dataclasses.replace(base_cost, model_weight=0.0)),
         "endpoints distance": FitSettings(
             cost=dataclasses.replace(base_cost, kind="endpoints")),
-        "flat tracking": FitSettings(flat=True),
-        "no local search": FitSettings(local_search=0),
+        "flat tracking (--track-flat)": FitSettings(track_flat=True),
+        "all flat (--flat)": FitSettings(flat=True),
+        "local search 8 (--local-search 8)": FitSettings(local_search=8),
         "no lost-limb recovery": FitSettings(lost_factor=1e9),
     }
     results["ablation"] = {}

@@ -94,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cost", choices=("cylinder", "endpoints"), default="cylinder",
                    help="limb distance (default cylinder)")
     p.add_argument("--flat", action="store_true", help="all 24 dofs at once (no hierarchy)")
+    p.add_argument("--track-flat", action="store_true",
+                   help="hierarchical bootstrap, then all 24 dofs at once per tracked frame")
     p.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position (metres)")
     p.add_argument("--threads", type=int, help="numba threads per process (default: all)")
     p.add_argument("--frames", metavar="A:B", help="frame numbers A (incl.) to B (excl.)")
@@ -219,6 +221,7 @@ def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
                          args.max_iter)
     return dataclasses.replace(base,
         particles=args.particles, seed=args.seed, topology=args.topology, flat=args.flat,
+        track_flat=args.track_flat,
         pso=PSOParams(kind=args.pso),
         bootstrap_stop=boot, track_stop=track, starts=args.starts,
         local_search=args.local_search, max_points=args.max_points,

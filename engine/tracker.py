@@ -87,7 +87,8 @@ class FitSettings:
     particles: int = 100
     seed: int = 0
     topology: str = "global"
-    flat: bool = False
+    flat: bool = False  # all 24 dofs at once, bootstrap and tracking (the comparison mode)
+    track_flat: bool = False  # hierarchical bootstrap, then one 24-dof phase per frame
     pso: PSOParams = field(default_factory=PSOParams)
     bootstrap_stop: StopRule = field(
         default_factory=lambda: StopRule(window=10, rel_slope=1e-3, min_iter=20, cap=80))
@@ -342,7 +343,7 @@ class Tracker:
 
     def _track(self, bounds: Bounds) -> tuple[np.ndarray, float, list]:
         self.streams.start(self._index, 0)
-        phase_list = self.phase_list
+        phase_list = phases(flat=True) if self.s.track_flat else self.phase_list
         return self._run(bounds, phase_list, self.last, bootstrap=False,
                          rule=self.s.track_stop)
 

@@ -153,3 +153,11 @@ def test_settings_round_trip_to_json():
     assert js["particles"] == 20 and js["viewpoint"] == [0.0, -2.0, 1.0]
     assert js["cost"]["kind"] == "cylinder"
     assert dataclasses.asdict(s.pso)["kind"] == js["pso"]["kind"]
+
+
+def test_track_flat_bootstraps_hierarchically_then_moves_all_dofs_at_once():
+    tr = Tracker(S, FitSettings(particles=30, starts=1, track_flat=True), viewpoints=VIEW[None])
+    boot = tr.fit(_cloud(0), 0)
+    nxt = tr.fit(_cloud(1), 1)
+    assert {p["phase"] for p in boot.phases if "start" in p} == {1, 2, 3, 4, 5}
+    assert nxt.mode == "track" and [p["phase"] for p in nxt.phases] == [0]
