@@ -56,14 +56,20 @@ if [ -e "$SAMPLE/subject.json" ]; then
 fi
 
 mount_root "$ROOT"
+RC=0
 in_root "$ROOT" bash "$RUN_IN/in_root.sh" "$RUN_IN" "$RUN_IN/extension.zip" "$MODULE" \
-    "$RUN_IN/sample/cloud.npz" "${SUBJECT_ARG[@]}"
+    "$RUN_IN/sample/cloud.npz" "${SUBJECT_ARG[@]}" || RC=$?
 unmount_root "$ROOT"
 assert_unmounted "$ROOT"
 
+# Whatever the run left (also after a failure: the logs say why) goes to build/gui.
 rm -rf "$OUT"
 mkdir -p "$OUT"
-cp -r "$RUN/out/." "$OUT/"
+cp -r "$RUN/out/." "$OUT/" 2>/dev/null || true
 log "results in $OUT ($(($(date +%s) - T_START)) s so far)"
+if [ "$RC" != 0 ]; then
+    log "the run inside the root failed (exit $RC); see $OUT/*.log"
+    exit "$RC"
+fi
 "$HOST_PY" "$HERE/check.py" "$OUT"
 log "passed in $(($(date +%s) - T_START)) s"
