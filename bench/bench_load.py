@@ -289,6 +289,8 @@ def main() -> None:
             s = run_fit_isolated(short_seq, work, args.threads)
             print(f"fit, 300 frames: exit {s['returncode']}, peak RSS {s['peak_rss_mb']:.0f} MB, "
                   f"{s['frames_per_second']:.1f} frames/s overall (wall, incl. start-up)")
+            if s["returncode"] != 0:
+                print("  stderr:", *s["stderr_tail"], sep="\n    ")
             f = run_fit_isolated(fit_seq, work, args.threads)
             print(f"fit: {f['cmd']}")
             print(f"  exit {f['returncode']}, {f['wall_seconds']:.0f} s wall, records "
