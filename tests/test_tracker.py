@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+
+# numba's OpenMP threads spin while waiting by default; on a loaded 2-core machine that
+# made this file 10x slower (83 s vs 9 s).  Effective only if OpenMP has not started yet
+# in this process (tests/conftest.py would be the place for the whole suite).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import pytest
