@@ -76,6 +76,8 @@ FOREARMS = (sk.LIMBS.index("l_wrist"), sk.LIMBS.index("r_wrist"))
 HAND_RATIO = 0.74   # hand / forearm length (Winter: 0.108 H / 0.146 H)
 HAND_RADIUS = 0.03  # a flat hand's covering radius at scale 1 (m)
 N_SEG = L + 2       # limbs + hands in the residuals
+COLLAR_DOFS = np.array([sk.dof_index(n) for n in ("l_collar_rx", "l_collar_rz",
+                                                  "r_collar_rx", "r_collar_rz")])
 PAIRS = tuple((sk.LIMBS.index(f"l_{n}"), sk.LIMBS.index(f"r_{n}"))
               for n in ("shoulder", "elbow", "wrist"))
 DEF_LEN = np.array([sk.DEFAULT_LENGTHS[n] for n in sk.LIMBS])
@@ -108,13 +110,18 @@ class CalibrationSettings:
     hand_sd: float = 0.15       # prior sd of log(hand / (HAND_RATIO forearm))
     length_sd: float = 0.30     # prior sd of log length about the scaled default
     # (wide: skeletons differ in where they put the clavicle, neck and head-top joints)
-    radius_sd: float = 0.35     # prior sd of log radius about the scaled default
+    radius_sd: float = 0.15     # prior sd of log radius about the scaled default
     scale_sd: float = 0.25      # prior sd of the log global scale about 1
     symmetry_sd: float = 0.02   # prior sd of log(left / right)
+    collar_sd: float = 10.0     # prior sd of the collar dofs about level (degrees)
     scales: tuple[float, ...] = (0.85, 1.0, 1.15)  # global scales tried on the first frame
     max_iter: int = 30          # Levenberg-Marquardt iterations per joint fit
     min_points: int = 30
-    silhouette: bool = True     # radii from the silhouette widths (see _silhouette)
+    # Limbs whose radius comes from the silhouette width (see _silhouette): the big ones,
+    # whose points are many and their own.  An arm hanging against the trunk contaminates
+    # the arms' and collars' widths (measured: upper arm 97 mm for a true 41), so theirs
+    # stay with the joint fit under the radius prior.
+    silhouette: tuple[str, ...] = ("clavicle", "head")
     # depth / width of the cross-section where a limb is not round: chest depth ~0.65 of
     # its breadth, head length ~1.25 of its breadth; the model's radius is their mean
     # ("a trunk cylinder between the torso's half-width and half-depth", skeleton.py).
@@ -418,6 +425,12 @@ class JointProblem:
         parts = [self.w_data * _robust(d, self.s.robust).ravel()]
         for w, pen in zip(self.w_model, self.model_penalties(rot, head, lengths, radii)):
             parts.append(w * _robust(pen, self.s.robust))
+        # Collar pose prior: the collar's swing (forward/back) and elevation trade against
+        # its length and the trunk's (a long collar swung back, or a short trunk with
+        # shrugged shoulders, puts the shoulder in the same place as seen from the front);
+        # held near level, the lengths become determined.
+        poses = x[N_SHAPE:].reshape(self.k, D)
+        parts.append((poses[:, COLLAR_DOFS] / math.radians(self.s.collar_sd)).ravel())
         parts.append(self.prior_residuals(x))
         return np.concatenate(parts)
 
@@ -458,6 +471,7 @@ class JointProblem:
         if getattr(self, "_owner", None) is None:
             parts = [np.full(self.n_pts, k) for k in range(self.k)]
             parts += [np.full(self.n_model[k], k) for k in range(self.k)]
+            parts.append(np.repeat(np.arange(self.k), len(COLLAR_DOFS)))
             parts.append(np.full(self.n_prior, -1))
             self._owner = np.concatenate(parts)
         return self._owner
@@ -687,8 +701,10 @@ def calibrate(
         x, res = prob.solve(x, s.max_iter)
         if r == 0 and s.silhouette:
             radii_new, rad_sd = _silhouette(prob, x, s)
-            x[L:2 * L] = np.log(np.clip(radii_new, *sk.RADIUS_BOUNDS))
-            prob.fixed[L:2 * L] = True
+            sil = np.array([n in s.silhouette for n in sk.LIMBS])
+            x[L:2 * L][sil] = np.log(np.clip(radii_new[sil], *sk.RADIUS_BOUNDS))
+            rad_sd = np.where(sil, rad_sd, np.nan)
+            prob.fixed[L:2 * L] = sil
             x, res = prob.solve(x, s.max_iter)
         lengths, radii, sc_now, poses = prob.unpack(x)
         report(f"calibrate: joint fit {r + 1}/{s.rounds + 1}: cost {res['cost']:.1f}, "

@@ -3,6 +3,7 @@ subject, symmetric priors when one arm is hidden, the CLI's file and errors."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from dataclasses import replace
@@ -22,9 +23,13 @@ ROOT = Path(__file__).resolve().parents[1]
 TRUE_LENGTHS = np.array([0.46, 0.09, 0.19, 0.15, 0.28, 0.245, 0.15, 0.28, 0.245])
 TRUE_RADII = np.array([0.13, 0.05, 0.09, 0.045, 0.045, 0.035, 0.045, 0.045, 0.035])
 SUBJECT = model.Subject(lengths=TRUE_LENGTHS, radii=TRUE_RADII)
-# Small and fast: the test checks the method, the defaults are for real recordings.
+# Small and fast: the test checks the method on clouds of its own model (no hands, round
+# limbs, so every radius from the silhouette), with a weak collar prior: the test poses
+# shrug and swing the collars at random, which the default prior (10 deg, for real
+# recordings) would trade against the trunk's length (measured: trunk 15 mm short).
 FAST = cal.CalibrationSettings(count=5, candidates=5, particles=50, rounds=1, points=350,
-                               max_iter=25, scales=(0.9, 1.0), section=(), hands=False)
+                               max_iter=25, scales=(0.9, 1.0), section=(), hands=False,
+                               silhouette=sk.LIMBS, collar_sd=30.0)
 ARM = [sk.LIMBS.index(n) for n in ("l_elbow", "l_wrist")]
 
 
@@ -138,3 +143,25 @@ def test_cli_bad_input_is_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "engine", "calibrate", str(bad), "--output",
                            "x.json", "--count", "0"], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 2 and "--count" in proc.stderr
+
+
+def test_fit_without_subject_calibrates_first(tmp_path):
+    """`fit` without --subject calibrates (says so), writes the lengths it used in its
+    header; --no-calibrate keeps the defaults."""
+    scene = ROOT / "sample_scenes" / "tiny" / "cloud.npz"
+    out = tmp_path / "fit.jsonl"
+    base = [sys.executable, "-m", "engine", "fit", str(scene), "--frames", "20:23",
+            "--particles", "30", "--output"]
+    proc = subprocess.run(base + [str(out)], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "calibrating the subject" in proc.stderr and "length mm" in proc.stderr
+    header = json.loads(out.read_text().splitlines()[0])
+    assert header["subject_source"].startswith("calibrated from")
+    lengths = np.array([header["lengths"][n] for n in sk.LIMBS])
+    assert not np.allclose(lengths, model.Subject().lengths)
+    proc = subprocess.run(base + [str(out), "--no-calibrate"], cwd=ROOT, capture_output=True,
+                          text=True)
+    assert proc.returncode == 0 and "calibrating" not in proc.stderr
+    header = json.loads(out.read_text().splitlines()[0])
+    assert header["subject_source"] == "default"
+    assert header["lengths"] == model.Subject().to_json()["lengths"]
