@@ -28,6 +28,7 @@ keyed to global particle indices (``engine.swarm.ParticleStreams``).
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 import time
@@ -102,6 +103,7 @@ class FitSettings:
     # error (the cost's minimum is biased there; bench/bench_fit.py measures it).
     local_search: int = 0
     arm_refine: bool = True
+    phase_weights: bool = True  # bootstrap phases weigh only fitted limbs' model->data term
     min_points: int = 30
     max_points: int = 1500
     lost_factor: float = 3.0
@@ -276,12 +278,24 @@ class Tracker:
         hi[:3] = np.minimum(hi[:3], np.asarray(self._fd.hi, np.float64) + m)
         return Bounds(lo, hi, vmax_frac=self.s.pso.vmax_frac)
 
-    def _eval(self, x: np.ndarray) -> np.ndarray:
+    def _eval(self, x: np.ndarray, cs: object = None) -> np.ndarray:
         if x.shape[0] == 0:
             return np.empty(0)
         self.evaluations += x.shape[0]
-        return np.asarray(self.cost.evaluate(x, self.subject, self._fd, self.cost_settings),
-                          dtype=np.float64)
+        cs = self.cost_settings if cs is None else cs
+        return np.asarray(self.cost.evaluate(x, self.subject, self._fd, cs), dtype=np.float64)
+
+    def _phase_cost(self, phase: Phase, bootstrap: bool) -> object:
+        """Cost settings for a phase: from scratch, limbs still at their canonical pose
+        carry no model->data weight (engine.cost.phase_limb_weights), so an idle arm
+        hanging in free space does not bend the trunk; otherwise the full cost."""
+        cs = self.cost_settings
+        if (bootstrap and self.s.phase_weights and 1 <= phase.number <= sk.N_PHASES
+                and getattr(cs, "limb_weights", "n/a") is None
+                and hasattr(self.cost, "phase_limb_weights")):
+            return dataclasses.replace(cs, limb_weights=self.cost.phase_limb_weights(
+                phase.number))
+        return cs
 
     def _limb_cost(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(self.cost.evaluate_limbs(
@@ -386,7 +400,8 @@ class Tracker:
             x = self._init_positions(best_x if k else centre, phase, bounds, bootstrap,
                                      first=(k == 0))
             st = SwarmState.create(x, self.pid)
-            st.f = self._eval(st.x)
+            cs = self._phase_cost(phase, bootstrap)
+            st.f = self._eval(st.x, cs)
             st.pbest_f = st.f.copy()
             if k == 0 and not bootstrap and self.state is not None \
                     and self.state.pbest_x.shape == st.x.shape:
@@ -408,7 +423,7 @@ class Tracker:
                 r1, r2 = self.streams.pso()
                 update(st, nbest, r1, r2, phase.active, bounds, self.s.pso,
                        progress=mon.iterations / rule.cap)
-                st.f = self._eval(st.x)
+                st.f = self._eval(st.x, cs)
                 update_bests(st)
                 best_f, best_x = self._gbest(st)
                 self.swarm_iterations += 1
