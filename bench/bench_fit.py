@@ -191,6 +191,11 @@ def main(argv: list[str] | None = None) -> int:
               f"  recovered {r['recovered_frames']}")
     allm = np.mean([r["mean_mm"] for r in results["tracking"].values()])
     print(f"target: >= 60 frames/s, <= 30 mm; measured mean over sequences {allm:.1f} mm")
+    for name, data in datas.items():
+        r = track(data, FitSettings(track_flat=True), n)
+        results["tracking"][name + " --track-flat"] = r
+        print(f"{name:12s} --track-flat: {r['mean_mm']:6.1f} mm, {r['track_fps']:6.1f} frames/s "
+              f"({r['track_iterations']:.0f} it/frame)")
 
     print("\n== Table 3: particles vs iterations and seconds to converge (1 HPSO run) ==")
     picks = [0, len(first.frames) // 3, 2 * len(first.frames) // 3]
@@ -219,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         "all flat (--flat)": FitSettings(flat=True),
         "local search 8 (--local-search 8)": FitSettings(local_search=8),
         "no lost-limb recovery": FitSettings(lost_factor=1e9),
+        "no per-phase limb weights (bootstrap)": FitSettings(phase_weights=False),
     }
     results["ablation"] = {}
     for label, s in variants.items():
