@@ -51,7 +51,7 @@ class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
         if is_rig(s.armature):
             subject = subject_of(s.armature) or {}
             lengths, radii = subject.get("lengths", {}), subject.get("radii", {})
-            grid = layout.grid_flow(columns=3, align=True)
+            grid = layout.grid_flow(row_major=True, columns=3, align=True)
             for name in lengths:
                 grid.label(text=name)
                 grid.label(text=f"L {lengths[name] * 100:.1f} cm")
@@ -113,7 +113,7 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
                 if current is not None:
                     box.label(text=f"frame {context.scene.frame_current}: error {current:.4g}")
                 worst = sorted(costs, key=lambda fc: -fc[1])[:5]
-                flow = box.grid_flow(columns=2, align=True)
+                flow = box.grid_flow(row_major=True, columns=2, align=True)
                 for frame, cost in worst:
                     flow.label(text=f"frame {frame}")
                     flow.label(text=f"{cost:.4g}")
