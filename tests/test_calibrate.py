@@ -24,12 +24,12 @@ TRUE_LENGTHS = np.array([0.46, 0.09, 0.19, 0.15, 0.28, 0.245, 0.15, 0.28, 0.245]
 TRUE_RADII = np.array([0.13, 0.05, 0.09, 0.045, 0.045, 0.035, 0.045, 0.045, 0.035])
 SUBJECT = model.Subject(lengths=TRUE_LENGTHS, radii=TRUE_RADII)
 # Small and fast: the test checks the method on clouds of its own model (no hands, round
-# limbs, so every radius from the silhouette), with a weak collar prior: the test poses
-# shrug and swing the collars at random, which the default prior (10 deg, for real
-# recordings) would trade against the trunk's length (measured: trunk 15 mm short).
+# limbs, so every radius from the silhouette) and without the collar prior: the test poses
+# shrug and swing the collars at random, which the default prior (10 deg, meant for real
+# recordings) trades against the trunk's length (measured: trunk +12 mm at 30 deg).
 FAST = cal.CalibrationSettings(count=5, candidates=5, particles=50, rounds=1, points=350,
                                max_iter=25, scales=(0.9, 1.0), section=(), hands=False,
-                               silhouette=sk.LIMBS, collar_sd=30.0)
+                               silhouette=sk.LIMBS, collar_sd=1000.0)
 ARM = [sk.LIMBS.index(n) for n in ("l_elbow", "l_wrist")]
 
 
