@@ -20,13 +20,23 @@ from __future__ import annotations
 
 
 def _classes() -> tuple:
-    from . import export_ops, ops_armature, ops_cloud, ops_fit, panel, preferences, properties
+    from . import (
+        calibrate_op,
+        export_ops,
+        ops_armature,
+        ops_cloud,
+        ops_fit,
+        panel,
+        preferences,
+        properties,
+    )
 
     return (
         preferences.HPSO_AddonPreferences,
         properties.HPSO_PG_settings,
         ops_cloud.HPSO_OT_import_cloud,
         ops_armature.HPSO_OT_add_armature,
+        calibrate_op.HPSO_OT_calibrate_subject,
         ops_fit.HPSO_OT_fit_sequence,
         ops_fit.HPSO_OT_fit_current_frame,
         ops_fit.HPSO_OT_cancel_fit,

@@ -45,6 +45,7 @@ class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
         layout = self.layout
         s = context.scene.hpso
         layout.prop(s, "subject_path")
+        layout.operator("hpso.calibrate_subject", icon="MOD_LENGTH")
         layout.operator("hpso.add_armature", icon="ARMATURE_DATA")
         layout.prop(s, "armature")
         layout.prop(s, "enforce_limits")

@@ -1,0 +1,158 @@
+"""Calibrate Subject: run ``python -m engine calibrate`` on the imported sequence, fill the
+subject setting with the file it writes, and rebuild the rig's bones with the new lengths,
+keeping every key (bones keep their names; only their rest lengths move).
+
+The engine runs as a subprocess (argument list, no shell; ``client.engine_env``), polled
+by a modal timer so Blender stays responsive; its stderr is kept for the error message.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import tempfile
+from pathlib import Path
+
+import bpy
+
+from . import client
+
+ACTIVE: dict = {"proc": None}
+
+
+def calibrate_command(python: str, input_path: str | Path, output_path: str | Path, *,
+                      viewpoint: tuple[float, float, float] | None = None,
+                      seed: int = 0, threads: int = 0) -> list[str]:
+    """The argument list that calibrates ``input_path`` into ``output_path``."""
+    cmd = [str(python), "-m", "engine", "calibrate", str(input_path), "--output",
+           str(output_path), "--seed", str(int(seed))]
+    if viewpoint is not None:
+        cmd += ["--viewpoint", ",".join(f"{float(v):.6g}" for v in viewpoint)]
+    if threads > 0:
+        cmd += ["--threads", str(int(threads))]
+    return cmd
+
+
+def rebuild_rig(obj: bpy.types.Object, subject: dict) -> None:
+    """Give an HPSO rig the lengths (and stored radii) of ``subject``, keeping its keys.
+
+    The edit bones are re-laid from the model table exactly as ``build_armature`` lays
+    them; pose bones, their channels, constraints and the action are untouched, so every
+    keyed rotation (and the root's keyed location) means the same dof values as before.
+    """
+    from . import armature, rig
+
+    specs = rig.bone_specs(subject)
+    context = bpy.context
+    view_layer = context.view_layer
+    previous = view_layer.objects.active
+    mode = previous.mode if previous is not None else "OBJECT"
+    if mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    ebs = obj.data.edit_bones
+    for spec in specs:  # parents first, so a connected child follows its parent's tail
+        eb = ebs[spec.name]
+        eb.use_connect = False
+        eb.head = (0.0, 0.0, 0.0)
+        eb.tail = (0.0, spec.length, 0.0)
+        eb.matrix = armature._rest_matrix(spec)
+    for spec in specs:
+        if spec.parent is not None:
+            ebs[spec.name].use_connect = True
+    bpy.ops.object.mode_set(mode="OBJECT")
+    obj[armature.SUBJECT_PROP] = json.dumps(
+        {"lengths": {s.name: s.length for s in specs}, "radii": rig.subject_radii(subject)},
+        sort_keys=True)
+    view_layer.objects.active = previous
+    if previous is not None and mode != "OBJECT":
+        bpy.ops.object.mode_set(mode=mode)
+
+
+def apply_result(context, path: str | Path) -> str:
+    """Read the calibrated subject file, set it as the scene's subject, rebuild the rig
+    (if there is one); returns a one-line summary.  ValueError on a bad file."""
+    from .armature import is_rig
+    from .ops_armature import read_subject
+
+    subject = read_subject(str(path))
+    s = context.scene.hpso
+    s.subject_path = str(path)
+    lengths = subject.get("lengths", {})
+    text = ", ".join(f"{n} {100 * v:.1f}" for n, v in lengths.items())
+    if is_rig(s.armature):
+        rebuild_rig(s.armature, subject)
+        return f"Calibrated subject (cm): {text}; {s.armature.name} rebuilt, keys kept"
+    return f"Calibrated subject (cm): {text}"
+
+
+class HPSO_OT_calibrate_subject(bpy.types.Operator):
+    """Estimate the subject's limb lengths and radii from the imported sequence (the
+    engine's calibrate command), fill the subject field and rebuild the rig"""
+
+    bl_idname = "hpso.calibrate_subject"
+    bl_label = "Calibrate Subject"
+    bl_options = {"REGISTER"}
+
+    _timer = None
+
+    def invoke(self, context, event):
+        from . import cloud_import, fit
+
+        s = context.scene.hpso
+        if ACTIVE["proc"] is not None:
+            self.report({"ERROR"}, "A calibration is already running")
+            return {"CANCELLED"}
+        if s.cloud is None:
+            self.report({"ERROR"}, "Import a point-cloud sequence first (File > Import)")
+            return {"CANCELLED"}
+        source = Path(cloud_import.resolved_path(s.cloud))
+        folder = source.parent if source.parent.is_dir() else Path(tempfile.gettempdir())
+        self.output = str(folder / f"{source.stem}_subject.json")
+        argv = calibrate_command(fit.engine_python(context), source, self.output,
+                                 viewpoint=tuple(s.viewpoint) if s.use_viewpoint else None,
+                                 seed=s.seed, threads=s.threads)
+        self.log = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
+        try:
+            ACTIVE["proc"] = subprocess.Popen(argv, cwd=client.ENGINE_ROOT,
+                                              env=client.engine_env(),
+                                              stdout=subprocess.DEVNULL, stderr=self.log)
+        except OSError as exc:
+            self.log.close()
+            self.report({"ERROR"}, f"Cannot start the engine: {exc}")
+            return {"CANCELLED"}
+        s.status = "Calibrating the subject..."
+        self._timer = context.window_manager.event_timer_add(0.25, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        return self.invoke(context, None)
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            ACTIVE["proc"].terminate()
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        proc = ACTIVE["proc"]
+        code = proc.poll()
+        if code is None:
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        ACTIVE["proc"] = None
+        self.log.seek(0)
+        lines = [ln for ln in self.log.read().splitlines() if ln.strip()]
+        self.log.close()
+        s = context.scene.hpso
+        if code != 0:
+            s.status = "Calibration failed"
+            self.report({"ERROR"}, lines[-1] if lines else f"engine exited with {code}")
+            return {"CANCELLED"}
+        try:
+            s.status = apply_result(context, self.output)
+        except ValueError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, s.status)
+        return {"FINISHED"}

@@ -1,0 +1,87 @@
+"""Calibrate Subject in Blender (the bpy module): the engine command it runs, and the rig
+rebuilt with new lengths keeping its keys (hpso_addon.calibrate_op)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("bpy", reason="the Blender tests need the bpy module (make setup installs it)")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = r"""
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import bpy
+import hpso_addon
+from hpso_addon import armature, calibrate_op, rig
+hpso_addon.register()
+assert hasattr(bpy.ops.hpso, "calibrate_subject")
+ctx = bpy.context
+obj = armature.build_armature(ctx, None)
+ctx.scene.hpso.armature = obj
+pb = obj.pose.bones["l_elbow"]
+pb.rotation_euler = (0.3, 0.1, -0.5)
+pb.keyframe_insert("rotation_euler", frame=3)
+obj.pose.bones["clavicle"].location = (0.1, 0.0, 0.05)
+obj.pose.bones["clavicle"].keyframe_insert("location", frame=3)
+before = {b.name: b.length for b in obj.data.bones}
+subject = json.load(open(sys.argv[2]))
+summary = calibrate_op.apply_result(ctx, sys.argv[2])
+after = {b.name: b.length for b in obj.data.bones}
+pb.rotation_euler = (0.0, 0.0, 0.0)  # the keys must bring the values back
+obj.pose.bones["clavicle"].location = (0.0, 0.0, 0.0)
+ctx.scene.frame_set(4)
+ctx.scene.frame_set(3)
+fc = {("l_elbow.rotation_euler", k): pb.rotation_euler[k] for k in range(3)}
+fc.update({("clavicle.location", k): obj.pose.bones["clavicle"].location[k] for k in range(3)})
+heads = {b.name: list(obj.pose.bones[b.name].head) for b in obj.data.bones}
+ctx.scene.hpso.cloud = None
+try:  # no sequence imported: refused with a message (bpy raises it as RuntimeError)
+    refused = str(bpy.ops.hpso.calibrate_subject())
+except RuntimeError as exc:
+    refused = str(exc)
+cmd = calibrate_op.calibrate_command("/py", "in.npz", "out.json", viewpoint=(0, -2, 0.5),
+                                     seed=3, threads=1)
+print("RESULT" + json.dumps({"before": before, "after": after, "summary": summary,
+      "keys": {f"{k[0]}[{k[1]}]": v for k, v in fc.items()}, "heads": heads,
+      "stored": json.loads(obj[armature.SUBJECT_PROP]), "cmd": cmd,
+      "subject_path": ctx.scene.hpso.subject_path, "refused": refused}))
+"""
+
+
+def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
+    from engine import model
+
+    lengths = model.Subject().lengths * 0.9
+    lengths[4] = lengths[7] = 0.25
+    subject = {"lengths": dict(zip(model.sk.LIMBS, map(float, lengths))),
+               "radii": model.Subject().to_json()["radii"]}
+    path = tmp_path / "subject.json"
+    path.write_text(json.dumps(subject))
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(ROOT), str(path)], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=300)
+    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")), None)
+    assert line, proc.stdout[-2000:] + proc.stderr[-2000:]
+    r = json.loads(line[len("RESULT"):])
+    for n, v in subject["lengths"].items():
+        assert abs(r["after"][n] - v) < 1e-5, (n, r["after"][n], v)
+        assert abs(r["stored"]["lengths"][n] - v) < 1e-9
+    assert abs(r["before"]["l_elbow"] - 0.30) < 1e-5
+    # The keys are untouched: same channels, same values.
+    assert r["keys"]["l_elbow.rotation_euler[0]"] == pytest.approx(0.3)
+    assert r["keys"]["l_elbow.rotation_euler[2]"] == pytest.approx(-0.5)
+    assert r["keys"]["clavicle.location[0]"] == pytest.approx(0.1)
+    # Connected chain: the forearm's head sits on the new upper arm's tail.
+    up, fore = r["heads"]["l_elbow"], r["heads"]["l_wrist"]
+    assert sum((a - b) ** 2 for a, b in zip(up, fore)) ** 0.5 == pytest.approx(0.25, abs=1e-4)
+    assert r["subject_path"] == str(path)
+    assert "rebuilt, keys kept" in r["summary"]
+    assert "Import a point-cloud sequence first" in r["refused"]
+    assert r["cmd"] == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
+                        "--seed", "3", "--viewpoint", "0,-2,0.5", "--threads", "1"]
