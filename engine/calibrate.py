@@ -699,7 +699,7 @@ def calibrate(
                     poses[k] = min(fits, key=lambda f: f.cost).params
             x = prob.pack(lengths, radii, float(np.exp(x[2 * L])), poses, prob.hand(x))
         x, res = prob.solve(x, s.max_iter)
-        if r == 0 and s.silhouette:
+        if s.silhouette:  # every round: the widths are only as good as the poses
             radii_new, rad_sd = _silhouette(prob, x, s)
             sil = np.array([n in s.silhouette for n in sk.LIMBS])
             x[L:2 * L][sil] = np.log(np.clip(radii_new[sil], *sk.RADIUS_BOUNDS))
