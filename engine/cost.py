@@ -84,7 +84,10 @@ class CostSettings:
     model_weight: weight of the model->data term (0 disables it: the paper's cost).
     samples_per_limb: surface samples per limb for the model->data term.
     limb_weights: None (all 1) or 9 weights >= 0, in ``skeleton.LIMBS`` order, multiplying
-    each limb's model->data term (on top of model_weight).  For hierarchical fitting, give
+    each limb's model->data term (on top of model_weight).
+    hands: each forearm continues past the wrist by a hand capsule (:func:`hand_geometry`)
+    in the data->model term, so hand points are explained by the hand instead of dragging
+    the forearm (and, with hanging arms, the whole body) towards them.  For hierarchical fitting, give
     weight only to limbs whose dofs are being fitted (:func:`phase_limb_weights`): a limb
     left at its canonical pose hangs in free space, and its penalty (much the same for
     every candidate of the active dofs, or lower where the idle limb happens to overlap
@@ -96,6 +99,7 @@ class CostSettings:
     model_weight: float = 1.0
     samples_per_limb: int = 24
     limb_weights: tuple[float, ...] | None = None
+    hands: bool = True
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -110,6 +114,8 @@ class CostSettings:
         if not (isinstance(self.samples_per_limb, numbers.Integral)
                 and not isinstance(self.samples_per_limb, bool) and self.samples_per_limb >= 1):
             raise ValueError(f"samples_per_limb must be a positive integer; got {self.samples_per_limb!r}")
+        if not isinstance(self.hands, bool):
+            raise ValueError(f"hands must be True or False; got {self.hands!r}")
         if self.limb_weights is not None:
             w = self.limb_weights
             if (not isinstance(w, (tuple, list, np.ndarray)) or len(w) != model.N_LIMB
@@ -122,6 +128,28 @@ class CostSettings:
         """Per-limb weight of the model->data term: model_weight * limb_weights, (9,)."""
         w = np.ones(model.N_LIMB) if self.limb_weights is None else np.array(self.limb_weights)
         return np.ascontiguousarray(self.model_weight * w, dtype=np.float64)
+
+
+def hand_geometry(subject: Subject, settings: CostSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Per-limb hand segment length and radius, (9,) float64 each (0 where no hand).
+
+    A hand is a capsule from the forearm's tail (the wrist) along the forearm whose tip
+    reaches ``skeleton.HAND_LENGTH`` past the wrist (segment HAND_LENGTH - HAND_RADIUS),
+    both scaled by the arm's length (upper arm + forearm) relative to the default arm
+    (hand length is proportional to stature, and so is the arm; the forearm alone varies
+    more with where a motion-capture rig puts its elbow and wrist).
+    """
+    hlen = np.zeros(model.N_LIMB)
+    hrad = np.zeros(model.N_LIMB)
+    if settings.hands:
+        for name in sk.HAND_LIMBS:
+            li = LIMBS.index(name)
+            upper = LIMBS.index(sk.bone(name)["parent"])
+            k = (float(subject.lengths[li] + subject.lengths[upper])
+                 / (sk.DEFAULT_LENGTHS[name] + sk.DEFAULT_LENGTHS[LIMBS[upper]]))
+            hrad[li] = sk.HAND_RADIUS * k
+            hlen[li] = (sk.HAND_LENGTH - sk.HAND_RADIUS) * k
+    return hlen, hrad
 
 
 def phase_limb_weights(phase: int) -> tuple[float, ...]:
@@ -408,6 +436,7 @@ def _args(params, subject, frame, settings):
     if not isinstance(settings, CostSettings):
         raise ValueError(f"settings must be a CostSettings; got {type(settings).__name__}")
     st, sc, ss = limb_samples(settings.samples_per_limb)
+    hlen, hrad = hand_geometry(subject, settings)
     return (
         params,
         np.ascontiguousarray(subject.lengths, dtype=np.float64),
@@ -420,6 +449,8 @@ def _args(params, subject, frame, settings):
         st, sc, ss,
         frame.cams,
         frame.depth,
+        hlen.astype(np.float32),
+        hrad.astype(np.float32),
     )
 
 
@@ -480,15 +511,25 @@ def kernel_data_to_model(
     *,
     kind: str = "cylinder",
     tau: float = 0.10,
+    hand_lengths: np.ndarray | None = None,
+    hand_radii: np.ndarray | None = None,
 ) -> np.ndarray:
     """The raw data->model kernel: mean over points of min(min_limbs D, tau), (P,) float64.
 
     a, b: limb heads and tails (P,L,3) float32 C-contiguous; radii (L,) float32; px, py, pz
-    (N,) float32 C-contiguous.  Strict: no conversions, ValueError on anything else.
+    (N,) float32 C-contiguous; hand_lengths, hand_radii (L,) float32 or None (no hands; see
+    :func:`hand_geometry`).  Strict: no conversions, ValueError on anything else.
     """
     a = _f32("a", a, (None, None, 3))
     b = _f32("b", b, a.shape)
     radii = _f32("radii", radii, (a.shape[1],))
+    if (hand_lengths is None) != (hand_radii is None):
+        raise ValueError("give both hand_lengths and hand_radii, or neither")
+    if hand_lengths is None:
+        hand_lengths = np.zeros(a.shape[1], np.float32)
+        hand_radii = np.zeros(a.shape[1], np.float32)
+    hand_lengths = _f32("hand_lengths", hand_lengths, (a.shape[1],))
+    hand_radii = _f32("hand_radii", hand_radii, (a.shape[1],))
     px = _f32("px", px, (None,))
     py = _f32("py", py, px.shape)
     pz = _f32("pz", pz, px.shape)
@@ -499,7 +540,8 @@ def kernel_data_to_model(
     if not (np.isfinite(tau) and tau > 0):
         raise ValueError(f"tau must be positive; got {tau!r}")
     out = np.empty(a.shape[0])
-    K.d2m_batch(a, b, radii, px, py, pz, KINDS[kind], np.float32(tau), out)
+    K.d2m_batch(a, b, radii, hand_lengths, hand_radii, px, py, pz, KINDS[kind], np.float32(tau),
+                out)
     return out
 
 

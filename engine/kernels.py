@@ -169,14 +169,28 @@ def _limb_distances(ax, ay, az, bx, by, bz, r, kind, px, py, pz, best, arg, li):
 
 
 @njit(**JIT)
-def _d2m_one(a, b, radii, px, py, pz, kind, tau, best, arg):
-    """Mean over points of min(min_limbs D, tau) for one particle (float64)."""
+def _d2m_one(a, b, radii, hlen, hrad, px, py, pz, kind, tau, best, arg):
+    """Mean over points of min(min_limbs D, tau) for one particle (float64).
+
+    A limb with ``hlen[li] > 0`` carries a hand: a second segment from its tail b along
+    (b - a) of length hlen[li] and radius hrad[li], scored with the same D; points it
+    explains count as limb li's (``arg``).
+    """
     n = px.shape[0]
     for i in range(n):
         best[i] = BIG
     for li in range(a.shape[0]):
         _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2], radii[li], kind,
                         px, py, pz, best, arg, li)
+    for li in range(a.shape[0]):
+        if hlen[li] > 0.0:
+            dx = b[li, 0] - a[li, 0]
+            dy = b[li, 1] - a[li, 1]
+            dz = b[li, 2] - a[li, 2]
+            ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+            k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
+            _limb_distances(b[li, 0], b[li, 1], b[li, 2], b[li, 0] + k * dx, b[li, 1] + k * dy,
+                            b[li, 2] + k * dz, hrad[li], kind, px, py, pz, best, arg, li)
     total = 0.0
     for i in range(n):
         total += min(best[i], tau)
@@ -184,13 +198,14 @@ def _d2m_one(a, b, radii, px, py, pz, kind, tau, best, arg):
 
 
 @njit(parallel=True, **JIT)
-def d2m_batch(a, b, radii, px, py, pz, kind, tau, out):
-    """out[p] = data->model term of particle p; a, b (P,L,3) float32, radii (L,) float32."""
+def d2m_batch(a, b, radii, hlen, hrad, px, py, pz, kind, tau, out):
+    """out[p] = data->model term of particle p; a, b (P,L,3) float32, radii, hlen, hrad (L,)
+    float32 (hlen 0: no hand)."""
     n = px.shape[0]
     noarg = np.empty(0, np.int64)
     for p in prange(a.shape[0]):
         best = np.empty(n, np.float32)
-        out[p] = _d2m_one(a[p], b[p], radii, px, py, pz, kind, tau, best, noarg)
+        out[p] = _d2m_one(a[p], b[p], radii, hlen, hrad, px, py, pz, kind, tau, best, noarg)
 
 
 # ---------------------------------------------------------------- model -> data
@@ -291,7 +306,7 @@ def m2d_batch(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, out
 # ---------------------------------------------------------------- the whole cost
 @njit(parallel=True, **JIT)
 def evaluate_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
-                   px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, out):
+                   px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, hlen, hrad, out):
     """out[p] = data->model mean + model->data mean (limb li weighted by m2d_w[li])."""
     nl = lengths.shape[0]
     n = px.shape[0]
@@ -309,7 +324,7 @@ def evaluate_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, tr
         b = np.empty((nl, 3), np.float32)
         _segments_f32(rot, head, lengths, a, b)
         best = np.empty(n, np.float32)
-        cost = _d2m_one(a, b, r32, px, py, pz, kind, tau32, best, noarg)
+        cost = _d2m_one(a, b, r32, hlen, hrad, px, py, pz, kind, tau32, best, noarg)
         if use_m2d:
             cost += _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, m2d_w,
                              nolimb) / norm
@@ -318,7 +333,8 @@ def evaluate_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, tr
 
 @njit(parallel=True, **JIT)
 def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
-                         px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, out):
+                         px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, hlen, hrad,
+                         out):
     """out[p, li] = limb li's share: its points' truncated D / N + m2d_w[li] * its m2d / norm.
 
     Each point belongs to the limb attaining its min (the first such limb on ties); the
@@ -339,7 +355,7 @@ def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, ord
         _segments_f32(rot, head, lengths, a, b)
         best = np.empty(n, np.float32)
         arg = np.zeros(n, np.int64)
-        _d2m_one(a, b, r32, px, py, pz, kind, tau32, best, arg)
+        _d2m_one(a, b, r32, hlen, hrad, px, py, pz, kind, tau32, best, arg)
         for li in range(nl):
             out[p, li] = 0.0
         for i in range(n):

@@ -155,6 +155,16 @@ DEFAULT_RADII: dict[str, float] = {
     "l_shoulder": 0.05, "l_elbow": 0.05, "l_wrist": 0.04,
     "r_shoulder": 0.05, "r_elbow": 0.05, "r_wrist": 0.04,
 }
+# Hands are not limbs of the model (no dofs, no reported joint) but real clouds hold them:
+# without them the cost pulls each forearm towards its hand's points.  The cost adds to each
+# forearm a capsule continuing past the wrist along the forearm (nuisance geometry, its
+# share folded into the forearm's).  Winter (fig. 4.1): hand length wrist to fingertip
+# 0.108H = 0.19 m for H = 1.75 m; hand breadth ~0.055H (~0.10 m) over a flat palm ~3 cm
+# thick, so a 4 cm capsule radius (between half-breadth and half-thickness).  Both scale
+# with the subject's arm (upper arm + forearm) over the default arm (0.56 m).
+HAND_LENGTH = 0.19
+HAND_RADIUS = 0.04
+HAND_LIMBS: tuple[str, ...] = ("l_wrist", "r_wrist")  # the forearms that carry a hand
 # Plausible bounds for a subject file (metres); outside these a file is rejected.
 LENGTH_BOUNDS = (0.02, 1.5)
 RADIUS_BOUNDS = (0.005, 0.5)

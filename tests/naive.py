@@ -8,19 +8,33 @@ from __future__ import annotations
 
 import numpy as np
 
+from engine import cost as cost_mod
 from engine import model
 
 # ------------------------------------------------------------------ cost (engine.cost)
 
 
-def data_to_model(a, b, radii, points, kind="cylinder", tau=0.10):
+def data_to_model(a, b, radii, points, kind="cylinder", tau=0.10, hands=None):
     """Mean over points of min(min_limbs D, tau): a, b (P,L,3), radii (L,), points (N,3)."""
-    d = limb_distances(a, b, radii, points, kind)  # (P,N,L)
+    d = limb_distances(a, b, radii, points, kind, hands)  # (P,N,L)
     return np.minimum(d.min(axis=2), tau).mean(axis=1)
 
 
-def limb_distances(a, b, radii, points, kind="cylinder"):
-    """D(point, limb) for every particle, point and limb: (P,N,L) float64."""
+def limb_distances(a, b, radii, points, kind="cylinder", hands=None):
+    """D(point, limb) for every particle, point and limb: (P,N,L) float64.
+
+    hands: None or (hand lengths (L,), hand radii (L,)); a limb with a hand length > 0 has
+    D = min(D to the limb, D to the segment from b along b - a of that length and radius).
+    """
+    if hands is not None:
+        hlen, hrad = (np.asarray(h, np.float64) for h in hands)
+        d = limb_distances(a, b, radii, points, kind)
+        a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        length = np.linalg.norm(b64 - a64, axis=-1, keepdims=True)
+        unit = (b64 - a64) / np.where(length > 0, length, 1.0)  # no hand on a 0-length limb
+        tip = b64 + unit * hlen[None, :, None]
+        dh = limb_distances(b64, tip, hrad, points, kind)
+        return np.where((hlen > 0)[None, None, :], np.minimum(d, dh), d)
     a = np.asarray(a, np.float64)[:, None, :, :]  # (P,1,L,3)
     b = np.asarray(b, np.float64)[:, None, :, :]
     p = np.asarray(points, np.float64)[None, :, None, :]  # (1,N,1,3)
@@ -90,7 +104,8 @@ def evaluate(params, subject, frame, settings):
     params = np.atleast_2d(params)
     a, b = model.segments(params, subject)
     pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
-    cost = data_to_model(a, b, subject.radii, pts, settings.kind, settings.tau)
+    cost = data_to_model(a, b, subject.radii, pts, settings.kind, settings.tau,
+                         cost_mod.hand_geometry(subject, settings))
     if settings.model_weight:
         rot, head = model.bone_frames(params, subject)
         pen = model_to_data_samples(rot, head, subject, frame, settings.samples_per_limb,
@@ -111,7 +126,8 @@ def evaluate_limbs(params, subject, frame, settings):
     params = np.atleast_2d(params)
     a, b = model.segments(params, subject)
     pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
-    d = limb_distances(a, b, subject.radii, pts, settings.kind)  # (P,N,L)
+    d = limb_distances(a, b, subject.radii, pts, settings.kind,
+                       cost_mod.hand_geometry(subject, settings))  # (P,N,L)
     owner = d.argmin(axis=2)
     term = np.minimum(d.min(axis=2), settings.tau) / pts.shape[0]
     out = np.zeros((params.shape[0], model.N_LIMB))

@@ -62,9 +62,16 @@ def test_data_to_model_kernel_matches_numpy(seed, n, p, kind, tau):
         b[:, 0] = a[:, 0]  # a degenerate (zero-length) limb
     radii = rng.uniform(0.01, 0.2, 9).astype(np.float32)
     pts = rng.normal(0, 0.7, (n, 3)).astype(np.float32)
+    # hands on a random subset of limbs (none when seed % 3 == 0)
+    hlen = (rng.uniform(0.05, 0.3, 9) * (rng.random(9) < 0.4) * (seed % 3 != 0)).astype(np.float32)
+    hrad = rng.uniform(0.01, 0.06, 9).astype(np.float32)
+    if seed % 5 == 0:  # a zero-length limb has no direction to carry a hand along
+        hlen[0] = 0.0
+    hands = (hlen, hrad) if seed % 3 else None
     got = cost.kernel_data_to_model(a, b, radii, *(np.ascontiguousarray(pts[:, i]) for i in range(3)),
-                                    kind=kind, tau=tau)
-    want = naive.data_to_model(a, b, radii, pts, kind, tau)
+                                    kind=kind, tau=tau, hand_lengths=hands and hlen,
+                                    hand_radii=hands and hrad)
+    want = naive.data_to_model(a, b, radii, pts, kind, tau, hands and (hlen, hrad))
     np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-6)
 
 
@@ -73,8 +80,9 @@ def test_data_to_model_kernel_matches_numpy(seed, n, p, kind, tau):
        weight=st.sampled_from([0.0, 1.0, 2.5]), samples=st.integers(1, 40),
        views=st.integers(0, 3), n=st.integers(2, 800),
        limb_w=st.one_of(st.none(), st.integers(1, 5).map(cost.phase_limb_weights),
-                        st.lists(st.floats(0, 3), min_size=9, max_size=9)))
-def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w):
+                        st.lists(st.floats(0, 3), min_size=9, max_size=9)),
+       hands=st.booleans())
+def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w, hands):
     rng = np.random.default_rng(seed)
     truth = random_pose(rng)
     a, b = model.segments(truth[None], S)
@@ -86,7 +94,7 @@ def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w):
     vps = None if views == 0 else rng.normal(0, 1, (views, 3)) * [1, 0.3, 0.3] + [0, -2.5, 1.2]
     frame = cost.prepare_frame(pts.astype(np.float32), vps, max_points=500, seed=seed % 97)
     s = cost.CostSettings(kind=kind, tau=0.08, model_weight=weight, samples_per_limb=samples,
-                          limb_weights=limb_w)
+                          limb_weights=limb_w, hands=hands)
     params = np.stack([truth] + [random_pose(rng) for _ in range(5)])
     got = cost.evaluate(params, S, frame, s)
     np.testing.assert_allclose(got, naive.evaluate(params, S, frame, s), rtol=1e-4, atol=1e-6)
@@ -94,7 +102,8 @@ def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w):
     # a point whose two nearest limbs are equally near (to float32 precision) may go to
     # either: compare per limb only the particles without such ties
     a, b = model.segments(params, S)
-    d = np.sort(naive.limb_distances(a, b, S.radii, frame.points, kind), axis=2)
+    d = np.sort(naive.limb_distances(a, b, S.radii, frame.points, kind,
+                                     cost.hand_geometry(S, s)), axis=2)
     clear = ((d[:, :, 1] - d[:, :, 0]) > 1e-5 * (1 + d[:, :, 0])).all(axis=1)
     np.testing.assert_allclose(limbs[clear], naive.evaluate_limbs(params, S, frame, s)[clear],
                                rtol=1e-4, atol=1e-6)
@@ -115,6 +124,27 @@ def test_model_to_data_kernel_matches_numpy(scene):
 
 
 # ----------------------------------------------------------------- behaviour
+def test_hand_points_are_explained_by_the_hand_and_count_as_the_forearms():
+    a, b = model.segments(model.CANONICAL[None], S)
+    li = sk.LIMBS.index("l_wrist")
+    hlen, hrad = cost.hand_geometry(S, cost.CostSettings())
+    assert hlen[li] > 0.1 and 0.02 < hrad[li] < 0.06 and (hlen > 0).sum() == 2
+    unit = (b[0, li] - a[0, li]) / np.linalg.norm(b[0, li] - a[0, li])
+    side = np.cross(unit, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    t = np.linspace(0.03, hlen[li], 40)[:, None]
+    pts = (b[0, li] + t * unit + hrad[li] * side).astype(np.float32)  # on the hand's surface
+    frame = cost.prepare_frame(pts, VIEW[None])
+    on = cost.CostSettings(model_weight=0.0)
+    off = cost.CostSettings(model_weight=0.0, hands=False)
+    assert cost.evaluate(model.CANONICAL, S, frame, on)[0] < 1e-5
+    assert cost.evaluate(model.CANONICAL, S, frame, off)[0] > 0.02
+    share = cost.evaluate_limbs(model.CANONICAL, S, frame, on)[0]
+    assert share.shape == (9,) and share[li] == pytest.approx(share.sum(), abs=1e-12)
+    with pytest.raises(ValueError, match="hands"):
+        cost.CostSettings(hands=1)
+
+
 def test_truncation_caps_outliers():
     rng = np.random.default_rng(1)
     a = rng.normal(0, 0.1, (1, 9, 3)).astype(np.float32)
