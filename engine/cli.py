@@ -1,7 +1,7 @@
 """``python -m engine fit``: fit the model to a point-cloud sequence, writing JSON Lines.
 
     python -m engine fit INPUT --output OUT.jsonl [--subject SUBJECT.json]
-        [--particles N] [--seed S] [--cost cylinder|endpoints] [--flat]
+        [--particles N] [--seed S] [--cost cylinder|endpoints] [--flat | --track-hierarchical]
         [--viewpoint X,Y,Z] [--threads N] [--frames A:B] [--init POSE.json]
         [--topology global|ring] [--max-iter N] [--starts K] [--local-search N]
         [--scale F] [--model-weight W] [--tau M] [--chunks K] [--quiet]
@@ -94,8 +94,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cost", choices=("cylinder", "endpoints"), default="cylinder",
                    help="limb distance (default cylinder)")
     p.add_argument("--flat", action="store_true", help="all 24 dofs at once (no hierarchy)")
-    p.add_argument("--track-flat", action="store_true",
-                   help="hierarchical bootstrap, then all 24 dofs at once per tracked frame")
+    # Tracking moves all 24 dofs at once by default (the bootstrap stays hierarchical):
+    # measured as accurate as the paper's per-frame phases and 2-4x faster on real-mocap
+    # clouds (bench/bench_fit.py).
+    track = p.add_mutually_exclusive_group()
+    track.add_argument("--track-hierarchical", action="store_true",
+                       help="the paper's hierarchical phases on every tracked frame too "
+                            "(default: one 24-dof phase per tracked frame)")
+    track.add_argument("--track-flat", action="store_true",
+                       help="the default (kept for old command lines): hierarchical bootstrap, "
+                            "then all 24 dofs at once per tracked frame")
     p.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position (metres)")
     p.add_argument("--threads", type=int, help="numba threads per process (default: all)")
     p.add_argument("--frames", metavar="A:B", help="frame numbers A (incl.) to B (excl.)")
@@ -221,7 +229,7 @@ def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
                          args.max_iter)
     return dataclasses.replace(base,
         particles=args.particles, seed=args.seed, topology=args.topology, flat=args.flat,
-        track_flat=args.track_flat,
+        track_flat=not args.track_hierarchical,
         pso=PSOParams(kind=args.pso),
         bootstrap_stop=boot, track_stop=track, starts=args.starts,
         local_search=args.local_search, max_points=args.max_points,

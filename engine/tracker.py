@@ -89,7 +89,9 @@ class FitSettings:
     seed: int = 0
     topology: str = "global"
     flat: bool = False  # all 24 dofs at once, bootstrap and tracking (the comparison mode)
-    track_flat: bool = False  # hierarchical bootstrap, then one 24-dof phase per frame
+    # hierarchical bootstrap, then one 24-dof phase per tracked frame (False: the paper's
+    # phases on every frame); as accurate and 2-4x faster on real-mocap clouds
+    track_flat: bool = True
     pso: PSOParams = field(default_factory=PSOParams)
     bootstrap_stop: StopRule = field(
         default_factory=lambda: StopRule(window=10, rel_slope=1e-3, min_iter=20, cap=80))

@@ -133,3 +133,15 @@ def test_object_array_npz_is_refused_without_unpickling(tmp_path):
 def test_help_exits_zero():
     r = fit("--help")
     assert r.returncode == 0 and "--frames" in r.stdout and "inclusive" in r.stdout
+
+
+def test_tracking_is_flat_by_default_and_hierarchical_on_request():
+    from engine import cli
+
+    def parsed(*extra):
+        return cli.settings_from(cli.build_parser().parse_args(["in.npz", "-o", "o.jsonl", *extra]))[0]
+    assert parsed().track_flat and parsed("--track-flat").track_flat  # the old flag: a no-op
+    assert not parsed("--track-hierarchical").track_flat and not parsed("--track-hierarchical").flat
+    assert parsed("--flat").flat
+    with pytest.raises(cli.UsageError, match="not allowed"):
+        parsed("--track-flat", "--track-hierarchical")
