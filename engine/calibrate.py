@@ -76,6 +76,10 @@ FOREARMS = (sk.LIMBS.index("l_wrist"), sk.LIMBS.index("r_wrist"))
 HAND_RATIO = 0.74   # hand / forearm length (Winter: 0.108 H / 0.146 H)
 HAND_RADIUS = 0.03  # a flat hand's covering radius at scale 1 (m)
 N_SEG = L + 2       # limbs + hands in the residuals
+# The head has no child and sits next to a raised hand: left at 2x it grew into an arm
+# waved overhead (measured: 420 mm, the bound).  Skull base to vertex is ~0.13 of stature
+# (0.23 m at 1.75 m); 1.35 x the default (0.28 m) leaves room for any adult.
+HI_FACTOR = np.array([1.35 / 2.0 if n == "head" else 1.0 for n in sk.LIMBS])
 COLLAR_DOFS = np.array([sk.dof_index(n) for n in ("l_collar_rx", "l_collar_rz",
                                                   "r_collar_rx", "r_collar_rz")])
 PAIRS = tuple((sk.LIMBS.index(f"l_{n}"), sk.LIMBS.index(f"r_{n}"))
@@ -306,7 +310,7 @@ class JointProblem:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         llo = np.log(np.clip(0.4 * DEF_LEN, *sk.LENGTH_BOUNDS))
-        lhi = np.log(np.clip(2.0 * DEF_LEN, *sk.LENGTH_BOUNDS))
+        lhi = np.log(np.clip(2.0 * DEF_LEN * HI_FACTOR, *sk.LENGTH_BOUNDS))
         rlo = np.log(np.clip(0.25 * DEF_RAD, *sk.RADIUS_BOUNDS))
         rhi = np.log(np.clip(3.0 * DEF_RAD, *sk.RADIUS_BOUNDS))
         plo, phi = [], []
