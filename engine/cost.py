@@ -14,6 +14,16 @@
     ``| |p-a| + |p-b| - sqrt(L^2 + 4 r^2) | / 2`` (without the offset, truncation would cut
     every point of a long limb).
 
+* Shape (ours, measured on clouds rendered from real motion capture by engine.synth):
+  each forearm continues past the wrist by a hand capsule (``hands``, data->model term
+  only; nuisance geometry without dofs: hand points are explained by the hand instead of
+  dragging the forearm and, with hanging arms, the trunk towards them; their share is the
+  forearm's), and the trunk's cross-section is an ellipse wider than deep
+  (``trunk_aspect``; the fitted circle of the mean radius sat 2-3 cm behind the true
+  axis).  The local minimum nearest the true pose of a Bandai-Namco sequence lay 30 mm
+  (mean joint) from it without hands, 20 with, 15 with the elliptic trunk as well; on a
+  CMU sequence (whose neck joint sits low) 21, 24 and 24 mm.
+
 * model -> data (ours; the paper's cost only pulls the model towards the data): a fixed
   golden-angle spiral of ``samples_per_limb`` points on each limb's side (the cylinder, or
   the spheroid for ``endpoints``) is checked against a per-view depth buffer of the cloud
@@ -87,7 +97,10 @@ class CostSettings:
     each limb's model->data term (on top of model_weight).
     hands: each forearm continues past the wrist by a hand capsule (:func:`hand_geometry`)
     in the data->model term, so hand points are explained by the hand instead of dragging
-    the forearm (and, with hanging arms, the whole body) towards them.  For hierarchical fitting, give
+    the forearm (and, with hanging arms, the whole body) towards them.
+    trunk_aspect: the trunk's depth / width (1: a circular cylinder); its cross-section is
+    an ellipse whose semi-axes average the subject's trunk radius (:func:`limb_ellipses`),
+    in both terms, for ``kind`` "cylinder" only.  For hierarchical fitting, give
     weight only to limbs whose dofs are being fitted (:func:`phase_limb_weights`): a limb
     left at its canonical pose hangs in free space, and its penalty (much the same for
     every candidate of the active dofs, or lower where the idle limb happens to overlap
@@ -100,6 +113,7 @@ class CostSettings:
     samples_per_limb: int = 24
     limb_weights: tuple[float, ...] | None = None
     hands: bool = True
+    trunk_aspect: float = 0.7
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -116,6 +130,8 @@ class CostSettings:
             raise ValueError(f"samples_per_limb must be a positive integer; got {self.samples_per_limb!r}")
         if not isinstance(self.hands, bool):
             raise ValueError(f"hands must be True or False; got {self.hands!r}")
+        if not (real(self.trunk_aspect) and 0.3 <= self.trunk_aspect <= 1.0):
+            raise ValueError(f"trunk_aspect must be in [0.3, 1]; got {self.trunk_aspect!r}")
         if self.limb_weights is not None:
             w = self.limb_weights
             if (not isinstance(w, (tuple, list, np.ndarray)) or len(w) != model.N_LIMB
@@ -150,6 +166,25 @@ def hand_geometry(subject: Subject, settings: CostSettings) -> tuple[np.ndarray,
             hrad[li] = sk.HAND_RADIUS * k
             hlen[li] = (sk.HAND_LENGTH - sk.HAND_RADIUS) * k
     return hlen, hrad
+
+
+def limb_ellipses(subject: Subject, settings: CostSettings) -> np.ndarray:
+    """Per-limb semi-axes (X left-right, Z front-back, Y on the end caps), (9,3) float64;
+    rows of 0 are circular limbs.
+
+    Only the trunk (for ``kind`` "cylinder" and ``trunk_aspect`` < 1): half-width
+    a = 2 r / (1 + k), half-depth k a (so (a + b) / 2 is the subject's trunk radius r, which
+    subject files give as the mean of the torso's half-width and half-depth), caps r.
+    Anthropometry: adult chest depth / chest breadth ~0.7 (ANSUR II: chest breadth ~33 cm,
+    chest depth ~24 cm for men, ~30 / ~23 cm for women).
+    """
+    ell = np.zeros((model.N_LIMB, 3))
+    k = float(settings.trunk_aspect)
+    if settings.kind == "cylinder" and k < 1.0:
+        r = float(subject.radii[0])
+        a = 2.0 * r / (1.0 + k)
+        ell[0] = (a, k * a, r)
+    return ell
 
 
 def phase_limb_weights(phase: int) -> tuple[float, ...]:
@@ -437,6 +472,7 @@ def _args(params, subject, frame, settings):
         raise ValueError(f"settings must be a CostSettings; got {type(settings).__name__}")
     st, sc, ss = limb_samples(settings.samples_per_limb)
     hlen, hrad = hand_geometry(subject, settings)
+    ell = limb_ellipses(subject, settings)
     return (
         params,
         np.ascontiguousarray(subject.lengths, dtype=np.float64),
@@ -451,6 +487,7 @@ def _args(params, subject, frame, settings):
         frame.depth,
         hlen.astype(np.float32),
         hrad.astype(np.float32),
+        ell,
     )
 
 

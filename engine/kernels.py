@@ -169,17 +169,67 @@ def _limb_distances(ax, ay, az, bx, by, bz, r, kind, px, py, pz, best, arg, li):
 
 
 @njit(**JIT)
-def _d2m_one(a, b, radii, hlen, hrad, px, py, pz, kind, tau, best, arg):
+def _ell_distances(hx, hy, hz, rot, ln, sa, sb, sc, px, py, pz, best, arg, li):
+    """Like ``_limb_distances`` (cylinder) for a limb of elliptic cross-section.
+
+    In the bone's frame (head h, axes rot[:, 0..2] = X, Y along the limb, Z; float32) the
+    point's offset from the nearest axis point is (x, y - clamp(y, 0, ln), z); with
+    q = (x/sa)^2 + (y'/sc)^2 + (z/sb)^2 its radial distance to the surface (semi-axes sa
+    along X, sb along Z, sc along Y on the end caps) is | rho - rho / sqrt(q) |, rho the
+    offset's length (exact on the axes of the ellipse, a close approximation between them
+    for aspect ratios >= 0.5; sb on the axis itself).
+    """
+    n = px.shape[0]
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    ia = one / sa
+    ib = one / sb
+    ic = one / sc
+    track = arg.shape[0] > 0
+    for i in range(n):
+        dx = px[i] - hx
+        dy = py[i] - hy
+        dz = pz[i] - hz
+        lx = dx * rot[0, 0] + dy * rot[1, 0] + dz * rot[2, 0]
+        ly = dx * rot[0, 1] + dy * rot[1, 1] + dz * rot[2, 1]
+        lz = dx * rot[0, 2] + dy * rot[1, 2] + dz * rot[2, 2]
+        ly = ly - min(max(ly, zero), ln)
+        rho = np.sqrt(lx * lx + ly * ly + lz * lz)
+        ex = lx * ia
+        ey = ly * ic
+        ez = lz * ib
+        q = ex * ex + ey * ey + ez * ez
+        d = abs(rho - rho / np.sqrt(q)) if q > np.float32(1e-12) else sb
+        if track:
+            if d < best[i]:
+                best[i] = d
+                arg[i] = li
+        else:
+            best[i] = min(best[i], d)
+
+
+@njit(**JIT)
+def _d2m_one(a, b, radii, hlen, hrad, ell, rot32, px, py, pz, kind, tau, best, arg):
     """Mean over points of min(min_limbs D, tau) for one particle (float64).
 
     A limb with ``hlen[li] > 0`` carries a hand: a second segment from its tail b along
     (b - a) of length hlen[li] and radius hrad[li], scored with the same D; points it
-    explains count as limb li's (``arg``).
+    explains count as limb li's (``arg``).  A limb with ``ell[li, 0] > 0`` (cylinder kind
+    only) has an elliptic cross-section of semi-axes ell[li] (X, Z, caps) in the frame
+    ``rot32[li]`` (``_ell_distances``).
     """
     n = px.shape[0]
     for i in range(n):
         best[i] = BIG
     for li in range(a.shape[0]):
+        if kind == 0 and ell[li, 0] > 0.0:
+            dx = b[li, 0] - a[li, 0]
+            dy = b[li, 1] - a[li, 1]
+            dz = b[li, 2] - a[li, 2]
+            _ell_distances(a[li, 0], a[li, 1], a[li, 2], rot32[li],
+                           np.sqrt(dx * dx + dy * dy + dz * dz), ell[li, 0], ell[li, 1],
+                           ell[li, 2], px, py, pz, best, arg, li)
+            continue
         _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2], radii[li], kind,
                         px, py, pz, best, arg, li)
     for li in range(a.shape[0]):
@@ -203,14 +253,17 @@ def d2m_batch(a, b, radii, hlen, hrad, px, py, pz, kind, tau, out):
     float32 (hlen 0: no hand)."""
     n = px.shape[0]
     noarg = np.empty(0, np.int64)
+    noell = np.zeros((a.shape[1], 3), np.float32)
+    norot = np.zeros((a.shape[1], 3, 3), np.float32)
     for p in prange(a.shape[0]):
         best = np.empty(n, np.float32)
-        out[p] = _d2m_one(a[p], b[p], radii, hlen, hrad, px, py, pz, kind, tau, best, noarg)
+        out[p] = _d2m_one(a[p], b[p], radii, hlen, hrad, noell, norot, px, py, pz, kind, tau,
+                          best, noarg)
 
 
 # ---------------------------------------------------------------- model -> data
 @njit(**JIT)
-def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, lw, per_limb):
+def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, lw, per_limb, ell):
     """Sum over limbs, surface samples and views of the free-space penalty (float64).
 
     Sample k of limb li sits at head + st[k] L Y + rho (sc[k] X + ss[k] Z) with radial
@@ -223,7 +276,9 @@ def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, lw, 
     a sample in front of the data (in free space) pays, one behind it (occluded, or inside
     the body, which the data->model term already punishes) does not.  Limb li's sum is
     weighted by ``lw[li]`` (a limb of weight 0 is skipped); ``per_limb`` (L,) receives each
-    limb's weighted sum when it has length > 0.
+    limb's weighted sum when it has length > 0.  A limb with ``ell[li, 0] > 0`` (cylinder
+    kind) is elliptic: its samples sit at head + st L Y + ell0 sc X + ell1 ss Z, normal
+    ell1 sc X + ell0 ss Z (the ellipse's outward normal, unnormalised).
     """
     nv = cams.shape[0]
     h = depth.shape[1]
@@ -239,6 +294,9 @@ def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, lw, 
         ln = lengths[li]
         r = radii[li]
         inv_s = ln / np.sqrt(ln * ln + 4.0 * r * r)
+        elliptic = kind == 0 and ell.shape[0] > 0 and ell[li, 0] > 0.0
+        sa = ell[li, 0] if elliptic else r
+        sb = ell[li, 1] if elliptic else r
         for c in range(nv):
             # the bone's axes and head in this camera's coordinates (u right, v down, w
             # forward from the sensor), so a sample costs one small affine map
@@ -267,12 +325,21 @@ def _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, lw, 
                     e = (2.0 * st[k] - 1.0) * inv_s
                     rho = r * np.sqrt(max(1.0 - e * e, 0.0))
                 along = st[k] * ln
-                nx = sc[k] * ax0 + ss[k] * ax2
-                ny = sc[k] * ay0 + ss[k] * ay2
-                nz = sc[k] * az0 + ss[k] * az2
-                qx = mx + along * ax1 + rho * nx
-                qy = my + along * ay1 + rho * ny
-                qz = mz + along * az1 + rho * nz
+                if elliptic:
+                    cx = sa * sc[k]
+                    cz = sb * ss[k]
+                    nx = sb * sc[k] * ax0 + sa * ss[k] * ax2
+                    ny = sb * sc[k] * ay0 + sa * ss[k] * ay2
+                    nz = sb * sc[k] * az0 + sa * ss[k] * az2
+                else:
+                    cx = rho * sc[k]
+                    cz = rho * ss[k]
+                    nx = sc[k] * ax0 + ss[k] * ax2
+                    ny = sc[k] * ay0 + ss[k] * ay2
+                    nz = sc[k] * az0 + ss[k] * az2
+                qx = mx + along * ax1 + cx * ax0 + cz * ax2
+                qy = my + along * ay1 + cx * ay0 + cz * ay2
+                qz = mz + along * az1 + cx * az0 + cz * az2
                 # branch-free: the facing test is a coin flip per sample (mispredictions
                 # cost more than the arithmetic); indices are clamped so the load is safe
                 facing = nx * qx + ny * qy + nz * qz < 0.0
@@ -300,18 +367,19 @@ def m2d_batch(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, out
     ones = np.ones(rot.shape[1])
     for p in prange(rot.shape[0]):
         out[p] = _m2d_one(rot[p], head[p], lengths, radii, kind, st, sc, ss, cams, depth, tau,
-                          ones, nolimb) / norm
+                          ones, nolimb, np.empty((0, 3))) / norm
 
 
 # ---------------------------------------------------------------- the whole cost
 @njit(parallel=True, **JIT)
 def evaluate_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
-                   px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, hlen, hrad, out):
+                   px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, hlen, hrad, ell, out):
     """out[p] = data->model mean + model->data mean (limb li weighted by m2d_w[li])."""
     nl = lengths.shape[0]
     n = px.shape[0]
     tau32 = np.float32(tau)
     r32 = radii.astype(np.float32)
+    ell32 = ell.astype(np.float32)
     norm = nl * st.shape[0] * cams.shape[0]
     use_m2d = norm > 0 and np.any(m2d_w != 0.0)
     noarg = np.empty(0, np.int64)
@@ -323,18 +391,19 @@ def evaluate_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, tr
         a = np.empty((nl, 3), np.float32)
         b = np.empty((nl, 3), np.float32)
         _segments_f32(rot, head, lengths, a, b)
+        rot32 = rot.astype(np.float32)
         best = np.empty(n, np.float32)
-        cost = _d2m_one(a, b, r32, hlen, hrad, px, py, pz, kind, tau32, best, noarg)
+        cost = _d2m_one(a, b, r32, hlen, hrad, ell32, rot32, px, py, pz, kind, tau32, best, noarg)
         if use_m2d:
             cost += _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, m2d_w,
-                             nolimb) / norm
+                             nolimb, ell) / norm
         out[p] = cost
 
 
 @njit(parallel=True, **JIT)
 def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
                          px, py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, hlen, hrad,
-                         out):
+                         ell, out):
     """out[p, li] = limb li's share: its points' truncated D / N + m2d_w[li] * its m2d / norm.
 
     Each point belongs to the limb attaining its min (the first such limb on ties); the
@@ -344,6 +413,7 @@ def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, ord
     n = px.shape[0]
     tau32 = np.float32(tau)
     r32 = radii.astype(np.float32)
+    ell32 = ell.astype(np.float32)
     norm = nl * st.shape[0] * cams.shape[0]
     use_m2d = norm > 0 and np.any(m2d_w != 0.0)
     for p in prange(params.shape[0]):
@@ -353,9 +423,10 @@ def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, ord
         a = np.empty((nl, 3), np.float32)
         b = np.empty((nl, 3), np.float32)
         _segments_f32(rot, head, lengths, a, b)
+        rot32 = rot.astype(np.float32)
         best = np.empty(n, np.float32)
         arg = np.zeros(n, np.int64)
-        _d2m_one(a, b, r32, hlen, hrad, px, py, pz, kind, tau32, best, arg)
+        _d2m_one(a, b, r32, hlen, hrad, ell32, rot32, px, py, pz, kind, tau32, best, arg)
         for li in range(nl):
             out[p, li] = 0.0
         for i in range(n):
@@ -364,6 +435,7 @@ def evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, ord
             out[p, li] /= n
         if use_m2d:
             per = np.zeros(nl)
-            _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, m2d_w, per)
+            _m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, m2d_w, per,
+                     ell)
             for li in range(nl):
                 out[p, li] += per[li] / norm

@@ -20,12 +20,30 @@ def data_to_model(a, b, radii, points, kind="cylinder", tau=0.10, hands=None):
     return np.minimum(d.min(axis=2), tau).mean(axis=1)
 
 
-def limb_distances(a, b, radii, points, kind="cylinder", hands=None):
+def limb_distances(a, b, radii, points, kind="cylinder", hands=None, ellipses=None):
     """D(point, limb) for every particle, point and limb: (P,N,L) float64.
 
     hands: None or (hand lengths (L,), hand radii (L,)); a limb with a hand length > 0 has
     D = min(D to the limb, D to the segment from b along b - a of that length and radius).
+    ellipses: None or (semi-axes (L,3), bone frames rot (P,L,3,3)); a limb with semi-axes
+    (sa, sb, sc) > 0 (cylinder only) has D = |rho - rho / sqrt(q)| in its own frame, rho the
+    offset (x, y - clip(y, 0, L), z) from the axis, q = (x/sa)^2 + (y'/sc)^2 + (z/sb)^2.
     """
+    if ellipses is not None:
+        semi, rot = (np.asarray(e, np.float64) for e in ellipses)
+        d = limb_distances(a, b, radii, points, kind, hands)
+        if kind != "cylinder":
+            return d
+        a64 = np.asarray(a, np.float64)
+        length = np.linalg.norm(np.asarray(b, np.float64) - a64, axis=-1)  # (P,L)
+        rel = np.asarray(points, np.float64)[None, :, None, :] - a64[:, None]  # (P,N,L,3)
+        local = np.einsum("pnlj,pljk->pnlk", rel, rot)  # coordinates on the bone's X, Y, Z
+        local[..., 1] -= np.clip(local[..., 1], 0.0, length[:, None, :])
+        rho = np.linalg.norm(local, axis=-1)
+        q = ((local / np.where(semi[:, [0, 2, 1]] > 0, semi[:, [0, 2, 1]], 1.0)) ** 2).sum(-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            de = np.where(q > 1e-12, np.abs(rho - rho / np.sqrt(q)), semi[:, 1])
+        return np.where((semi[:, 0] > 0)[None, None, :], de, d)  # the ellipse replaces the circle
     if hands is not None:
         hlen, hrad = (np.asarray(h, np.float64) for h in hands)
         d = limb_distances(a, b, radii, points, kind)
@@ -59,8 +77,12 @@ def golden_samples(count):
     return (k + 0.5) / count, np.cos(ang), np.sin(ang)
 
 
-def model_to_data_samples(rot, head, subject, frame, count, tau, kind="cylinder"):
-    """Per-sample, per-view penalties (P,L,S,C) of the model->data term (see engine.cost)."""
+def model_to_data_samples(rot, head, subject, frame, count, tau, kind="cylinder", semi=None):
+    """Per-sample, per-view penalties (P,L,S,C) of the model->data term (see engine.cost).
+
+    semi: None or (L,3) semi-axes; a limb with semi[l, 0] > 0 (cylinder kind) samples its
+    elliptic surface at sa c X + sb s Z with outward normal sb c X + sa s Z.
+    """
     t, c, s = golden_samples(count)
     length, r = subject.lengths[:, None], subject.radii[:, None]  # (L,1)
     if kind == "cylinder":
@@ -70,9 +92,17 @@ def model_to_data_samples(rot, head, subject, frame, count, tau, kind="cylinder"
         x = (t[None, :] - 0.5) * length
         rho = r * np.sqrt(np.clip(1 - (x / semi) ** 2, 0, None))
     x, y, z = rot[..., :, 0], rot[..., :, 1], rot[..., :, 2]  # (P,L,3) bone axes in world
-    normal = c[None, None, :, None] * x[:, :, None, :] + s[None, None, :, None] * z[:, :, None, :]
+    n_l = subject.lengths.shape[0]
+    cx, cz = rho * c[None, :], rho * s[None, :]  # (L,S) offsets along X and Z
+    ncx, ncz = np.broadcast_to(c, (n_l, count)).copy(), np.broadcast_to(s, (n_l, count)).copy()
+    if semi is not None and kind == "cylinder":
+        for li in np.flatnonzero(np.asarray(semi)[:, 0] > 0):
+            sa, sb = semi[li, 0], semi[li, 1]
+            cx[li], cz[li], ncx[li], ncz[li] = sa * c, sb * s, sb * c, sa * s
+    normal = ncx[None, :, :, None] * x[:, :, None, :] + ncz[None, :, :, None] * z[:, :, None, :]
     q = (head[:, :, None, :] + (t[None, None, :] * subject.lengths[None, :, None])[..., None]
-         * y[:, :, None, :] + rho[None, :, :, None] * normal)  # (P,L,S,3)
+         * y[:, :, None, :] + cx[None, :, :, None] * x[:, :, None, :]
+         + cz[None, :, :, None] * z[:, :, None, :])  # (P,L,S,3)
     out = np.zeros(q.shape[:3] + (frame.cams.shape[0],))
     h, w = frame.depth.shape[1:]
     for ci, cam in enumerate(frame.cams):
@@ -104,12 +134,14 @@ def evaluate(params, subject, frame, settings):
     params = np.atleast_2d(params)
     a, b = model.segments(params, subject)
     pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
-    cost = data_to_model(a, b, subject.radii, pts, settings.kind, settings.tau,
-                         cost_mod.hand_geometry(subject, settings))
+    rot, head = model.bone_frames(params, subject)
+    semi = cost_mod.limb_ellipses(subject, settings)
+    d = limb_distances(a, b, subject.radii, pts, settings.kind,
+                       cost_mod.hand_geometry(subject, settings), (semi, rot))
+    cost = np.minimum(d.min(axis=2), settings.tau).mean(axis=1)
     if settings.model_weight:
-        rot, head = model.bone_frames(params, subject)
         pen = model_to_data_samples(rot, head, subject, frame, settings.samples_per_limb,
-                                    settings.tau, settings.kind)
+                                    settings.tau, settings.kind, semi)
         per_limb = pen.mean(axis=(2, 3)) * _limb_w(settings)  # (P,L)
         cost = cost + settings.model_weight * per_limb.mean(axis=1)
     return cost
@@ -126,17 +158,18 @@ def evaluate_limbs(params, subject, frame, settings):
     params = np.atleast_2d(params)
     a, b = model.segments(params, subject)
     pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
+    rot, head = model.bone_frames(params, subject)
+    semi = cost_mod.limb_ellipses(subject, settings)
     d = limb_distances(a, b, subject.radii, pts, settings.kind,
-                       cost_mod.hand_geometry(subject, settings))  # (P,N,L)
+                       cost_mod.hand_geometry(subject, settings), (semi, rot))  # (P,N,L)
     owner = d.argmin(axis=2)
     term = np.minimum(d.min(axis=2), settings.tau) / pts.shape[0]
     out = np.zeros((params.shape[0], model.N_LIMB))
     for p in range(params.shape[0]):
         np.add.at(out[p], owner[p], term[p])
     if settings.model_weight:
-        rot, head = model.bone_frames(params, subject)
         pen = model_to_data_samples(rot, head, subject, frame, settings.samples_per_limb,
-                                    settings.tau, settings.kind)
+                                    settings.tau, settings.kind, semi)
         out += settings.model_weight * _limb_w(settings) * pen.sum(axis=(2, 3)) / pen[0].size
     return out
 

@@ -3,6 +3,8 @@ behaviour on clouds rendered from the model itself."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -81,8 +83,8 @@ def test_data_to_model_kernel_matches_numpy(seed, n, p, kind, tau):
        views=st.integers(0, 3), n=st.integers(2, 800),
        limb_w=st.one_of(st.none(), st.integers(1, 5).map(cost.phase_limb_weights),
                         st.lists(st.floats(0, 3), min_size=9, max_size=9)),
-       hands=st.booleans())
-def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w, hands):
+       hands=st.booleans(), aspect=st.sampled_from([1.0, 0.7, 0.5]))
+def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w, hands, aspect):
     rng = np.random.default_rng(seed)
     truth = random_pose(rng)
     a, b = model.segments(truth[None], S)
@@ -94,7 +96,7 @@ def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w, h
     vps = None if views == 0 else rng.normal(0, 1, (views, 3)) * [1, 0.3, 0.3] + [0, -2.5, 1.2]
     frame = cost.prepare_frame(pts.astype(np.float32), vps, max_points=500, seed=seed % 97)
     s = cost.CostSettings(kind=kind, tau=0.08, model_weight=weight, samples_per_limb=samples,
-                          limb_weights=limb_w, hands=hands)
+                          limb_weights=limb_w, hands=hands, trunk_aspect=aspect)
     params = np.stack([truth] + [random_pose(rng) for _ in range(5)])
     got = cost.evaluate(params, S, frame, s)
     np.testing.assert_allclose(got, naive.evaluate(params, S, frame, s), rtol=1e-4, atol=1e-6)
@@ -102,8 +104,9 @@ def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w, h
     # a point whose two nearest limbs are equally near (to float32 precision) may go to
     # either: compare per limb only the particles without such ties
     a, b = model.segments(params, S)
-    d = np.sort(naive.limb_distances(a, b, S.radii, frame.points, kind,
-                                     cost.hand_geometry(S, s)), axis=2)
+    rot, _ = model.bone_frames(params, S)
+    d = np.sort(naive.limb_distances(a, b, S.radii, frame.points, kind, cost.hand_geometry(S, s),
+                                     (cost.limb_ellipses(S, s), rot)), axis=2)
     clear = ((d[:, :, 1] - d[:, :, 0]) > 1e-5 * (1 + d[:, :, 0])).all(axis=1)
     np.testing.assert_allclose(limbs[clear], naive.evaluate_limbs(params, S, frame, s)[clear],
                                rtol=1e-4, atol=1e-6)
@@ -124,6 +127,25 @@ def test_model_to_data_kernel_matches_numpy(scene):
 
 
 # ----------------------------------------------------------------- behaviour
+def test_trunk_is_elliptic_wider_than_deep():
+    s = cost.CostSettings(model_weight=0.0, hands=False, trunk_aspect=0.6)
+    sa, sb, sc = cost.limb_ellipses(S, s)[0]
+    assert sa > S.radii[0] > sb and (sa + sb) / 2 == pytest.approx(S.radii[0])
+    assert sb / sa == pytest.approx(0.6) and sc == pytest.approx(S.radii[0])
+    assert not cost.limb_ellipses(S, cost.CostSettings(trunk_aspect=1.0)).any()
+    # points around the middle of the canonical trunk (local X = world X, Z = world -Y)
+    a, b = model.segments(model.CANONICAL[None], S)
+    ang = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    mid = 0.5 * (a[0, 0] + b[0, 0])
+    pts = (mid + np.stack([sa * np.cos(ang), -sb * np.sin(ang), 0.05 * np.sin(3 * ang)], axis=1))
+    frame = cost.prepare_frame(pts.astype(np.float32), VIEW[None])
+    assert cost.evaluate(model.CANONICAL, S, frame, s)[0] < 1e-5
+    circle = dataclasses.replace(s, trunk_aspect=1.0)
+    assert cost.evaluate(model.CANONICAL, S, frame, circle)[0] > 0.01
+    with pytest.raises(ValueError, match="trunk_aspect"):
+        cost.CostSettings(trunk_aspect=0.1)
+
+
 def test_hand_points_are_explained_by_the_hand_and_count_as_the_forearms():
     a, b = model.segments(model.CANONICAL[None], S)
     li = sk.LIMBS.index("l_wrist")
