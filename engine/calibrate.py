@@ -120,6 +120,11 @@ class CalibrationSettings:
     collar_sd: float = 10.0     # prior sd of the collar dofs about level (degrees)
     scales: tuple[float, ...] = (0.85, 1.0, 1.15)  # global scales tried on the first frame
     max_iter: int = 30          # Levenberg-Marquardt iterations per joint fit
+    # Restarts of the final joint fit: (limb indices, metres added) -- trunk, upper arms,
+    # forearms each moved both ways.
+    restarts: tuple[tuple[tuple[int, ...], float], ...] = (
+        ((0,), -0.025), ((0,), 0.025), ((4, 7), -0.02), ((4, 7), 0.02),
+        ((5, 8), -0.02), ((5, 8), 0.02))
     min_points: int = 30
     # Limbs whose radius comes from the silhouette width (see _silhouette): the big ones,
     # whose points are many and their own.  An arm hanging against the trunk contaminates
@@ -715,6 +720,20 @@ def calibrate(
                f"{res['iterations']} steps; lengths (mm) "
                + " ".join(f"{1e3 * v:.0f}" for v in lengths))
 
+    # Multi-start polish: the joint fit is local, and a few lengths sit in shallow valleys
+    # (the trunk against the collars' elevation, an upper arm against its collar): restart
+    # from the optimum with each moved by a couple of centimetres, keep the lowest.
+    for idx, delta in s.restarts:
+        x2 = x.copy()
+        x2[list(idx)] = np.log(np.maximum(np.exp(x[list(idx)]) + delta, 0.02))
+        x2, res2 = prob.solve(x2, s.max_iter)
+        if res2["cost"] < res["cost"]:
+            x, res = x2, res2
+    if s.restarts:
+        lengths, radii, sc_now, poses = prob.unpack(x)
+        report(f"calibrate: after {len(s.restarts)} restarts: cost {res['cost']:.1f}; "
+               "lengths (mm) " + " ".join(f"{1e3 * v:.0f}" for v in lengths))
+
     # Uncertainty and flags.
     free = ~prob.fixed
     cov = np.zeros((x.size, x.size))
@@ -732,6 +751,12 @@ def calibrate(
         ratio = sd_log[j] / prior_sd[j]
         if ratio > s.prior_ratio:
             flags[n].append(f"length mostly prior (sd {100 * ratio:.0f}% of the prior's)")
+    # A limb seen far less than its mirror image: its length is the other side's.
+    for a, b in PAIRS + tuple((r, q) for q, r in PAIRS):
+        if share[a] < 0.3 * share[b] and share[a] >= s.min_share:
+            flags[sk.LIMBS[a]].append(
+                f"seen much less than {sk.LIMBS[b]} ({100 * share[a]:.1f}% vs "
+                f"{100 * share[b]:.1f}% of points): follows the other side")
     for n, why in bend_flags(poses, s.min_bend).items():
         flags[n] += why
     subject = model.Subject(lengths=np.clip(lengths, *sk.LENGTH_BOUNDS),
