@@ -18,8 +18,8 @@
   each forearm continues past the wrist by a hand capsule (``hands``, data->model term
   only; nuisance geometry without dofs: hand points are explained by the hand instead of
   dragging the forearm and, with hanging arms, the trunk towards them; their share is the
-  forearm's), and the trunk's cross-section is an ellipse wider than deep
-  (``trunk_aspect``; the fitted circle of the mean radius sat 2-3 cm behind the true
+  forearm's), and, optionally, the trunk's cross-section is an ellipse wider than deep
+  (``trunk_aspect`` 0.7; the fitted circle of the mean radius sat 2-3 cm behind the true
   axis).  The local minimum nearest the true pose of a Bandai-Namco sequence lay 30 mm
   (mean joint) from it without hands, 20 with, 15 with the elliptic trunk as well; on a
   CMU sequence (whose neck joint sits low) 21, 24 and 24 mm.
@@ -98,9 +98,13 @@ class CostSettings:
     hands: each forearm continues past the wrist by a hand capsule (:func:`hand_geometry`)
     in the data->model term, so hand points are explained by the hand instead of dragging
     the forearm (and, with hanging arms, the whole body) towards them.
-    trunk_aspect: the trunk's depth / width (1: a circular cylinder); its cross-section is
-    an ellipse whose semi-axes average the subject's trunk radius (:func:`limb_ellipses`),
-    in both terms, for ``kind`` "cylinder" only.  For hierarchical fitting, give
+    trunk_aspect: the trunk's depth / width (1, the default: a circular cylinder); below 1
+    its cross-section is an ellipse whose semi-axes average the subject's trunk radius
+    (:func:`limb_ellipses`), in both terms, for ``kind`` "cylinder" only.  0.7 (adult
+    chests) removed the trunk's 2-3 cm depth offset on real-mocap clouds but left the mean
+    joint error within seed noise (10 seeds: +1.5 mm on one sequence, -2.2 on another),
+    and it misfits clouds of the model's own cylinders (tests, calibration checks), so it
+    is opt-in.  For hierarchical fitting, give
     weight only to limbs whose dofs are being fitted (:func:`phase_limb_weights`): a limb
     left at its canonical pose hangs in free space, and its penalty (much the same for
     every candidate of the active dofs, or lower where the idle limb happens to overlap
@@ -113,7 +117,7 @@ class CostSettings:
     samples_per_limb: int = 24
     limb_weights: tuple[float, ...] | None = None
     hands: bool = True
-    trunk_aspect: float = 0.7
+    trunk_aspect: float = 1.0
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:

@@ -75,10 +75,7 @@ def test_a_seed_reproduces_its_result_exactly():
 def test_clean_frame_recovered_from_scratch(k):
     # With the optional final local search (--local-search): without it the swarm alone
     # ends ~8-9 mm off on these frames.
-    # The cloud is the model's own cylinders (tests.synthetic): a circular trunk, no hands
-    # (the default cost's trunk is elliptic, fitted to real torsos).
-    shape = cost.CostSettings(trunk_aspect=1.0)
-    tr = Tracker(S, FitSettings(seed=1, local_search=8, cost=shape), viewpoints=VIEW[None])
+    tr = Tracker(S, FitSettings(seed=1, local_search=8), viewpoints=VIEW[None])
     fit = tr.fit(_cloud(k, n=1000), 0)
     assert fit.mode == "bootstrap"
     assert _err_mm(fit, POSES[k]) < 8.0  # a few millimetres on a noise-free cloud
