@@ -192,9 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     allm = np.mean([r["mean_mm"] for r in results["tracking"].values()])
     print(f"target: >= 60 frames/s, <= 30 mm; measured mean over sequences {allm:.1f} mm")
     for name, data in datas.items():
-        r = track(data, FitSettings(track_flat=True), n)
-        results["tracking"][name + " --track-flat"] = r
-        print(f"{name:12s} --track-flat: {r['mean_mm']:6.1f} mm, {r['track_fps']:6.1f} frames/s "
+        r = track(data, FitSettings(track_flat=False), n)
+        results["tracking"][name + " --track-hierarchical"] = r
+        print(f"{name:12s} --track-hierarchical: {r['mean_mm']:6.1f} mm, {r['track_fps']:6.1f} frames/s "
               f"({r['track_iterations']:.0f} it/frame)")
 
     print("\n== Table 3: particles vs iterations and seconds to converge (1 HPSO run) ==")
@@ -220,7 +220,11 @@ def main(argv: list[str] | None = None) -> int:
             cost=dataclasses.replace(base_cost, model_weight=0.0)),
         "endpoints distance": FitSettings(
             cost=dataclasses.replace(base_cost, kind="endpoints")),
-        "flat tracking (--track-flat)": FitSettings(track_flat=True),
+        "hierarchical tracking (--track-hierarchical)": FitSettings(track_flat=False),
+        "no hands (cost hands=False)": FitSettings(
+            cost=dataclasses.replace(base_cost, hands=False)),
+        "elliptic trunk (cost trunk_aspect=0.7)": FitSettings(
+            cost=dataclasses.replace(base_cost, trunk_aspect=0.7)),
         "all flat (--flat)": FitSettings(flat=True),
         "local search 8 (--local-search 8)": FitSettings(local_search=8),
         "no lost-limb recovery": FitSettings(lost_factor=1e9),
