@@ -103,7 +103,8 @@ class CalibrationSettings:
     particles: int = 60         # swarm size of the pose fits
     rounds: int = 1             # pose re-fits + joint fits after the first joint fit
     points: int = 400           # points per frame in the joint fit
-    samples: int = 24           # model->data samples per limb
+    samples: int = 64           # model->data samples per limb (24 left a long limb's end
+    # nearly free: ~1 sample in the last 4 cm of a trunk; measured trunk +37 vs +4 mm)
     noise: float = 0.01         # residual unit (metres)
     robust: float = 0.015       # Cauchy scale of the distance residuals (metres)
     softmin: float = 0.002      # temperature of the soft minimum over limbs (metres)
@@ -123,7 +124,8 @@ class CalibrationSettings:
     # Restarts of the final joint fit: (limb indices, metres added) -- trunk, upper arms,
     # forearms each moved both ways.
     restarts: tuple[tuple[tuple[int, ...], float], ...] = (
-        ((0,), -0.025), ((0,), 0.025), ((4, 7), -0.02), ((4, 7), 0.02),
+        ((0,), -0.05), ((0,), -0.025), ((0,), 0.025), ((0,), 0.05),
+        ((4, 7), -0.02), ((4, 7), 0.02),
         ((5, 8), -0.02), ((5, 8), 0.02))
     min_points: int = 30
     # Limbs whose radius comes from the silhouette width (see _silhouette): the big ones,
@@ -621,7 +623,9 @@ def _load_frames(seq, positions: list[int], s: CalibrationSettings, viewpoints,
 def _tracker(subject: model.Subject, s: CalibrationSettings, viewpoints, seed_offset: int = 0):
     from .tracker import FitSettings, Tracker
 
-    fs = FitSettings(particles=s.particles, seed=s.seed + seed_offset, starts=2)
+    # Hierarchical tracking (not the fitter's flat default): calibration is offline, and
+    # with flat tracking the clean-cloud length test missed by 15 mm (neck) instead of < 8.
+    fs = FitSettings(particles=s.particles, seed=s.seed + seed_offset, starts=2, track_flat=False)
     return Tracker(subject, fs, viewpoints=viewpoints)
 
 
