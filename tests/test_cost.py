@@ -353,10 +353,15 @@ def test_evaluate_limbs_points_at_the_moved_arm(scene):
     p, _, frame = scene
     q = p.copy()
     q[sk.dof_index("l_shoulder_rz")] = 80.0 if p[sk.dof_index("l_shoulder_rz")] < 20 else -80.0
-    base = cost.evaluate_limbs(p, S, frame)[0]
-    moved = cost.evaluate_limbs(q, S, frame)[0]
+    # (the model->data shares: the points the arm left behind go to whichever limb is
+    # nearest, which for this pose includes the trunk and the right forearm)
+    def m2d(params):
+        d2m_only = cost.CostSettings(model_weight=0.0)
+        return (cost.evaluate_limbs(params, S, frame)[0]
+                - cost.evaluate_limbs(params, S, frame, d2m_only)[0])
+    base, moved = m2d(p), m2d(q)
     assert sk.LIMBS[int(np.argmax(moved - base))] in ("l_elbow", "l_wrist")
-    np.testing.assert_allclose(moved[6:], base[6:])  # the right arm is untouched
+    np.testing.assert_allclose(moved[6:], base[6:], atol=1e-12)  # the right arm is untouched
 
 
 def test_phase_limb_weights():
