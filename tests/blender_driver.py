@@ -308,7 +308,9 @@ def main() -> None:
     arm2 = pkg.armature.build_armature(ctx, pkg.armature.subject_of(arm), name="HPSO_Cancel")
     s.armature = arm2
     s.output_path = str(work / "cancel.jsonl")
-    s.particles = max(args.particles, 60)
+    # Big enough that the engine cannot finish the short sequence between two timer
+    # ticks (tracking is ~40 frames/s at 100 particles): the cancel must land half way.
+    s.particles = max(args.particles, 500)
     log = []
 
     class FakeOperator(pkg.ops_fit._FitBase):
