@@ -218,20 +218,11 @@ class _Frame:
 def stretch(seq, frames: tuple[int | None, int | None] | None, seconds: float) -> list[int]:
     """Positions of the frames to calibrate from: ``frames`` (numbers, B exclusive) or the
     first ``seconds`` of the sequence (90 frames if its rate is unknown)."""
-    nums = np.asarray(seq.frames)
     if frames is not None:
-        a, b = frames
-        keep = np.ones(len(nums), dtype=bool)
-        if a is not None:
-            keep &= nums >= a
-        if b is not None:
-            keep &= nums < b
-        idx = np.flatnonzero(keep).tolist()
-        if not idx:
-            lo, hi = (int(nums[0]), int(nums[-1])) if len(nums) else (0, -1)
-            raise InputError(seq.source, f"--frames selects no frames (its frame numbers run "
-                             f"{lo}..{hi})")
-        return idx
+        from .cli import select  # the fit's own --frames rule: numbers, B exclusive
+
+        return select(seq, frames, seq.source)
+    nums = np.asarray(seq.frames)
     fps = seq.fps if seq.fps else 30.0
     n = max(1, int(round(seconds * fps)))
     return list(range(min(n, len(nums))))
