@@ -34,6 +34,21 @@ class _RangeProps:
     frame_end: IntProperty(name="End", default=250)
 
 
+
+def _run_export(op, context, worker: str) -> set[str]:
+    """The export operators' shared execute: gather the options, call the worker lazily."""
+    from . import export
+
+    kw = op.as_keywords(ignore=("filepath", "filter_glob", "check_existing", "use_range",
+                                "frame_start", "frame_end"))
+    try:
+        getattr(export, worker)(context, _hpso_rig(context), op.filepath, **kw,
+                                **_frames(op), report=op.report)
+    except export.ExportError as exc:
+        op.report({"ERROR"}, str(exc))
+        return {"CANCELLED"}
+    return {"FINISHED"}
+
 class HPSO_OT_export_bvh(bpy.types.Operator, ExportHelper, _RangeProps):
     """Export the fitted rig as BVH (Blender's exporter; T-pose rest, root translation)"""
 
@@ -54,17 +69,7 @@ class HPSO_OT_export_bvh(bpy.types.Operator, ExportHelper, _RangeProps):
         return _hpso_rig(context) is not None
 
     def execute(self, context):
-        from . import export
-
-        kw = self.as_keywords(ignore=("filepath", "filter_glob", "check_existing", "use_range",
-                                      "frame_start", "frame_end"))
-        try:
-            export.export_bvh(context, _hpso_rig(context), self.filepath, **kw,
-                              **_frames(self), report=self.report)
-        except export.ExportError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        return {"FINISHED"}
+        return _run_export(self, context, "export_bvh")
 
 
 class HPSO_OT_export_fbx(bpy.types.Operator, ExportHelper, _RangeProps):
@@ -86,17 +91,7 @@ class HPSO_OT_export_fbx(bpy.types.Operator, ExportHelper, _RangeProps):
         return _hpso_rig(context) is not None
 
     def execute(self, context):
-        from . import export
-
-        kw = self.as_keywords(ignore=("filepath", "filter_glob", "check_existing", "use_range",
-                                      "frame_start", "frame_end"))
-        try:
-            export.export_fbx(context, _hpso_rig(context), self.filepath, **kw,
-                              **_frames(self), report=self.report)
-        except export.ExportError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        return {"FINISHED"}
+        return _run_export(self, context, "export_fbx")
 
 
 _MAP_ITEMS: list = []  # Blender needs the dynamic enum's strings kept alive by Python
