@@ -221,17 +221,18 @@ def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
             raise UsageError(f"{PROG}: --tau must be > 0; got {args.tau}")
         cost_kw["tau"] = args.tau
     base = FitSettings()
-    boot, track = base.bootstrap_stop, base.track_stop
+    boot, track, track_flat = base.bootstrap_stop, base.track_stop, base.track_flat_stop
     if args.max_iter is not None:
-        boot = StopRule(boot.window, boot.rel_slope, min(boot.min_iter, args.max_iter),
-                        args.max_iter)
-        track = StopRule(track.window, track.rel_slope, min(track.min_iter, args.max_iter),
-                         args.max_iter)
+        def capped(rule: StopRule) -> StopRule:
+            return StopRule(rule.window, rule.rel_slope, min(rule.min_iter, args.max_iter),
+                            args.max_iter)
+
+        boot, track, track_flat = capped(boot), capped(track), capped(track_flat)
     return dataclasses.replace(base,
         particles=args.particles, seed=args.seed, topology=args.topology, flat=args.flat,
         track_flat=not args.track_hierarchical,
         pso=PSOParams(kind=args.pso),
-        bootstrap_stop=boot, track_stop=track, starts=args.starts,
+        bootstrap_stop=boot, track_stop=track, track_flat_stop=track_flat, starts=args.starts,
         local_search=args.local_search, max_points=args.max_points,
         viewpoint=parse_viewpoint(args.viewpoint) if args.viewpoint else None,
     ), cost_kw

@@ -95,8 +95,14 @@ class FitSettings:
     pso: PSOParams = field(default_factory=PSOParams)
     bootstrap_stop: StopRule = field(
         default_factory=lambda: StopRule(window=10, rel_slope=1e-3, min_iter=20, cap=80))
-    track_stop: StopRule = field(
+    track_stop: StopRule = field(  # per phase of a hierarchical tracked frame
         default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=4, cap=6))
+    # The one 24-dof phase of a flat tracked frame needs more room than a phase of five:
+    # with min 4 / cap 6 the track lagged a rising arm and never caught up (sample wave,
+    # 4 seeds: 39.0 -> 32.1 mm mean joint error with min 8 / cap 16; real-mocap synth bye
+    # 43.0 -> 36.2 mm, CMU 141_16 43.7 -> 39.9 mm, 2 seeds each).
+    track_flat_stop: StopRule = field(
+        default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=8, cap=16))
     starts: int = 3
     warm_fraction: float = 0.6
     track_spread: float = 0.4
@@ -360,8 +366,8 @@ class Tracker:
     def _track(self, bounds: Bounds) -> tuple[np.ndarray, float, list]:
         self.streams.start(self._index, 0)
         phase_list = phases(flat=True) if self.s.track_flat else self.phase_list
-        return self._run(bounds, phase_list, self.last, bootstrap=False,
-                         rule=self.s.track_stop)
+        rule = self.s.track_flat_stop if self.s.track_flat else self.s.track_stop
+        return self._run(bounds, phase_list, self.last, bootstrap=False, rule=rule)
 
     def _init_positions(self, centre: np.ndarray, phase: Phase, bounds: Bounds,
                         bootstrap: bool, first: bool) -> np.ndarray:
