@@ -83,6 +83,14 @@ def _check_ready(op, context) -> bool:
     return True
 
 
+def _init_file(params, frame: int) -> str:
+    """A warm-start pose file (``--init``) for the engine, in a fresh temporary folder."""
+    from . import fit
+
+    return str(fit.write_init_pose(
+        Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, frame))
+
+
 class _FitBase:
     bl_options = {"REGISTER"}
 
@@ -105,6 +113,15 @@ class _FitBase:
     def _output_path(self, context) -> str | None:
         s = context.scene.hpso
         return bpy.path.abspath(s.output_path) if s.output_path else None
+
+    def _output_beside(self, context, tag: str) -> str | None:
+        """The settings' output path with ``_<tag>`` added to its name: a partial run
+        (one frame, a resume) never overwrites the sequence's kept output."""
+        path = _FitBase._output_path(self, context)
+        if path is None:
+            return None
+        p = Path(path)
+        return str(p.with_name(f"{p.stem}_{tag}{p.suffix or '.jsonl'}"))
 
     def _problem(self, context) -> str | None:
         from . import fit
@@ -236,15 +253,10 @@ class HPSO_OT_fit_current_frame(_FitBase, bpy.types.Operator):
     bl_label = "Fit Current Frame"
 
     def _output_path(self, context) -> str | None:
-        # Never overwrite the sequence's kept output with a one-frame run: write beside it.
-        path = super()._output_path(context)
-        if path is None:
-            return None
-        p = Path(path)
-        return str(p.with_name(f"{p.stem}_frame{context.scene.frame_current}{p.suffix or '.jsonl'}"))
+        return self._output_beside(context, f"frame{context.scene.frame_current}")
 
     def _fit_args(self, context):
-        from . import fit, keying
+        from . import keying
 
         frame = context.scene.frame_current
         init = None
@@ -254,10 +266,8 @@ class HPSO_OT_fit_current_frame(_FitBase, bpy.types.Operator):
         except ValueError:
             params = None  # nothing keyed yet: the engine bootstraps this frame
         if params is not None:
-            init = fit.write_init_pose(
-                Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, frame - 1
-            )
-        return _settings_options(context, frames=(frame, frame + 1), init=str(init) if init else None)
+            init = _init_file(params, frame - 1)
+        return _settings_options(context, frames=(frame, frame + 1), init=init)
 
 
 class HPSO_OT_resume_fit(_FitBase, bpy.types.Operator):
@@ -271,26 +281,18 @@ class HPSO_OT_resume_fit(_FitBase, bpy.types.Operator):
         return ACTIVE["session"] is None and resume_from(context) is not None
 
     def _output_path(self, context) -> str | None:
-        # Beside the stopped run's output, which stays as it was.
-        path = super()._output_path(context)
-        if path is None:
-            return None
-        p = Path(path)
-        return str(p.with_name(f"{p.stem}_from{self.start}{p.suffix or '.jsonl'}"))
+        return self._output_beside(context, f"from{self.start}")
 
     def _fit_args(self, context):
-        from . import fit, keying
+        from . import keying
 
         self.start = resume_from(context)
         if self.start is None:
             raise ValueError("nothing to resume: no keyed frame with frames after it")
         last = self.start - 1  # the last keyed frame: its pose warm-starts the engine
         params = keying.params_at_frame(context.scene.hpso.armature, last)
-        init = fit.write_init_pose(
-            Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, last
-        )
         return _settings_options(context, frames=(self.start, _sequence_end(context)),
-                                 init=str(init))
+                                 init=_init_file(params, last))
 
 
 class HPSO_OT_cancel_fit(bpy.types.Operator):
