@@ -832,6 +832,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=1.0, help="coordinate scale (0.001 for mm)")
     p.add_argument("--threads", type=int, help="numba threads (default: all)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress, only the table")
+    p.add_argument("--parent-watch", action="store_true",
+                   help="end when stdin closes (the program that started us has gone), "
+                   "as 'fit --parent-watch' does")
     return p
 
 
@@ -880,6 +883,10 @@ def main(argv: list[str] | None = None) -> int:
         except SystemExit as exc:
             return int(exc.code or 0)
         s = settings_from(args)
+        if args.parent_watch:
+            from .cli import _watch_parent
+
+            _watch_parent()
         try:
             frames = parse_frames(args.frames) if args.frames else None
             vp = parse_viewpoint(args.viewpoint) if args.viewpoint else None
@@ -908,7 +915,10 @@ def main(argv: list[str] | None = None) -> int:
         print("error: " + " ".join(str(exc).split()), file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        from .cli import _PARENT_GONE
+
+        print("interrupted (stdin closed; --parent-watch)" if _PARENT_GONE.is_set()
+              else "interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # never a traceback; HPSO_DEBUG=1 shows one
         import os
