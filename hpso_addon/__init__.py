@@ -73,11 +73,12 @@ def register() -> None:
 def unregister() -> None:
     import bpy
 
-    from . import cloud_import, ops_armature, ops_cloud, ops_fit
+    from . import calibrate_op, cloud_import, ops_armature, ops_cloud, ops_fit
 
     session = ops_fit.ACTIVE.get("session")
     if session is not None:
         session.cancel()  # never leave an engine running behind a disabled add-on
+    calibrate_op.stop_active()
     cloud_import.unregister_handlers()
     bpy.types.VIEW3D_MT_armature_add.remove(ops_armature.menu_add)
     bpy.types.TOPBAR_MT_file_import.remove(ops_cloud.menu_import)

@@ -4,6 +4,9 @@ keeping every key (bones keep their names; only their rest lengths move).
 
 The engine runs as a subprocess (argument list, no shell; ``client.engine_env``), polled
 by a modal timer so Blender stays responsive; its stderr is kept for the error message.
+As for a fit, it is started with ``--parent-watch`` and a stdin pipe Blender holds open
+and never writes to: when Blender ends, however it ends, the pipe closes and the engine
+stops instead of calibrating on as an orphan.
 """
 
 from __future__ import annotations
@@ -22,15 +25,65 @@ ACTIVE: dict = {"proc": None}
 
 def calibrate_command(python: str, input_path: str | Path, output_path: str | Path, *,
                       viewpoint: tuple[float, float, float] | None = None,
-                      seed: int = 0, threads: int = 0) -> list[str]:
-    """The argument list that calibrates ``input_path`` into ``output_path``."""
+                      seed: int = 0, threads: int = 0,
+                      parent_watch: bool = False) -> list[str]:
+    """The argument list that calibrates ``input_path`` into ``output_path``.
+
+    ``parent_watch``: the engine ends when its stdin closes (see ``start_engine``)."""
     cmd = [str(python), "-m", "engine", "calibrate", str(input_path), "--output",
            str(output_path), "--seed", str(int(seed))]
     if viewpoint is not None:
         cmd += ["--viewpoint", ",".join(f"{float(v):.6g}" for v in viewpoint)]
     if threads > 0:
         cmd += ["--threads", str(int(threads))]
+    if parent_watch:
+        cmd.append("--parent-watch")
     return cmd
+
+
+def operator_command(context, output_path: str | Path) -> list[str]:
+    """The command Calibrate Subject runs for the scene's imported sequence."""
+    from . import cloud_import, fit
+
+    s = context.scene.hpso
+    return calibrate_command(fit.engine_python(context), cloud_import.resolved_path(s.cloud),
+                             output_path,
+                             viewpoint=tuple(s.viewpoint) if s.use_viewpoint else None,
+                             seed=s.seed, threads=s.threads, parent_watch=True)
+
+
+def start_engine(argv: list[str], log) -> subprocess.Popen:
+    """Start ``argv`` with stderr to ``log`` and stdin a pipe this process keeps open and
+    never writes to: it closes when Blender ends (the OS closes it, however Blender ends),
+    which an engine started with ``--parent-watch`` takes as the signal to stop."""
+    return subprocess.Popen(argv, cwd=client.ENGINE_ROOT, env=client.engine_env(),
+                            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=log)
+
+
+def release(proc: subprocess.Popen) -> None:
+    """Close our end of the engine's stdin: after it has exited, to free the pipe; while it
+    runs, to ask a ``--parent-watch`` engine to stop."""
+    if proc.stdin is not None and not proc.stdin.closed:
+        try:
+            proc.stdin.close()
+        except OSError:
+            pass  # already broken: the engine has gone
+
+
+def stop_active(grace: float = 3.0) -> None:
+    """End a running calibration (the add-on is being disabled): close its stdin, then
+    SIGTERM, then kill after ``grace`` seconds."""
+    proc = ACTIVE["proc"]
+    ACTIVE["proc"] = None
+    if proc is None:
+        return
+    release(proc)
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
 
 
 def rebuild_rig(obj: bpy.types.Object, subject: dict) -> None:
@@ -98,7 +151,7 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
     _timer = None
 
     def invoke(self, context, event):
-        from . import cloud_import, fit
+        from . import cloud_import
 
         s = context.scene.hpso
         if ACTIVE["proc"] is not None:
@@ -110,14 +163,10 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
         source = Path(cloud_import.resolved_path(s.cloud))
         folder = source.parent if source.parent.is_dir() else Path(tempfile.gettempdir())
         self.output = str(folder / f"{source.stem}_subject.json")
-        argv = calibrate_command(fit.engine_python(context), source, self.output,
-                                 viewpoint=tuple(s.viewpoint) if s.use_viewpoint else None,
-                                 seed=s.seed, threads=s.threads)
+        argv = operator_command(context, self.output)
         self.log = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
         try:
-            ACTIVE["proc"] = subprocess.Popen(argv, cwd=client.ENGINE_ROOT,
-                                              env=client.engine_env(),
-                                              stdout=subprocess.DEVNULL, stderr=self.log)
+            ACTIVE["proc"] = start_engine(argv, self.log)
         except OSError as exc:
             self.log.close()
             self.report({"ERROR"}, f"Cannot start the engine: {exc}")
@@ -132,7 +181,8 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
 
     def modal(self, context, event):
         if event.type == "ESC":
-            ACTIVE["proc"].terminate()
+            release(ACTIVE["proc"])  # a --parent-watch engine stops on its own...
+            ACTIVE["proc"].terminate()  # ...and SIGTERM makes sure
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         proc = ACTIVE["proc"]
@@ -140,6 +190,7 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
         if code is None:
             return {"PASS_THROUGH"}
         context.window_manager.event_timer_remove(self._timer)
+        release(proc)
         ACTIVE["proc"] = None
         self.log.seek(0)
         lines = [ln for ln in self.log.read().splitlines() if ln.strip()]

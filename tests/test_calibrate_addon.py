@@ -48,10 +48,35 @@ except RuntimeError as exc:
     refused = str(exc)
 cmd = calibrate_op.calibrate_command("/py", "in.npz", "out.json", viewpoint=(0, -2, 0.5),
                                      seed=3, threads=1)
+# The command the operator itself runs, for a really imported sequence.
+assert sorted(bpy.ops.hpso.import_cloud(filepath=sys.argv[3])) == ["FINISHED"]
+op_cmd = calibrate_op.operator_command(ctx, "out.json")
+# The operator's launch: stdin is a pipe held open until release() closes it.  The child
+# blocks reading stdin, so it only exits (with 7) once our end is closed.
+import tempfile, time
+log = tempfile.TemporaryFile(mode="w+")
+child = calibrate_op.start_engine(
+    [sys.executable, "-c", "import sys; sys.stdin.read(); sys.stderr.write('eof'); sys.exit(7)"],
+    log)
+time.sleep(0.5)
+alive_while_held = child.poll() is None
+calibrate_op.release(child)
+t0 = time.monotonic()
+code = child.wait(timeout=20)
+released_after = time.monotonic() - t0
+log.seek(0)
+# stop_active (the add-on being disabled) ends a running one too.
+calibrate_op.ACTIVE["proc"] = calibrate_op.start_engine(
+    [sys.executable, "-c", "import time; time.sleep(60)"], log)
+stopping = calibrate_op.ACTIVE["proc"]
+calibrate_op.stop_active(grace=5.0)
 print("RESULT" + json.dumps({"before": before, "after": after, "summary": summary,
       "keys": {f"{k[0]}[{k[1]}]": v for k, v in fc.items()}, "heads": heads,
-      "stored": json.loads(obj[armature.SUBJECT_PROP]), "cmd": cmd,
-      "subject_path": ctx.scene.hpso.subject_path, "refused": refused}))
+      "stored": json.loads(obj[armature.SUBJECT_PROP]), "cmd": cmd, "op_cmd": op_cmd,
+      "subject_path": ctx.scene.hpso.subject_path, "refused": refused,
+      "alive_while_held": alive_while_held, "child_code": code, "child_log": log.read(),
+      "released_after": released_after, "stopped_code": stopping.poll(),
+      "active_after_stop": calibrate_op.ACTIVE["proc"] is not None}))
 """
 
 
@@ -64,7 +89,9 @@ def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
                "radii": model.Subject().to_json()["radii"]}
     path = tmp_path / "subject.json"
     path.write_text(json.dumps(subject))
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(ROOT), str(path)], cwd=tmp_path,
+    cloud = ROOT / "sample_scenes" / "tiny" / "cloud.npz"
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(ROOT), str(path), str(cloud)],
+                          cwd=tmp_path,
                           capture_output=True, text=True, timeout=300)
     line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")), None)
     assert line, proc.stdout[-2000:] + proc.stderr[-2000:]
@@ -85,3 +112,13 @@ def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
     assert "Import a point-cloud sequence first" in r["refused"]
     assert r["cmd"] == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
                         "--seed", "3", "--viewpoint", "0,-2,0.5", "--threads", "1"]
+    # The operator's own command watches its parent: --parent-watch, on the imported file.
+    op = r["op_cmd"]
+    assert op[1:4] == ["-m", "engine", "calibrate"] and op[-1] == "--parent-watch", op
+    assert op[4] == str(cloud.resolve()) and op[op.index("--output") + 1] == "out.json"
+    assert "--parent-watch" not in r["cmd"]  # only when asked for
+    # start_engine holds the child's stdin open; release() closes it and the child ends.
+    assert r["alive_while_held"], "the child saw end of file while Blender held the pipe"
+    assert r["child_code"] == 7 and r["child_log"] == "eof", r
+    assert r["released_after"] < 10
+    assert r["stopped_code"] is not None and not r["active_after_stop"]
