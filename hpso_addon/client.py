@@ -5,7 +5,8 @@ add-on only ever starts ``python -m engine fit ...`` (argument lists, never a sh
 the extension's own folder on ``PYTHONPATH`` and as ``cwd``, so this copy of ``engine``
 is the one that runs.  A background thread follows the output file as the engine appends
 to it (the same reader replays a file an earlier run wrote) and puts decoded records on a
-queue; another thread collects stderr for error messages.  The main thread (Blender's)
+queue; other threads collect stderr, and stdout (which carries no records: under mpiexec
+it is where the launcher says a rank died), for error messages.  The main thread (Blender's)
 drains the queue whenever it likes: ``poll()`` never blocks.
 """
 
@@ -27,6 +28,13 @@ from pathlib import Path
 from .engine_link import ENGINE_ROOT, wire
 
 _PROGRESS = re.compile(r"fit: \d+/\d+ frames ")  # the engine's progress lines, not errors
+# MPICH's echo of MPI_Abort after a rank's own one-line error: the rank's line says more.
+_MPI_ABORT = re.compile(r"Abort\(\d+\) on node \d+ \(rank \d+ in comm \d+\): application called "
+                        r"MPI_Abort")
+# MPICH's "BAD TERMINATION" banner: its borders and the advice lines say nothing about why.
+_LAUNCHER_NOISE = ("CLEANING UP REMAINING PROCESSES", "YOU CAN IGNORE THE BELOW CLEANUP",
+                   "This typically refers to a problem with your application",
+                   "Please see the FAQ page")
 ENGINE_REQUIREMENTS = "numba==0.68.1 numpy==1.26.4 scipy==1.17.1 plyfile==1.1.3"
 COSTS = ("cylinder", "endpoints")
 
@@ -210,6 +218,10 @@ class EngineRun:
         self.process: subprocess.Popen | None = None
         self._queue: queue.Queue[dict] = queue.Queue()
         self._stderr: deque[str] = deque(maxlen=200)
+        # The engine writes its records to output_path, never to stdout; what does arrive
+        # there is mpiexec's own report of a rank that died (or stray prints): keep a tail.
+        self._stdout: deque[str] = deque(maxlen=40)
+        self._drains: list[threading.Thread] = []
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self._done = threading.Event()
@@ -232,21 +244,28 @@ class EngineRun:
                 # stdin: a pipe we never write to; it closes when this process ends, however
                 # it ends, so an engine started with --parent-watch never outlives Blender.
                 self.argv, cwd=self.cwd, env=self.env, stdin=subprocess.PIPE,
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                 encoding="utf-8", errors="replace", **kwargs,
             )
-            t = threading.Thread(target=self._drain_stderr, name="hpso-stderr", daemon=True)
-            t.start()
-            self._threads.append(t)
+            for stream, tail, name in ((self.process.stderr, self._stderr, "hpso-stderr"),
+                                       (self.process.stdout, self._stdout, "hpso-stdout")):
+                t = threading.Thread(target=self._drain, args=(stream, tail), name=name,
+                                     daemon=True)
+                t.start()
+                self._threads.append(t)
+                self._drains.append(t)
         t = threading.Thread(target=self._follow, name="hpso-jsonl", daemon=True)
         t.start()
         self._threads.append(t)
         return self
 
-    def _drain_stderr(self) -> None:
-        assert self.process is not None and self.process.stderr is not None
-        for line in self.process.stderr:
-            self._stderr.append(line.rstrip("\n"))
+    @staticmethod
+    def _drain(stream, tail: deque) -> None:
+        try:
+            for line in stream:
+                tail.append(line.rstrip("\n"))
+        except (OSError, ValueError):
+            pass  # the pipe went away with the process
 
     def _follow(self) -> None:
         follower = JsonlFollower(self.output_path)
@@ -264,6 +283,8 @@ class EngineRun:
             follower.close()
             if self.process is not None and self.process.stdin is not None:
                 self.process.stdin.close()  # the engine has exited: free the pipe
+            for t in self._drains:  # its last words (a launcher's banner) before "done"
+                t.join(timeout=2.0)
             self._done.set()
 
     # -- state ---------------------------------------------------------------------------
@@ -282,8 +303,31 @@ class EngineRun:
     def stderr_text(self) -> str:
         return "\n".join(self._stderr)
 
+    @property
+    def stdout_text(self) -> str:
+        """The tail of the process's stdout (under mpiexec: the launcher's own messages)."""
+        return "\n".join(self._stdout)
+
+    def _launcher_said(self, limit: int = 8) -> str:
+        """The last lines of stdout, borders and boilerplate dropped, as one line."""
+        lines = []
+        for line in self._stdout:
+            text = line.strip().strip("=").strip()
+            if text and not text.startswith(_LAUNCHER_NOISE):
+                lines.append(text)
+        return " | ".join(lines[-limit:])
+
     def error_message(self) -> str:
-        """The most useful one line about a failed run: the engine's own last stderr line."""
+        """The most useful one line about a failed run: the engine's own last stderr line,
+        and what the launcher (mpiexec) printed on stdout, if anything."""
+        message = self._engine_said()
+        said = self._launcher_said()
+        if said:
+            mpi = bool(self.argv) and "mpiexec" in Path(self.argv[0]).name
+            message += f"; {'mpiexec said' if mpi else 'its stdout'}: {said}"
+        return message
+
+    def _engine_said(self) -> str:
         code = self.returncode
         if code is not None and code < 0:  # a signal: what it printed last was not about that
             try:
@@ -291,7 +335,8 @@ class EngineRun:
             except ValueError:
                 name = f"signal {-code}"
             return f"the engine was killed by {name} (exit status {code})"
-        lines = [ln for ln in self._stderr if ln.strip() and not _PROGRESS.match(ln)]
+        lines = [ln for ln in self._stderr
+                 if ln.strip() and not _PROGRESS.match(ln) and not _MPI_ABORT.match(ln)]
         if lines:
             return lines[-1].strip()
         if self.argv and "mpiexec" in Path(self.argv[0]).name:

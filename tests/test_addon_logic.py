@@ -182,6 +182,53 @@ def test_failure_message_is_the_engine_stderr_line(fake_engine):
     assert run.error_message() == "seq.npz, frame 3: all points are NaN"
 
 
+FAKE_MPIEXEC = textwrap.dedent("""\
+    #!{python}
+    # What MPICH's mpiexec does when a rank dies: the rank's own line and MPICH's MPI_Abort
+    # echo on stderr, the launcher's banner on stdout, written just before it exits.
+    import sys
+    print("[rank 1] internal error: RuntimeError: injected fault", file=sys.stderr)
+    print("Abort(1) on node 1 (rank 1 in comm 0): application called "
+          "MPI_Abort(MPI_COMM_WORLD, 1) - process 1", file=sys.stderr)
+    if sys.argv[1] == "banner":
+        print("")
+        print("=" * 83)
+        print("=   BAD TERMINATION OF ONE OF YOUR APPLICATION PROCESSES")
+        print("=   PID 7244 RUNNING AT vm")
+        print("=   EXIT CODE: 9")
+        print("=   CLEANING UP REMAINING PROCESSES")
+        print("=   YOU CAN IGNORE THE BELOW CLEANUP MESSAGES")
+        print("=" * 83)
+        print("YOUR APPLICATION TERMINATED WITH THE EXIT STRING: Killed (signal 9)")
+        print("This typically refers to a problem with your application.")
+        print("Please see the FAQ page for debugging suggestions")
+    sys.exit(9)
+""")
+
+
+@pytest.mark.parametrize("kind", ["banner", "quiet"])
+def test_failure_message_keeps_what_mpiexec_printed(tmp_path, kind):
+    """The launcher's stdout is kept (the records travel in the output file, not there),
+    and its last lines join the engine's own line in the error the user sees."""
+    launcher = tmp_path / "mpiexec"
+    launcher.write_text(FAKE_MPIEXEC.format(python=sys.executable))
+    launcher.chmod(0o755)
+    run = client.EngineRun([str(launcher), kind], tmp_path / "out.jsonl").start()
+    assert run.wait(10)
+    msg = run.error_message()
+    # The rank's line, not MPICH's echo of MPI_Abort after it.
+    assert msg.startswith("[rank 1] internal error: RuntimeError: injected fault"), msg
+    assert "MPI_Abort" not in msg
+    if kind == "banner":
+        assert msg.endswith("; mpiexec said: BAD TERMINATION OF ONE OF YOUR APPLICATION "
+                            "PROCESSES | PID 7244 RUNNING AT vm | EXIT CODE: 9 | YOUR "
+                            "APPLICATION TERMINATED WITH THE EXIT STRING: Killed (signal 9)"), msg
+        assert "BAD TERMINATION" in run.stdout_text
+    else:
+        assert msg == "[rank 1] internal error: RuntimeError: injected fault"
+        assert run.stdout_text == ""
+
+
 def test_torn_last_line_is_tolerated(fake_engine):
     run = fake_engine(5, 0.01, "torn")
     assert run.wait(10)

@@ -366,6 +366,34 @@ def test_the_addon_client_names_a_rank_that_died_under_mpi(long_seq, tmp_path):
     assert msg.startswith("engine exited with status 3 (under mpiexec:"), msg
 
 
+@needs_mpi
+@pytest.mark.parametrize("kind", ["kill", "raise"])
+def test_the_addon_client_shows_what_mpiexec_and_the_rank_said(long_seq, tmp_path, kind):
+    """Rank 1 SIGKILLed: MPICH's banner (on the launcher's stdout) reaches the user's error
+    line.  Rank 1 raising: its own one-line error, not MPICH's MPI_Abort echo after it."""
+    from hpso_addon import client
+
+    out = tmp_path / f"client_mpi_{kind}.jsonl"
+    cmd = client.engine_command(sys.executable, long_seq, out,
+                                client.FitOptions(particles=10, threads=1, parent_watch=True,
+                                                  subject=FAST[-1], extra=FAST[2:8]),
+                                ranks=2, mpiexec=str(MPIEXEC))
+    fault = f"1:3:{kind}" if kind == "kill" else "1:3"
+    run = client.EngineRun(cmd, out, env=client.engine_env(_env(HPSO_FAULT=fault))).start()
+    try:
+        assert run.wait(TIMEOUT), "the client never saw the run end"
+    finally:
+        run.cancel()
+    assert [r["frame"] for r in run.poll() if r["type"] == "frame"] == [0, 1, 2]
+    msg = run.error_message()
+    if kind == "kill":
+        assert "; mpiexec said: " in msg and "BAD TERMINATION" in msg, msg
+        assert "Killed (signal 9)" in msg, msg
+    else:
+        assert msg.startswith("[rank 1] internal error: RuntimeError: injected fault"), msg
+        assert "MPI_Abort" not in msg
+
+
 def test_the_addon_client_does_not_mistake_a_progress_line_for_the_error(long_seq, tmp_path):
     """A serial engine vanishing after progress lines: the status, not the last progress."""
     from hpso_addon import client
