@@ -69,7 +69,14 @@ class FitSession:
         self.options = options or client.FitOptions()
         self.on_record = on_record
         self.workdir = Path(tempfile.mkdtemp(prefix="hpso_fit_"))
-        self.output_path = Path(output_path) if output_path else self.workdir / "fit.jsonl"
+        # Absolute: the engine runs with the extension's folder as its cwd, so a path relative
+        # to ours (a script's --jsonl out/x.jsonl, --subject s.json) would name another file.
+        self.output_path = (Path(output_path).absolute() if output_path
+                            else self.workdir / "fit.jsonl")
+        for name in ("subject", "init"):
+            value = getattr(self.options, name)
+            if value:
+                setattr(self.options, name, str(Path(value).absolute()))
         if replay:
             self.run = client.EngineRun(None, self.output_path)
         else:

@@ -119,6 +119,26 @@ def test_bad_inputs_one_line(tmp_path):
     assert proc.returncode == 1 and "l_elbow" in _one_line(proc.stderr)
 
 
+def test_relative_paths_from_another_folder(tmp_path):
+    """Run from a folder that is not the repository (as ``blender --background`` from a
+    user's project folder is): relative --subject and --jsonl name files there, although
+    the engine itself runs with the extension's folder as its cwd."""
+    import shutil
+
+    shutil.copy(TINY / "subject.json", tmp_path / "subject.json")
+    (tmp_path / "out").mkdir()
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), str(TINY / "cloud.npz"), "--subject", "subject.json",
+         "--particles", "20", "--jsonl", "out/take.jsonl", "--bvh", "out/take.bvh"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout[-1500:] + proc.stderr[-1500:]
+    header, frames = wire.load(str(tmp_path / "out" / "take.jsonl"))
+    assert len(frames) == 10
+    assert header["radii"] == pytest.approx(json.loads((TINY / "subject.json").read_text())["radii"])
+    assert (tmp_path / "out" / "take.bvh").stat().st_size > 0
+    assert not (ROOT / "out" / "take.jsonl").exists()  # not written beside the engine instead
+
+
 def test_arguments_after_double_dash_inside_blender():
     sys.path.insert(0, str(SCRIPT.parent))
     try:
