@@ -88,14 +88,17 @@ COMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    if sys.stdout is not None and not isinstance(sys.stdout, _StdoutGuard):
-        sys.stdout = _StdoutGuard(sys.stdout)
+    saved = sys.stdout
+    if saved is not None and not isinstance(saved, _StdoutGuard):
+        sys.stdout = _StdoutGuard(saved)
     try:
         code = _dispatch(argv)
         sys.stdout.flush()  # inside the try: a reader gone before the last bytes is caught
     except ReaderGone:
         _abort_mpi_peers(READER_GONE_STATUS)
         return READER_GONE_STATUS
+    finally:
+        sys.stdout = saved  # called in-process (tests): leave the caller's stream as it was
     return code
 
 

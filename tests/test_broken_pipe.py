@@ -76,3 +76,12 @@ def test_help_reader_gone():
     """argparse's --help inside a command: its SystemExit handler must pass 141 on."""
     proc = _run_reader_gone(ENGINE + ["fit", "--help"])
     assert proc.stderr == "" and proc.returncode == 141, proc.stderr
+
+
+def test_in_process_main_leaves_stdout_as_it_was(capsys):
+    from engine.__main__ import main
+
+    before = sys.stdout
+    assert main([]) == 0
+    assert sys.stdout is before  # the guard is only there while a command runs
+    assert capsys.readouterr().out.startswith("usage: python -m engine COMMAND")
