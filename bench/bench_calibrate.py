@@ -8,9 +8,15 @@ true subject (subject.json, lengths measured from the mapped joints); then
 * ``fit`` runs three times over the same frames: --subject calibrated / true / default,
 * ``evaluate score`` gives the mean per-joint error (mm) of each against truth.npz.
 
-Writes build/bench/calibrate.md (table + command) and prints it.  Run from the repo root:
+All of it is repeated for ``--seeds`` seeds (calibration and fits both take the seed): one
+fit's error moves by several millimetres from seed to seed (an arm lost for a stretch), so
+a single run cannot tell a 15 % difference from noise.  The table gives the mean over seeds
+and each seed's numbers; the lengths table the mean deviation from the true lengths, and how
+often the truth lies within 2 of calibration's reported sd (a check of its uncertainties).
 
-    .venv/bin/python bench/bench_calibrate.py [--files a.bvh,b.bvh] [--frames 0:90]
+Writes build/bench/calibrate.md (tables + command) and prints it.  Run from the repo root:
+
+    .venv/bin/python bench/bench_calibrate.py [--files a.bvh,b.bvh] [--frames 0:90] [--seeds 3]
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stride", type=int, default=1)
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (calibrate and fit)")
     ap.add_argument("--out", default=str(ROOT / "build" / "bench"))
     args = ap.parse_args(argv)
     if not SHARED.is_dir():
@@ -68,22 +75,29 @@ def main(argv: list[str] | None = None) -> int:
             work.mkdir(parents=True, exist_ok=True)
             run([py, "-m", "engine", "evaluate", "synth", str(bvh), "--out", str(work),
                  "--frames", args.frames, "--stride", str(args.stride)], log)
-            t_cal = run([py, "-m", "engine", "calibrate", str(work / "cloud.npz"), "--output",
-                         str(work / "calibrated.json"), "--threads", str(args.threads)], log)
             default = work / "default.json"
             default.write_text(json.dumps(_default_subject()) + "\n", encoding="utf-8")
-            res = {}
-            for name, subj in (("calibrated", work / "calibrated.json"),
-                               ("true", work / "subject.json"), ("default", default)):
-                run([py, "-m", "engine", "fit", str(work / "cloud.npz"), "--output",
-                     str(work / f"fit_{name}.jsonl"), "--subject", str(subj), "--particles",
-                     str(args.particles), "--threads", str(args.threads), "--quiet"], log)
-                res[name] = mean_error(work, name, py, log)
-            true_l = json.loads((work / "subject.json").read_text())["lengths"]
-            cal_l = json.loads((work / "calibrated.json").read_text())["lengths"]
-            dev = {n: 1e3 * (cal_l[n] - true_l[n]) for n in true_l}
-            rows.append((rel, res, dev, t_cal))
-            print(_row(rel, res, t_cal), flush=True)
+            true_s = json.loads((work / "subject.json").read_text())
+            for seed in range(args.seeds):
+                cal = work / f"calibrated_s{seed}.json"
+                t_cal = run([py, "-m", "engine", "calibrate", str(work / "cloud.npz"),
+                             "--output", str(cal), "--threads", str(args.threads),
+                             "--seed", str(seed)], log)
+                res = {}
+                for name, subj in (("calibrated", cal), ("true", work / "subject.json"),
+                                   ("default", default)):
+                    tag = f"{name}_s{seed}"
+                    run([py, "-m", "engine", "fit", str(work / "cloud.npz"), "--output",
+                         str(work / f"fit_{tag}.jsonl"), "--subject", str(subj),
+                         "--particles", str(args.particles), "--threads", str(args.threads),
+                         "--seed", str(seed), "--quiet"], log)
+                    res[name] = _mean(mean_error(work, tag, py, log))
+                cal_s = json.loads(cal.read_text())
+                dev = {n: 1e3 * (cal_s["lengths"][n] - true_s["lengths"][n])
+                       for n in true_s["lengths"]}
+                sd = {n: 1e3 * cal_s["uncertainty"]["lengths"][n] for n in dev}
+                rows.append((Path(rel).stem, seed, res, dev, sd, t_cal))
+                print(_row(rows[-1]), flush=True)
     text = _report(rows, args)
     (out / "calibrate.md").write_text(text, encoding="utf-8")
     print(text)
@@ -101,29 +115,53 @@ def _mean(summary: dict) -> float:
     return float(summary["mean_mm"])
 
 
-def _row(rel: str, res: dict, t_cal: float) -> str:
-    c, t, d = (_mean(res[k]) for k in ("calibrated", "true", "default"))
-    return (f"| {Path(rel).stem} | {c:.1f} | {t:.1f} | {d:.1f} | {100 * (c / t - 1):+.1f} % "
+def _row(row) -> str:
+    name, seed, res, _, _, t_cal = row
+    c, t, d = (res[k] for k in ("calibrated", "true", "default"))
+    return (f"| {name} | {seed} | {c:.1f} | {t:.1f} | {d:.1f} | {100 * (c / t - 1):+.1f} % "
             f"| {t_cal:.0f} s |")
 
 
 def _report(rows, args) -> str:
+    import numpy as np
+
+    names = list(dict.fromkeys(r[0] for r in rows))
     lines = ["# Subject calibration benchmark", "",
              "Mean per-joint error (mm, all 10 joints, every fitted frame) of `fit` with the "
              "calibrated subject, the true subject (lengths measured from the BVH, radii of the "
              "rendered body) and the default subject, on noisy single-sensor clouds rendered "
-             "from the real motion capture (`evaluate synth`, default faults).", "",
+             "from the real motion capture (`evaluate synth`, default faults); calibration "
+             f"and fits repeated for seeds 0..{args.seeds - 1}.", "",
              "Command: `.venv/bin/python bench/bench_calibrate.py "
-             f"--frames {args.frames} --particles {args.particles} --threads {args.threads}`",
-             "", "| sequence | calibrated | true | default | calibrated vs true | calibrate time |",
+             f"--frames {args.frames} --particles {args.particles} --threads {args.threads} "
+             f"--seeds {args.seeds}`", "",
+             "| sequence | calibrated | true | default | calibrated vs true | default / true |",
              "|---|---|---|---|---|---|"]
-    lines += [_row(rel, res, t) for rel, res, _, t in rows]
-    lines += ["", "Calibrated minus true length (mm):", "",
-              "| sequence | " + " | ".join(rows[0][2]) + " |",
-              "|---|" + "---|" * len(rows[0][2])]
-    for rel, _, dev, _ in rows:
-        lines.append(f"| {Path(rel).stem} | " + " | ".join(f"{v:+.0f}" for v in dev.values())
-                     + " |")
+    for n in names:
+        rs = [r for r in rows if r[0] == n]
+        c, t, d = (float(np.mean([r[2][k] for r in rs])) for k in ("calibrated", "true",
+                                                                   "default"))
+        lines.append(f"| {n} | {c:.1f} | {t:.1f} | {d:.1f} | {100 * (c / t - 1):+.1f} % "
+                     f"| {d / t:.1f}x |")
+    lines += ["", "Each seed:", "",
+              "| sequence | seed | calibrated | true | default | calibrated vs true "
+              "| calibrate time |", "|---|---|---|---|---|---|---|"]
+    lines += [_row(r) for r in rows]
+    limbs = list(rows[0][3])
+    lines += ["", "Calibrated minus true length (mm), mean over seeds (and its range):", "",
+              "| sequence | " + " | ".join(limbs) + " |", "|---|" + "---|" * len(limbs)]
+    cover = []
+    for n in names:
+        rs = [r for r in rows if r[0] == n]
+        cells = []
+        for limb in limbs:
+            v = [r[3][limb] for r in rs]
+            cells.append(f"{np.mean(v):+.0f} ({min(v):+.0f}..{max(v):+.0f})")
+            cover += [abs(r[3][limb]) <= 2 * r[4][limb] for r in rs]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    lines += ["", f"True length within 2 reported sd: {sum(cover)} of {len(cover)} "
+              f"({100 * sum(cover) / len(cover):.0f} %; a calibrated 2-sd interval would "
+              "hold ~95 %)."]
     return "\n".join(lines) + "\n"
 
 

@@ -8,18 +8,22 @@ The paper (Robertson & Trucco 2006) leaves run-time bone-length estimation as fu
 work; this is ours.  Method:
 
 1. Candidates: up to ``candidates`` frames evenly spread over the stretch (default: the
-   first ``seconds`` of the recording, or ``--frames A:B``), tracked in order with the
-   ordinary fitter (``engine.tracker``) using the default proportions at the global scale
-   that fits the first frame best (a few scales are tried).
+   first ``seconds`` of the recording, or ``--frames A:B``), posed with the default
+   proportions at the global scale that fits the first frame best (a few scales are
+   tried): the ordinary fitter (``engine.tracker``, its defaults) tracks every frame of
+   the stretch, and each candidate is also fitted from scratch; the cheaper pose is kept.
 2. Frame choice: ``count`` frames by farthest-point selection on the fitted poses (trunk
-   lean, neck and arm angles), so that varied poses -- a bent elbow, a raised arm -- are in.
+   lean, neck and arm angles), so that varied poses -- a bent elbow, a raised arm -- are
+   in; only among candidates whose cost is within ``cost_outlier`` x the median (a fit
+   that lost a limb has an unusual pose too).
 3. Joint fit (Levenberg-Marquardt on the normal equations, joint limits as bounds):
    the 18 shape numbers (log lengths and log radii), a global scale, and the 24 pose dofs
    of every chosen frame together.  Residuals, each in units of the point noise ``noise``:
 
-   - data -> model: each point's signed distance to the nearest limb surface (capsule
-     of radius r around the bone), through a Cauchy robust function (so outliers and the
-     parts the model lacks, like hands, do not drag the fit);
+   - data -> model: each point's distance to the nearest limb surface (a cylinder of
+     radius r around the bone; rounded like a body's joints at the shoulders, elbows and
+     below the skull base, ``round_lo``/``round_hi``), through a Cauchy robust function
+     (so outliers and parts the model lacks do not drag the fit);
    - model -> data: fixed samples on each limb's side that face a sensor, looked up in
      that frame's depth buffer (``engine.cost.prepare_frame``): a sample in front of the
      data pays the gap (free space), one on an empty pixel pays its distance to the
@@ -28,7 +32,9 @@ work; this is ours.  Method:
    - priors: each log length is Gaussian about ``log(scale * DEFAULT_LENGTHS)``
      (anthropometric proportions, sd ``length_sd``), radii likewise (wider sd); left and
      right are two numbers tied by a Gaussian on their log difference (``symmetry_sd``),
-     so they stay equal unless the data say otherwise, and a hidden arm follows the seen.
+     so they stay equal unless the data say otherwise, and a hidden arm follows the seen;
+     the column trunk + neck + head is held tighter (``column_sd``) than its split, which
+     is a rig's convention; the collars are held about the canonical pose (``collar_sd``).
 
    Both data terms are weighted as if each frame held ``n_eff`` independent points (the
    points of one frame are strongly correlated), which sets how far data outweigh priors.
@@ -76,12 +82,15 @@ FOREARMS = (sk.LIMBS.index("l_wrist"), sk.LIMBS.index("r_wrist"))
 HAND_RATIO = 0.74   # hand / forearm length (Winter: 0.108 H / 0.146 H)
 HAND_RADIUS = 0.03  # a flat hand's covering radius at scale 1 (m)
 N_SEG = L + 2       # limbs + hands in the residuals
+SEGMENTS = tuple(sk.LIMBS) + ("l_hand", "r_hand")
 # The head has no child and sits next to a raised hand: left at 2x it grew into an arm
 # waved overhead (measured: 420 mm, the bound).  Skull base to vertex is ~0.13 of stature
 # (0.23 m at 1.75 m); 1.35 x the default (0.28 m) leaves room for any adult.
 HI_FACTOR = np.array([1.35 / 2.0 if n == "head" else 1.0 for n in sk.LIMBS])
 COLLAR_DOFS = np.array([sk.dof_index(n) for n in ("l_collar_rx", "l_collar_rz",
                                                   "r_collar_rx", "r_collar_rz")])
+COLUMN = [sk.LIMBS.index(n) for n in ("clavicle", "neck_top", "head")]
+COLLAR_CANON = np.deg2rad(model.CANONICAL[COLLAR_DOFS])
 PAIRS = tuple((sk.LIMBS.index(f"l_{n}"), sk.LIMBS.index(f"r_{n}"))
               for n in ("shoulder", "elbow", "wrist"))
 DEF_LEN = np.array([sk.DEFAULT_LENGTHS[n] for n in sk.LIMBS])
@@ -118,7 +127,8 @@ class CalibrationSettings:
     radius_sd: float = 0.15     # prior sd of log radius about the scaled default
     scale_sd: float = 0.25      # prior sd of the log global scale about 1
     symmetry_sd: float = 0.02   # prior sd of log(left / right)
-    collar_sd: float = 10.0     # prior sd of the collar dofs about level (degrees)
+    column_sd: float = 0.1      # prior sd of log(trunk + neck + head) about the scaled default
+    collar_sd: float = 10.0     # prior sd of the collar dofs about canonical (degrees)
     scales: tuple[float, ...] = (0.85, 1.0, 1.15)  # global scales tried on the first frame
     max_iter: int = 30          # Levenberg-Marquardt iterations per joint fit
     # Restarts of the final joint fit: (limb indices, metres added) -- trunk, upper arms,
@@ -128,6 +138,13 @@ class CalibrationSettings:
         ((4, 7), -0.02), ((4, 7), 0.02),
         ((5, 8), -0.02), ((5, 8), 0.02))
     min_points: int = 30
+    fresh: bool = True          # each candidate also fitted from scratch (cheaper kept)
+    track_all: bool = True      # the fitter tracks every frame of the stretch first
+    cost_outlier: float = 1.5   # candidates above this x the median cost are not chosen
+    # Limbs whose start (lo) or end (hi) is rounded in the data term, like a body's
+    # joints: a sphere of the limb's radius about the joint (see data_distances).
+    round_lo: tuple[str, ...] = ("head", "l_elbow", "l_wrist", "r_elbow", "r_wrist")
+    round_hi: tuple[str, ...] = ("l_elbow", "r_elbow")
     # Limbs whose radius comes from the silhouette width (see _silhouette): the big ones,
     # whose points are many and their own.  An arm hanging against the trunk contaminates
     # the arms' and collars' widths (measured: upper arm 97 mm for a true 41), so theirs
@@ -138,6 +155,7 @@ class CalibrationSettings:
     # ("a trunk cylinder between the torso's half-width and half-depth", skeleton.py).
     section: tuple[tuple[str, float], ...] = (("clavicle", 0.65), ("head", 1.25))
     max_points: int = 1500
+    silhouette_reach: float = 1.6  # silhouette points: within this x the current radius
     min_bend: float = 20.0      # degrees of elbow flexion needed to split the arm
     min_share: float = 0.01     # fewer points than this share per frame: "not seen"
     prior_ratio: float = 0.7    # posterior sd / prior sd above this: "mostly prior"
@@ -278,9 +296,11 @@ class JointProblem:
         self.w_data = math.sqrt(s.n_eff / self.n_pts) / s.noise
         self.w_model = [math.sqrt(s.model_weight * s.n_eff / m) / s.noise
                         for m in self.n_model]
-        self.n_prior = L + L + 1 + 2 + 2 * len(PAIRS)
+        self.n_prior = L + L + 1 + 2 + 1 + 2 * len(PAIRS)
         self.is_angle = model.IS_ANGLE
         self.fixed = np.zeros(N_SHAPE + self.k * D, dtype=bool)  # variables held still
+        self.round_lo = np.array([n in s.round_lo for n in SEGMENTS])
+        self.round_hi = np.array([n in s.round_hi for n in SEGMENTS])
         self.fixed[[HAND_LEN, HAND_RAD]] = not s.hands
 
     # -- packing -------------------------------------------------------------------
@@ -357,6 +377,18 @@ class JointProblem:
         # (~delta^2 / 2r), which leaves the length of an end limb nearly undetermined.
         past = np.maximum(np.maximum(-along, along - lengths[None, None, :]), 0.0)
         d = np.sqrt(radial ** 2 + past ** 2)
+        # Rounded joints where a body is round (ROUND_LO/HI): the deltoid over the
+        # shoulder, the elbow, the jaw and chin below the skull base.  With flat ends
+        # only, those surfaces were explained by stretching the neighbour (measured on
+        # the Bandai byebye clouds: collar +20 mm, upper arm -35, neck -15).
+        n = d.shape[2]
+        lo, hi = self.round_lo[:n], self.round_hi[:n]
+        if lo.any() or hi.any():
+            r = radii[None, None, :]
+            below = np.abs(np.sqrt(rho2 + along ** 2) - r)
+            beyond = np.abs(np.sqrt(rho2 + (along - lengths[None, None, :]) ** 2) - r)
+            d = np.where(lo & (along < 0.0), below, d)
+            d = np.where(hi & (along > lengths[None, None, :]), beyond, d)
         arg = np.argmin(d, axis=2)
         # A soft minimum over limbs (temperature ``softmin`` metres): the hard minimum's
         # kinks where the nearest limb changes would defeat the Gauss-Newton model.
@@ -417,6 +449,12 @@ class JointProblem:
              [ls / s.scale_sd],
              [(x[HAND_LEN] - math.log(HAND_RATIO) - ll[fa].mean()) / s.hand_sd,
               (x[HAND_RAD] - ls - math.log(HAND_RADIUS)) / s.radius_sd]]
+        # The column root -> head top (sitting height less the seat) is anthropometrically
+        # tight where its split into trunk, neck and head is a rig's convention: a narrow
+        # prior on the sum keeps a column that reached for a hand raised above the head
+        # (measured: wave-left-hand, trunk+neck+head +340 mm) from being an option.
+        col = np.exp(ll[COLUMN]).sum()
+        r.append([(math.log(col) - ls - math.log(DEF_LEN[COLUMN].sum())) / s.column_sd])
         r.append([(ll[a] - ll[b]) / s.symmetry_sd for a, b in PAIRS])
         r.append([(lr[a] - lr[b]) / s.symmetry_sd for a, b in PAIRS])
         return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in r])
@@ -430,9 +468,11 @@ class JointProblem:
         # Collar pose prior: the collar's swing (forward/back) and elevation trade against
         # its length and the trunk's (a long collar swung back, or a short trunk with
         # shrugged shoulders, puts the shoulder in the same place as seen from the front);
-        # held near level, the lengths become determined.
+        # held near the canonical pose (collars ~20 deg below level, as in real rigs: not
+        # level, which pulled byebye's trunk 30 mm short), the lengths become determined.
         poses = x[N_SHAPE:].reshape(self.k, D)
-        parts.append((poses[:, COLLAR_DOFS] / math.radians(self.s.collar_sd)).ravel())
+        parts.append(((poses[:, COLLAR_DOFS] - COLLAR_CANON) / math.radians(self.s.collar_sd))
+                     .ravel())
         parts.append(self.prior_residuals(x))
         return np.concatenate(parts)
 
@@ -560,8 +600,16 @@ class JointProblem:
                     continue
                 axis = rot[k, j, :, 1]
                 ap = pts - head[k, j]
-                t = np.clip(ap @ axis, 0.0, seg_len[j])
+                t = ap @ axis
                 perp = ap - t[:, None] * axis
+                # Only points beside the bone and near its surface: a hand raised beside
+                # the head is nearest the head, and counted made a 180 mm head radius
+                # (true 80) that then grew the head into the arm (wave-left-hand).
+                near = ((t >= 0.0) & (t <= seg_len[j])
+                        & (np.linalg.norm(perp, axis=1) <= self.s.silhouette_reach * seg_rad[j]))
+                pts, perp = pts[near], perp[near]
+                if pts.shape[0] < 8:
+                    continue
                 view = pts - sensor
                 lat = np.cross(axis, view)
                 lat /= np.linalg.norm(lat, axis=1, keepdims=True) + 1e-12
@@ -620,6 +668,30 @@ def _tracker(subject: model.Subject, s: CalibrationSettings, viewpoints, seed_of
     return Tracker(subject, fs, viewpoints=viewpoints)
 
 
+def _track_stretch(sequence, positions: list[int], cand: list[_Frame], scale: float,
+                   s: CalibrationSettings, viewpoints) -> dict:
+    """The fitter's ordinary tracking (its defaults) over every frame from the first
+    candidate to the last: consecutive frames keep a fast arm in its basin.  Returns
+    {position: FrameFit} of the candidates."""
+    from .tracker import FitSettings, Tracker
+
+    want = {c.index for c in cand}
+    span = [i for i in positions if cand[0].index <= i <= cand[-1].index]
+    tr = Tracker(_scaled(scale), FitSettings(seed=s.seed), viewpoints=viewpoints)
+    out = {}
+    for i in span:
+        try:
+            fr = sequence.read(i)
+        except InputError:
+            continue
+        if fr.points.shape[0] < s.min_points:
+            continue
+        fit = tr.fit(fr.points, i)
+        if i in want and hasattr(fit, "params"):
+            out[i] = fit
+    return out
+
+
 def calibrate(
     sequence,
     frames: tuple[int | None, int | None] | None = None,
@@ -664,18 +736,40 @@ def calibrate(
             best = (fit.cost, sc)
     scale = best[1]
     tr = _tracker(_scaled(scale), s, viewpoints)
+    tracked = _track_stretch(sequence, positions, cand, scale, s, viewpoints) if s.track_all else {}
     poses, costs = [], []
+    fresh_won = 0
     for c in cand:
-        fit = tr.fit(c.points, c.index)
+        # The candidates are frames apart, and a fast arm can leave the warm start's basin
+        # (measured: wave-left-hand lost the waving arm from the second candidate on, and
+        # the head grew into it): the fitter's own track over every frame of the stretch
+        # where there is one, and a fit from scratch beside it, the cheaper kept.
+        fit = tracked.get(c.index) or tr.fit(c.points, c.index)
+        if s.fresh:
+            alt = _tracker(_scaled(scale), s, viewpoints, seed_offset=1 + c.index).fit(
+                c.points, c.index)
+            if hasattr(alt, "params") and (not hasattr(fit, "params") or alt.cost < fit.cost):
+                fit = alt
+                fresh_won += 1
+                tr.set_pose(fit.params)
         poses.append(fit.params if hasattr(fit, "params") else
                      (poses[-1] if poses else model.CANONICAL.copy()))
         costs.append(float(getattr(fit, "cost", np.nan)))
     poses = np.array(poses)
-    report(f"calibrate: default proportions x {scale:.2f} fit best; candidates tracked")
+    report(f"calibrate: default proportions x {scale:.2f} fit best; candidates tracked "
+           f"(a fresh fit beat the tracked one on {fresh_won} of {len(cand)})")
 
-    # 2. the chosen frames.
-    feat = poses[:, POSE_FEATURES]
-    pick = farthest_frames(feat, s.count)
+    # 2. the chosen frames: varied poses among the frames that fit about as well as most
+    # (a frame whose fit is much worse than the median has likely lost a limb, and a lost
+    # limb's pose is "varied" too -- farthest-point choice would pick it first).
+    costs_a = np.array(costs)
+    ok = np.flatnonzero(np.isfinite(costs_a)
+                        & (costs_a <= s.cost_outlier * np.nanmedian(costs_a)))
+    if len(ok) < s.count:
+        ok = np.argsort(np.where(np.isfinite(costs_a), costs_a, np.inf))[:s.count]
+        ok.sort()
+    feat = poses[ok][:, POSE_FEATURES]
+    pick = [int(ok[i]) for i in farthest_frames(feat, s.count)]
     chosen = [cand[i] for i in pick]
     poses = poses[pick]
     init_cost = np.array(costs)[pick]

@@ -26,10 +26,12 @@ SUBJECT = model.Subject(lengths=TRUE_LENGTHS, radii=TRUE_RADII)
 # Small and fast: the test checks the method on clouds of its own model (no hands, round
 # limbs, so every radius from the silhouette) and without the collar prior: the test poses
 # shrug and swing the collars at random, which the default prior (10 deg, meant for real
-# recordings) trades against the trunk's length (measured: trunk +12 mm at 30 deg).
+# recordings) trades against the trunk's length (measured: trunk +12 mm at 30 deg); and
+# with the bare model's flat-ended cylinders (no rounded joints: real bodies have them).
 FAST = cal.CalibrationSettings(count=5, candidates=5, particles=50, rounds=1, points=350,
                                max_iter=25, scales=(0.9, 1.0), section=(), hands=False,
-                               silhouette=sk.LIMBS, collar_sd=1000.0)
+                               silhouette=sk.LIMBS, collar_sd=1000.0, round_lo=(),
+                               round_hi=())
 ARM = [sk.LIMBS.index(n) for n in ("l_elbow", "l_wrist")]
 
 
@@ -73,15 +75,14 @@ def clean_result(tmp_path_factory):
 
 
 def test_lengths_recovered_on_clean_clouds(clean_result):
-    """Model-surface clouds of a known subject: every limb but the trunk within 8 mm, most
-    within 4; the trunk within 20 mm (measured 3-16 mm depending on the first pose fits:
-    its length trades against the collars' elevation -- a longer trunk with the collars
-    dipped puts the shoulders in the same place -- and the joint fit is local)."""
+    """Model-surface clouds of a known subject: every length within 9 mm, the trunk within
+    5 and half of them within 3 (measured: trunk 0.3, the forearms 7.4 -- a forearm has
+    the fewest points and a free end --, the rest under 2.5 mm)."""
     err = np.abs(clean_result.subject.lengths - TRUE_LENGTHS)
     table = dict(zip(sk.LIMBS, np.round(1e3 * err, 1)))
-    assert err[1:].max() < 0.008, table
-    assert err[0] < 0.02, table
-    assert np.median(err) < 0.004, table
+    assert err.max() < 0.009, table
+    assert err[0] < 0.005, table
+    assert np.median(err) < 0.003, table
     # The default lengths are far off, so this is not the prior talking.
     assert np.abs(model.Subject().lengths - TRUE_LENGTHS).max() > 0.02
     rad_err = np.abs(clean_result.subject.radii - TRUE_RADII)
