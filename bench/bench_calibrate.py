@@ -26,7 +26,9 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,10 +38,14 @@ DEFAULT_FILES = ("bandai_namco/dataset-1_byebye_normal_001.bvh",
                  "cmu/141_16.bvh")
 
 
+_LOG_LOCK = threading.Lock()
+
+
 def run(cmd: list[str], log) -> float:
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    log.write("$ " + " ".join(cmd) + "\n" + proc.stderr[-4000:] + "\n")
+    with _LOG_LOCK:
+        log.write("$ " + " ".join(cmd) + "\n" + proc.stderr[-4000:] + "\n")
     if proc.returncode != 0:
         raise SystemExit(f"failed ({proc.returncode}): {' '.join(cmd)}\n{proc.stderr[-2000:]}")
     return time.perf_counter() - t0
@@ -59,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (calibrate and fit)")
+    ap.add_argument("--jobs", type=int, default=2, help="runs at a time")
     ap.add_argument("--out", default=str(ROOT / "build" / "bench"))
     args = ap.parse_args(argv)
     if not SHARED.is_dir():
@@ -69,35 +76,44 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     with open(out / "calibrate.log", "w", encoding="utf-8") as log:
+        works = []
         for rel in args.files.split(","):
-            bvh = SHARED / rel
             work = out / "calibrate" / Path(rel).stem
             work.mkdir(parents=True, exist_ok=True)
-            run([py, "-m", "engine", "evaluate", "synth", str(bvh), "--out", str(work),
-                 "--frames", args.frames, "--stride", str(args.stride)], log)
-            default = work / "default.json"
-            default.write_text(json.dumps(_default_subject()) + "\n", encoding="utf-8")
+            run([py, "-m", "engine", "evaluate", "synth", str(SHARED / rel), "--out",
+                 str(work), "--frames", args.frames, "--stride", str(args.stride)], log)
+            (work / "default.json").write_text(json.dumps(_default_subject()) + "\n",
+                                               encoding="utf-8")
+            works.append(work)
+
+        def one(job: tuple[Path, int]) -> tuple:
+            work, seed = job
+            cal = work / f"calibrated_s{seed}.json"
+            t_cal = run([py, "-m", "engine", "calibrate", str(work / "cloud.npz"),
+                         "--output", str(cal), "--threads", str(args.threads),
+                         "--seed", str(seed)], log)
+            res = {}
+            for name, subj in (("calibrated", cal), ("true", work / "subject.json"),
+                               ("default", work / "default.json")):
+                tag = f"{name}_s{seed}"
+                run([py, "-m", "engine", "fit", str(work / "cloud.npz"), "--output",
+                     str(work / f"fit_{tag}.jsonl"), "--subject", str(subj),
+                     "--particles", str(args.particles), "--threads", str(args.threads),
+                     "--seed", str(seed), "--quiet"], log)
+                res[name] = _mean(mean_error(work, tag, py, log))
             true_s = json.loads((work / "subject.json").read_text())
-            for seed in range(args.seeds):
-                cal = work / f"calibrated_s{seed}.json"
-                t_cal = run([py, "-m", "engine", "calibrate", str(work / "cloud.npz"),
-                             "--output", str(cal), "--threads", str(args.threads),
-                             "--seed", str(seed)], log)
-                res = {}
-                for name, subj in (("calibrated", cal), ("true", work / "subject.json"),
-                                   ("default", default)):
-                    tag = f"{name}_s{seed}"
-                    run([py, "-m", "engine", "fit", str(work / "cloud.npz"), "--output",
-                         str(work / f"fit_{tag}.jsonl"), "--subject", str(subj),
-                         "--particles", str(args.particles), "--threads", str(args.threads),
-                         "--seed", str(seed), "--quiet"], log)
-                    res[name] = _mean(mean_error(work, tag, py, log))
-                cal_s = json.loads(cal.read_text())
-                dev = {n: 1e3 * (cal_s["lengths"][n] - true_s["lengths"][n])
-                       for n in true_s["lengths"]}
-                sd = {n: 1e3 * cal_s["uncertainty"]["lengths"][n] for n in dev}
-                rows.append((Path(rel).stem, seed, res, dev, sd, t_cal))
-                print(_row(rows[-1]), flush=True)
+            cal_s = json.loads(cal.read_text())
+            dev = {n: 1e3 * (cal_s["lengths"][n] - true_s["lengths"][n])
+                   for n in true_s["lengths"]}
+            sd = {n: 1e3 * cal_s["uncertainty"]["lengths"][n] for n in dev}
+            row = (work.name, seed, res, dev, sd, t_cal)
+            print(_row(row), flush=True)
+            return row
+
+        # Independent (sequence, seed) runs, ``--jobs`` at a time (each single-threaded
+        # by default, so the calibrate times are one core's).
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            rows = list(pool.map(one, [(w, sd) for w in works for sd in range(args.seeds)]))
     text = _report(rows, args)
     (out / "calibrate.md").write_text(text, encoding="utf-8")
     print(text)
@@ -134,7 +150,7 @@ def _report(rows, args) -> str:
              f"and fits repeated for seeds 0..{args.seeds - 1}.", "",
              "Command: `.venv/bin/python bench/bench_calibrate.py "
              f"--frames {args.frames} --particles {args.particles} --threads {args.threads} "
-             f"--seeds {args.seeds}`", "",
+             f"--seeds {args.seeds} --jobs {args.jobs}`", "",
              "| sequence | calibrated | true | default | calibrated vs true | default / true |",
              "|---|---|---|---|---|---|"]
     for n in names:
@@ -142,6 +158,11 @@ def _report(rows, args) -> str:
         c, t, d = (float(np.mean([r[2][k] for r in rs])) for k in ("calibrated", "true",
                                                                    "default"))
         lines.append(f"| {n} | {c:.1f} | {t:.1f} | {d:.1f} | {100 * (c / t - 1):+.1f} % "
+                     f"| {d / t:.1f}x |")
+    if len(names) > 1:
+        c, t, d = (float(np.mean([r[2][k] for r in rows])) for k in ("calibrated", "true",
+                                                                     "default"))
+        lines.append(f"| **all** | {c:.1f} | {t:.1f} | {d:.1f} | {100 * (c / t - 1):+.1f} % "
                      f"| {d / t:.1f}x |")
     lines += ["", "Each seed:", "",
               "| sequence | seed | calibrated | true | default | calibrated vs true "

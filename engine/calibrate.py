@@ -122,8 +122,10 @@ class CalibrationSettings:
     model_weight: float = 1.0   # weight of model->data against data->model
     occlusion_margin: float = 0.03  # a sample this far behind the data is occluded (m)
     hand_sd: float = 0.15       # prior sd of log(hand / (HAND_RATIO forearm))
-    length_sd: float = 0.30     # prior sd of log length about the scaled default
-    # (wide: skeletons differ in where they put the clavicle, neck and head-top joints)
+    length_sd: float = 0.15     # prior sd of log length about the scaled default
+    # (skeletons differ in where they put the clavicle, neck and head-top joints, but the
+    # surface reads that split worse than the proportions do: at 0.30 the Bandai wave's
+    # trunk came out +42 mm and its head -52, at 0.15 +24 and -26; CMU's head -51 -> -6)
     radius_sd: float = 0.15     # prior sd of log radius about the scaled default
     scale_sd: float = 0.25      # prior sd of the log global scale about 1
     symmetry_sd: float = 0.02   # prior sd of log(left / right)
@@ -159,6 +161,8 @@ class CalibrationSettings:
     min_bend: float = 20.0      # degrees of elbow flexion needed to split the arm
     min_share: float = 0.01     # fewer points than this share per frame: "not seen"
     prior_ratio: float = 0.7    # posterior sd / prior sd above this: "mostly prior"
+    jackknife: bool = True      # sd also from leave-one-frame-out re-fits (larger kept)
+    jackknife_iter: int = 10    # joint-fit steps of each leave-one-out re-fit
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -431,11 +435,18 @@ class JointProblem:
                 # the distance to the nearest point (continuous in the pose, unlike the
                 # depth buffer's pixels, whose steps would defeat the finite differences).
                 occluded = (zb > 0) & (zc > zb + self.s.occlusion_margin)
+                need = facing & ~occluded
                 if nn is None:
-                    nn = f.tree.query(qk)[0]
+                    nn = np.full(qk.shape[0], np.nan)
+                # The tree query is most of a residual evaluation: only for the samples
+                # that pay (facing a sensor, not occluded), and each sample at most once.
+                ask = need & np.isnan(nn)
+                if ask.any():
+                    nn[ask] = f.tree.query(qk[ask])[0]
                 # Less the cloud's own spacing: a sample on the surface is that far from
                 # its nearest point, and that floor would swamp the signal.
-                pen = np.where(facing & ~occluded, np.maximum(nn - f.fd.spacing, 0.0), 0.0)
+                pen = np.zeros(qk.shape[0])
+                pen[need] = np.maximum(nn[need] - f.fd.spacing, 0.0)
                 pens.append(pen)
             out.append(np.concatenate(pens))
         return out
@@ -828,6 +839,13 @@ def calibrate(
     cov = np.zeros((x.size, x.size))
     cov[np.ix_(free, free)] = prob.covariance(res["jac"][:, free])
     sd_log = np.sqrt(np.clip(np.diag(cov)[:2 * L], 0.0, None))
+    sd_hess = sd_log.copy()  # "mostly prior" asks how far the data moved it: this one
+    if s.jackknife and len(chosen) >= 3:
+        # The Hessian's sd assumes the model right and the residuals independent; the
+        # spread of the estimate when each frame in turn is left out also sees what varies
+        # from pose to pose (a pose fit slightly off, the body's shape against the
+        # cylinders).  The larger of the two is reported.
+        sd_log = np.maximum(sd_log, _jackknife(prob, x, chosen, s))
     prior_sd = prob.prior_sd()
     lengths, radii, sc_now, poses = prob.unpack(x)
     seg_len, seg_rad, _, _, rot, head = prob.geometry(x)
@@ -837,7 +855,7 @@ def calibrate(
     for j, n in enumerate(sk.LIMBS):
         if share[j] < s.min_share:
             flags[n].append(f"not seen ({100 * share[j]:.1f}% of points)")
-        ratio = sd_log[j] / prior_sd[j]
+        ratio = sd_hess[j] / prior_sd[j]
         if ratio > s.prior_ratio:
             flags[n].append(f"length mostly prior (sd {100 * ratio:.0f}% of the prior's)")
     # A limb seen far less than its mirror image: its length is the other side's.
@@ -868,6 +886,24 @@ def calibrate(
         seconds=time.perf_counter() - t0, notes=notes,
         source=f"calibrated from {getattr(sequence, 'source', '?')} frames "
                f"{[c.number for c in chosen]} ({PROG})")
+
+
+def _jackknife(prob: JointProblem, x: np.ndarray, chosen: list[_Frame],
+               s: CalibrationSettings) -> np.ndarray:
+    """Leave-one-frame-out jackknife sd of the 18 log shape numbers: the joint fit re-run
+    (warm, ``jackknife_iter`` steps) without each chosen frame in turn; sd =
+    sqrt((K-1)/K * sum of squared deviations from their mean)."""
+    k = len(chosen)
+    est = []
+    for drop in range(k):
+        keep = [i for i in range(k) if i != drop]
+        sub = JointProblem([chosen[i] for i in keep], s)
+        sub.fixed[:N_SHAPE] = prob.fixed[:N_SHAPE]
+        poses = x[N_SHAPE:].reshape(k, D)[keep]
+        x2, _ = sub.solve(np.concatenate([x[:N_SHAPE], poses.ravel()]), s.jackknife_iter)
+        est.append(x2[:2 * L])
+    est = np.array(est)
+    return np.sqrt((k - 1) / k * ((est - est.mean(axis=0)) ** 2).sum(axis=0))
 
 
 def _silhouette(prob: JointProblem, x: np.ndarray,
