@@ -222,7 +222,7 @@ class CalibrationResult:
         lines.append(f"frames {self.frames}; global scale {self.scale:.3f}; mean cost "
                      f"{self.cost_initial:.4f} (default proportions) -> "
                      f"{self.cost_calibrated:.4f} (calibrated); {self.seconds:.1f} s")
-        lines += [f"note: {n}" for n in self.notes if n.startswith("hands")]
+        lines += [f"note: {n}" for n in self.notes if n.startswith(("column", "hands"))]
         return "\n".join(lines)
 
 
@@ -876,6 +876,10 @@ def calibrate(
                 for k, c in enumerate(chosen)]
     hand_len, hand_rad = prob.hand(x)
     notes = [f"{n}: {'; '.join(r)}" for n, r in flags.items() if r]
+    col = float(lengths[COLUMN].sum())
+    notes.append(f"column: trunk + neck + head {1e3 * col:.0f} mm is what the surface fixes; "
+                 "its split is where a skeleton puts its neck-base and skull-base joints, a "
+                 "convention the cloud cannot show, and the printed sds do not include it")
     if s.hands:
         notes.append(f"hands (not in the model, fitted so the forearms do not absorb them): "
                      f"length {1e3 * hand_len:.0f} mm, radius {1e3 * hand_rad:.0f} mm")

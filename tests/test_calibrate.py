@@ -76,8 +76,8 @@ def clean_result(tmp_path_factory):
 
 def test_lengths_recovered_on_clean_clouds(clean_result):
     """Model-surface clouds of a known subject: every length within 9 mm, the trunk within
-    5 and half of them within 3 (measured: trunk 0.3, the forearms 7.4 -- a forearm has
-    the fewest points and a free end --, the rest under 2.5 mm)."""
+    5 and half of them within 3 (measured: trunk 1.8, the forearms 5.7 -- a forearm has
+    the fewest points and a free end --, the head 5.5, the rest under 1.6 mm)."""
     err = np.abs(clean_result.subject.lengths - TRUE_LENGTHS)
     table = dict(zip(sk.LIMBS, np.round(1e3 * err, 1)))
     assert err.max() < 0.009, table
