@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from engine import cost, fk_kernel, model  # noqa: E402
+from engine import calib_kernel, cost, fk_kernel, model  # noqa: E402
 from engine import skeleton as sk  # noqa: E402
 from tests import naive  # noqa: E402
 
@@ -78,6 +78,24 @@ def main(argv=None) -> None:
     nb_fk, _ = timed(lambda: fk_kernel.segments(params, subject.lengths), args.repeat)
     print(f"FK of {p} particles, 1 thread: numpy model.segments {np_fk * 1e3:.3f} ms, "
           f"numba fk_kernel.segments {nb_fk * 1e3:.3f} ms (inside evaluate() it is fused)")
+    # The calibration's data term (engine.calib_kernel): 6 frames x 400 points x 11
+    # segments, the size one residual evaluation of the joint fit measures.
+    kf, npts, ns = 6, 400, 11
+    cpts = rng.normal(0.0, 0.3, (kf, npts, 3))
+    cax = rng.normal(size=(kf, ns, 3))
+    cax /= np.linalg.norm(cax, axis=2, keepdims=True)
+    chd = rng.normal(0.0, 0.2, (kf, ns, 3))
+    clen, crad = rng.uniform(0.05, 0.5, ns), rng.uniform(0.02, 0.15, ns)
+    clo, chi = np.arange(ns) % 2 == 0, np.arange(ns) % 3 == 0
+    cx, cy, cz = (np.ascontiguousarray(cpts[..., c]) for c in range(3))
+    ref_c, _ = timed(lambda: naive.calib_data_distances(cpts, cax, chd, clen, crad, clo, chi,
+                                                         0.002), max(3, args.repeat // 10))
+    for threads in (1, 2):
+        numba.set_num_threads(threads)
+        ker_c, _ = timed(lambda: calib_kernel.data_distances(cx, cy, cz, cax, chd, clen, crad,
+                                                             clo, chi, 0.002), args.repeat)
+        print(f"calibration data term ({kf}x{npts}x{ns}), {threads} thread(s): kernel "
+              f"{ker_c * 1e3:.3f} ms, numpy reference {ref_c * 1e3:.3f} ms, x{ref_c / ker_c:.1f}")
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     print(f"threading layer: {numba.threading_layer()}")
 

@@ -291,6 +291,7 @@ class JointProblem:
         self.k = len(frames)
         self.n_pts = frames[0].sub.shape[0]
         self.pts = np.stack([f.sub for f in frames])  # (K,N,3)
+        self.px, self.py, self.pz = (np.ascontiguousarray(self.pts[:, :, c]) for c in range(3))
         st = (np.arange(s.samples) + 0.5) / s.samples
         ang = np.arange(s.samples) * GOLDEN
         self.st, self.sc, self.ss = st, np.cos(ang), np.sin(ang)
@@ -368,38 +369,26 @@ class JointProblem:
         return seg_len, seg_rad, scale, poses, rot, head
 
     def data_distances(self, rot, head, lengths, radii) -> tuple[np.ndarray, np.ndarray]:
-        """Distance of every point to its nearest limb surface (K,N) and that limb."""
-        axis = rot[:, :, :, 1]                                          # (K,9,3)
-        ap = self.pts[:, :, None, :] - head[:, None, :, :]             # (K,N,9,3)
-        along = np.einsum("knlc,klc->knl", ap, axis)                    # metres
-        rho2 = np.maximum(np.einsum("knlc,knlc->knl", ap, ap) - along ** 2, 0.0)
-        radial = np.sqrt(rho2) - radii[None, None, :]
-        # Distance to the finite cylinder's side, unsigned as in the fitter's cost (a point
-        # on any limb's surface is explained, even where limbs overlap): |rho - r| along
-        # the bone, and beyond an end the distance to that end's rim.  Not the capsule the
-        # fitter uses: a capsule's round end explains points past it almost for free
-        # (~delta^2 / 2r), which leaves the length of an end limb nearly undetermined.
-        past = np.maximum(np.maximum(-along, along - lengths[None, None, :]), 0.0)
-        d = np.sqrt(radial ** 2 + past ** 2)
-        # Rounded joints where a body is round (ROUND_LO/HI): the deltoid over the
-        # shoulder, the elbow, the jaw and chin below the skull base.  With flat ends
-        # only, those surfaces were explained by stretching the neighbour (measured on
-        # the Bandai byebye clouds: collar +20 mm, upper arm -35, neck -15).
-        n = d.shape[2]
-        lo, hi = self.round_lo[:n], self.round_hi[:n]
-        if lo.any() or hi.any():
-            r = radii[None, None, :]
-            below = np.abs(np.sqrt(rho2 + along ** 2) - r)
-            beyond = np.abs(np.sqrt(rho2 + (along - lengths[None, None, :]) ** 2) - r)
-            d = np.where(lo & (along < 0.0), below, d)
-            d = np.where(hi & (along > lengths[None, None, :]), beyond, d)
-        arg = np.argmin(d, axis=2)
-        # A soft minimum over limbs (temperature ``softmin`` metres): the hard minimum's
-        # kinks where the nearest limb changes would defeat the Gauss-Newton model.
-        t = self.s.softmin
-        dmin = np.take_along_axis(d, arg[..., None], axis=2)[..., 0]
-        soft = dmin - t * np.log(np.exp(-(d - dmin[..., None]) / t).sum(axis=2))
-        return soft, arg
+        """Distance of every point to its nearest limb surface (K,N) and that limb.
+
+        Distance to the finite cylinder's side, unsigned as in the fitter's cost (a point
+        on any limb's surface is explained, even where limbs overlap): |rho - r| along the
+        bone, and beyond an end the distance to that end's rim -- not the capsule the
+        fitter uses: a capsule's round end explains points past it almost for free
+        (~delta^2 / 2r), which leaves the length of an end limb nearly undetermined.  But
+        rounded where a body is round (``round_lo``/``round_hi``): the deltoid over the
+        shoulder, the elbow, the jaw and chin below the skull base; with flat ends only,
+        those surfaces were explained by stretching the neighbour (measured on the Bandai
+        byebye clouds: collar +20 mm, upper arm -35, neck -15).  A soft minimum over limbs
+        (temperature ``softmin`` metres): the hard minimum's kinks where the nearest limb
+        changes would defeat the Gauss-Newton model.  The numba kernel is
+        ``engine.calib_kernel``; its numpy reference ``tests/naive.py``.
+        """
+        from .calib_kernel import data_distances
+
+        n = head.shape[1]
+        return data_distances(self.px, self.py, self.pz, rot[:, :, :, 1], head, lengths,
+                              radii, self.round_lo[:n], self.round_hi[:n], self.s.softmin)
 
     def model_penalties(self, rot, head, lengths, radii) -> list[np.ndarray]:
         """Per frame, the free-space penalty (metres) of every sample x view (flat)."""

@@ -234,3 +234,26 @@ def render_model_cloud(params, subject, viewpoint, n=1500, rng=None, noise=0.0, 
     if noise:
         out = out + rng.normal(0.0, noise, out.shape)
     return out
+
+
+# ------------------------------------------------ calibration data term (engine.calib_kernel)
+
+
+def calib_data_distances(pts, axis, head, lengths, radii, round_lo, round_hi, t):
+    """Soft-min distance (K,N) of points pts (K,N,3) to S segments (axis, head (K,S,3),
+    lengths, radii (S,)), flat-ended cylinders whose ends flagged in round_lo / round_hi are
+    spheres of the radius about the joint; and the nearest segment (K,N)."""
+    ap = pts[:, :, None, :] - head[:, None, :, :]                      # (K,N,S,3)
+    along = np.einsum("knlc,klc->knl", ap, axis)
+    rho2 = np.maximum(np.einsum("knlc,knlc->knl", ap, ap) - along ** 2, 0.0)
+    radial = np.sqrt(rho2) - radii[None, None, :]
+    past = np.maximum(np.maximum(-along, along - lengths[None, None, :]), 0.0)
+    d = np.sqrt(radial ** 2 + past ** 2)
+    below = np.abs(np.sqrt(rho2 + along ** 2) - radii[None, None, :])
+    beyond = np.abs(np.sqrt(rho2 + (along - lengths[None, None, :]) ** 2) - radii[None, None, :])
+    d = np.where(round_lo & (along < 0.0), below, d)
+    d = np.where(round_hi & (along > lengths[None, None, :]), beyond, d)
+    arg = np.argmin(d, axis=2)
+    dmin = np.take_along_axis(d, arg[..., None], axis=2)[..., 0]
+    soft = dmin - t * np.log(np.exp(-(d - dmin[..., None]) / t).sum(axis=2))
+    return soft, arg

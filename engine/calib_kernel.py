@@ -1,0 +1,97 @@
+"""Numba kernel of the calibration's data term (``engine.calibrate.JointProblem``).
+
+Every residual evaluation of the joint fit measures each point of each chosen frame
+against every limb (K frames x N points x 11 segments), and the Levenberg-Marquardt
+finite differences evaluate it ~15,000 times per calibration; the numpy broadcast of it
+was a fifth of calibration's time.  ``data_distances`` validates and calls the private
+kernel; ``tests/naive.py::calib_data_distances`` is its plain-numpy reference.
+
+float64, not the fitter's float32: the residuals are differenced over steps of 0.1 % of
+a length (~0.1 mm), where float32's 0.06 um rounding on a 1 m coordinate would cost the
+Jacobian three significant digits.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .kernels import JIT
+
+
+def data_distances(
+    px: np.ndarray, py: np.ndarray, pz: np.ndarray, axis: np.ndarray, head: np.ndarray,
+    lengths: np.ndarray, radii: np.ndarray, round_lo: np.ndarray, round_hi: np.ndarray,
+    softmin: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Soft-minimum distance of every point to the segments' surfaces, and the nearest one.
+
+    px, py, pz (K,N) float64 point coordinates; axis, head (K,S,3) each segment's unit
+    axis and start; lengths, radii (S,); round_lo, round_hi (S,) bool: that end is a
+    sphere of the segment's radius about the joint instead of a flat disc's rim.
+    Returns soft (K,N) float64 (``dmin - t log sum exp(-(d - dmin)/t)``) and arg (K,N)
+    int64 (index of the nearest segment).
+    """
+    px, py, pz = (np.ascontiguousarray(a, dtype=np.float64) for a in (px, py, pz))
+    if px.ndim != 2 or py.shape != px.shape or pz.shape != px.shape:
+        raise ValueError(f"px, py, pz must be (K,N) alike; got {px.shape}, {py.shape}, "
+                         f"{pz.shape}")
+    k = px.shape[0]
+    axis = np.ascontiguousarray(axis, dtype=np.float64)
+    head = np.ascontiguousarray(head, dtype=np.float64)
+    if axis.ndim != 3 or axis.shape[0] != k or axis.shape[2] != 3 or head.shape != axis.shape:
+        raise ValueError(f"axis, head must be (K,S,3) with K={k}; got {axis.shape}, "
+                         f"{head.shape}")
+    s = axis.shape[1]
+    lengths, radii = (np.ascontiguousarray(a, dtype=np.float64) for a in (lengths, radii))
+    round_lo, round_hi = (np.ascontiguousarray(a, dtype=np.bool_) for a in (round_lo, round_hi))
+    for name, a in (("lengths", lengths), ("radii", radii), ("round_lo", round_lo),
+                    ("round_hi", round_hi)):
+        if a.shape != (s,):
+            raise ValueError(f"{name} must be ({s},); got {a.shape}")
+    if not softmin > 0:
+        raise ValueError(f"softmin must be > 0; got {softmin}")
+    soft = np.empty(px.shape)
+    arg = np.empty(px.shape, dtype=np.int64)
+    _kernel(px, py, pz, axis, head, lengths, radii, round_lo, round_hi, float(softmin),
+            soft, arg)
+    return soft, arg
+
+
+@numba.njit(parallel=True, **JIT)
+def _kernel(px, py, pz, axis, head, lengths, radii, round_lo, round_hi, t, soft, arg):
+    k, n = px.shape
+    s = lengths.shape[0]
+    for idx in numba.prange(k * n):
+        f = idx // n
+        i = idx - f * n
+        x, y, z = px[f, i], py[f, i], pz[f, i]
+        d = np.empty(s)
+        best = 1e30
+        which = 0
+        for j in range(s):
+            dx = x - head[f, j, 0]
+            dy = y - head[f, j, 1]
+            dz = z - head[f, j, 2]
+            along = dx * axis[f, j, 0] + dy * axis[f, j, 1] + dz * axis[f, j, 2]
+            rho2 = max(dx * dx + dy * dy + dz * dz - along * along, 0.0)
+            r = radii[j]
+            ln = lengths[j]
+            if along < 0.0 and round_lo[j]:
+                dj = abs(np.sqrt(rho2 + along * along) - r)
+            elif along > ln and round_hi[j]:
+                e = along - ln
+                dj = abs(np.sqrt(rho2 + e * e) - r)
+            else:
+                radial = np.sqrt(rho2) - r
+                past = max(max(-along, along - ln), 0.0)
+                dj = np.sqrt(radial * radial + past * past)
+            d[j] = dj
+            if dj < best:
+                best = dj
+                which = j
+        acc = 0.0
+        for j in range(s):
+            acc += np.exp(-(d[j] - best) / t)
+        soft[f, i] = best - t * np.log(acc)
+        arg[f, i] = which

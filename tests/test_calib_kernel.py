@@ -1,0 +1,82 @@
+"""engine.calib_kernel (the calibration's data term) against its numpy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from engine import calib_kernel
+from tests import naive
+
+
+def _case(seed: int, k: int = 3, n: int = 200, s: int = 11):
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(0.0, 0.3, (k, n, 3))
+    axis = rng.normal(size=(k, s, 3))
+    axis /= np.linalg.norm(axis, axis=2, keepdims=True)
+    head = rng.normal(0.0, 0.2, (k, s, 3))
+    lengths = rng.uniform(0.05, 0.5, s)
+    radii = rng.uniform(0.02, 0.15, s)
+    lo = rng.random(s) < 0.5
+    hi = rng.random(s) < 0.5
+    return pts, axis, head, lengths, radii, lo, hi
+
+
+def _both(pts, axis, head, lengths, radii, lo, hi, t):
+    got = calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
+                                      lengths, radii, lo, hi, t)
+    want = naive.calib_data_distances(pts, axis, head, lengths, radii, lo, hi, t)
+    return got, want
+
+
+@pytest.mark.parametrize("t", [0.002, 0.02])
+def test_kernel_matches_numpy(t):
+    got, want = _both(*_case(0), t)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(got[1], want[1])
+    # The case exercises every branch: points before, along and past the segments.
+    pts, axis, head, lengths, *_ = _case(0)
+    along = np.einsum("knlc,klc->knl", pts[:, :, None] - head[:, None], axis)
+    assert (along < 0).any() and (along > lengths).any()
+    assert ((along >= 0) & (along <= lengths)).any()
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 4), n=st.integers(1, 50),
+       s=st.integers(1, 11))
+def test_kernel_matches_numpy_any_shape(seed, k, n, s):
+    got, want = _both(*_case(seed, k, n, s), 0.002)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-9, atol=1e-12)
+    # argmin ties are possible only on exact equality, which random floats do not hit
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_point_on_a_surface_and_rounded_end():
+    """A point on a cylinder's side is at 0 (soft-min of one segment); past a rounded end
+    its distance is to the sphere, past a flat one to the rim."""
+    axis = np.array([[[0.0, 0.0, 1.0]]])
+    head = np.zeros((1, 1, 3))
+    lengths, radii = np.array([1.0]), np.array([0.1])
+    p = np.array([[[0.1, 0.0, 0.5], [0.0, 0.0, 1.2], [0.0, 0.0, -0.3]]])
+    flat = calib_kernel.data_distances(p[..., 0], p[..., 1], p[..., 2], axis, head, lengths,
+                                       radii, np.array([False]), np.array([False]), 0.002)[0]
+    np.testing.assert_allclose(flat[0], [0.0, np.hypot(0.1, 0.2), np.hypot(0.1, 0.3)],
+                               atol=1e-12)
+    rnd = calib_kernel.data_distances(p[..., 0], p[..., 1], p[..., 2], axis, head, lengths,
+                                      radii, np.array([True]), np.array([True]), 0.002)[0]
+    np.testing.assert_allclose(rnd[0], [0.0, 0.1, 0.2], atol=1e-12)
+
+
+def test_bad_shapes_are_refused():
+    pts, axis, head, lengths, radii, lo, hi = _case(1)
+    with pytest.raises(ValueError, match="axis, head"):
+        calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis[:1], head,
+                                    lengths, radii, lo, hi, 0.002)
+    with pytest.raises(ValueError, match="lengths"):
+        calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
+                                    lengths[:3], radii, lo, hi, 0.002)
+    with pytest.raises(ValueError, match="softmin"):
+        calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
+                                    lengths, radii, lo, hi, 0.0)
