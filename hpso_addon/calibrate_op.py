@@ -78,12 +78,7 @@ def stop_active(grace: float = 3.0) -> None:
     if proc is None:
         return
     release(proc)
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    client.stop_process(proc, grace)
 
 
 def rebuild_rig(obj: bpy.types.Object, subject: dict) -> None:

@@ -366,27 +366,35 @@ class EngineRun:
         """Stop the engine: terminate, then kill after ``grace`` seconds; keeps the lines
         already written (they are still delivered by ``poll``)."""
         self.cancelled = True
-        proc = self.process
-        if proc is not None and proc.poll() is None:
-            self._signal(proc, signal.SIGTERM)
-            try:
-                proc.wait(timeout=grace)
-            except subprocess.TimeoutExpired:
-                self._signal(proc, signal.SIGKILL if os.name == "posix" else signal.SIGTERM)
-                proc.wait(timeout=grace)
+        if self.process is not None:
+            # Its own process group (start): the signals reach mpiexec's ranks too.
+            stop_process(self.process, grace, group=True)
         self._done.wait(grace)
 
-    @staticmethod
-    def _signal(proc: subprocess.Popen, sig: int) -> None:
-        try:
-            if os.name == "posix":
-                os.killpg(proc.pid, sig)
-            elif sig == signal.SIGTERM:
-                proc.terminate()
-            else:
-                proc.kill()
-        except (ProcessLookupError, PermissionError):
-            pass  # already gone
+
+def stop_process(proc: subprocess.Popen, grace: float = 3.0, group: bool = False) -> None:
+    """End ``proc`` if it still runs: SIGTERM, then SIGKILL after ``grace`` seconds; with
+    ``group`` (POSIX) to its whole process group, which it must lead (start_new_session)."""
+    if proc.poll() is not None:
+        return
+    _signal(proc, signal.SIGTERM, group)
+    try:
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        _signal(proc, signal.SIGKILL if os.name == "posix" else signal.SIGTERM, group)
+        proc.wait(timeout=grace)
+
+
+def _signal(proc: subprocess.Popen, sig: int, group: bool) -> None:
+    try:
+        if group and os.name == "posix":
+            os.killpg(proc.pid, sig)
+        elif sig == signal.SIGTERM:
+            proc.terminate()
+        else:
+            proc.kill()
+    except (ProcessLookupError, PermissionError):
+        pass  # already gone
 
 
 def default_python() -> str:
