@@ -304,8 +304,12 @@ class JointProblem:
         self.n_prior = L + L + 1 + 2 + 1 + 2 * len(PAIRS)
         self.is_angle = model.IS_ANGLE
         self.fixed = np.zeros(N_SHAPE + self.k * D, dtype=bool)  # variables held still
-        self.round_lo = np.array([n in s.round_lo for n in SEGMENTS])
-        self.round_hi = np.array([n in s.round_hi for n in SEGMENTS])
+        segs = SEGMENTS[:self.n_seg]
+        self.round_lo = np.array([n in s.round_lo for n in segs])
+        self.round_hi = np.array([n in s.round_hi for n in segs])
+        from .calib_kernel import data_distances  # numba: loaded with the first problem
+
+        self._distances = data_distances
         self.fixed[[HAND_LEN, HAND_RAD]] = not s.hands
 
     # -- packing -------------------------------------------------------------------
@@ -384,11 +388,8 @@ class JointProblem:
         changes would defeat the Gauss-Newton model.  The numba kernel is
         ``engine.calib_kernel``; its numpy reference ``tests/naive.py``.
         """
-        from .calib_kernel import data_distances
-
-        n = head.shape[1]
-        return data_distances(self.px, self.py, self.pz, rot[:, :, :, 1], head, lengths,
-                              radii, self.round_lo[:n], self.round_hi[:n], self.s.softmin)
+        return self._distances(self.px, self.py, self.pz, rot[:, :, :, 1], head, lengths,
+                               radii, self.round_lo, self.round_hi, self.s.softmin)
 
     def model_penalties(self, rot, head, lengths, radii) -> list[np.ndarray]:
         """Per frame, the free-space penalty (metres) of every sample x view (flat)."""
