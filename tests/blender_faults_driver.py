@@ -63,6 +63,16 @@ def start_modal(ctx) -> Operator:
     return op
 
 
+def fit_on_new_rig(ctx, like, name: str, output: Path):
+    """A fresh rig of ``like``'s subject, set as the fit's armature, and a fit started on
+    it into ``output``: (the rig, the running operator)."""
+    rig = armature.build_armature(ctx, armature.subject_of(like), name=name)
+    s = ctx.scene.hpso
+    s.armature = rig
+    s.output_path = str(output)
+    return rig, start_modal(ctx)
+
+
 def tick_until(op: Operator, ctx, done: int | None = None) -> set:
     """Timer ticks until ``done`` frames are keyed (None: until the fit ends)."""
     result = {"PASS_THROUGH"}
@@ -147,11 +157,7 @@ def scenario_kill(args, work: Path) -> None:
     )
 
     # -- 3. Cancel pressed twice (the button, then Esc, then the session again) -------------
-    arm2 = armature.build_armature(ctx, armature.subject_of(arm),
-                                              name="HPSO_Cancel")
-    s.armature = arm2
-    s.output_path = str(work / "cancel.jsonl")
-    op = start_modal(ctx)
+    arm2, op = fit_on_new_rig(ctx, arm, "HPSO_Cancel", work / "cancel.jsonl")
     tick_until(op, ctx, done=2)
     pid = op.session.run.process.pid
     errors, polls, presses = [], [], []
@@ -189,11 +195,7 @@ def scenario_kill(args, work: Path) -> None:
 
     # -- 4. Blender quits with a fit running (on a sequence too long to finish first) ------
     assert sorted(bpy.ops.hpso.import_cloud(filepath=args.long_cloud)) == ["FINISHED"]
-    arm3 = armature.build_armature(ctx, armature.subject_of(arm),
-                                              name="HPSO_Quit")
-    s.armature = arm3
-    s.output_path = str(work / "quit.jsonl")
-    op = start_modal(ctx)
+    _, op = fit_on_new_rig(ctx, arm, "HPSO_Quit", work / "quit.jsonl")
     tick_until(op, ctx, done=1)
     (work / "engine_tree.json").write_text(json.dumps(engine_tree()))
     RESULT["steps"].append("quitting")
