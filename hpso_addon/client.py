@@ -308,6 +308,10 @@ class EngineRun:
         """The tail of the process's stdout (under mpiexec: the launcher's own messages)."""
         return "\n".join(self._stdout)
 
+    @property
+    def _under_mpiexec(self) -> bool:
+        return bool(self.argv) and "mpiexec" in Path(self.argv[0]).name
+
     def _launcher_said(self, limit: int = 8) -> str:
         """The last lines of stdout, borders and boilerplate dropped, as one line."""
         lines = []
@@ -323,8 +327,7 @@ class EngineRun:
         message = self._engine_said()
         said = self._launcher_said()
         if said:
-            mpi = bool(self.argv) and "mpiexec" in Path(self.argv[0]).name
-            message += f"; {'mpiexec said' if mpi else 'its stdout'}: {said}"
+            message += f"; {'mpiexec said' if self._under_mpiexec else 'its stdout'}: {said}"
         return message
 
     def _engine_said(self) -> str:
@@ -339,7 +342,7 @@ class EngineRun:
                  if ln.strip() and not _PROGRESS.match(ln) and not _MPI_ABORT.match(ln)]
         if lines:
             return lines[-1].strip()
-        if self.argv and "mpiexec" in Path(self.argv[0]).name:
+        if self._under_mpiexec:
             return (f"engine exited with status {code} (under mpiexec: the status of the rank "
                     "that ended, or the number of the signal that killed it)")
         return f"engine exited with status {code}"
