@@ -74,7 +74,6 @@ def main(argv: list[str] | None = None) -> int:
     py = sys.executable
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
     with open(out / "calibrate.log", "w", encoding="utf-8") as log:
         works = []
         for rel in args.files.split(","):
