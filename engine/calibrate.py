@@ -637,19 +637,28 @@ def _scaled(scale: float, lengths=None, radii=None) -> model.Subject:
                          radii=(DEF_RAD if radii is None else radii) * scale)
 
 
+def _read_usable(seq, i: int, s: CalibrationSettings, report: Callable[[str], None]):
+    """Frame ``i`` of ``seq``, or None (said through ``report``) if it cannot be read or
+    holds fewer than ``min_points`` points."""
+    try:
+        fr = seq.read(i)
+    except InputError as exc:
+        report(f"calibrate: skipping {exc}")
+        return None
+    if fr.points.shape[0] < s.min_points:
+        report(f"calibrate: skipping frame {fr.number}: {fr.points.shape[0]} points")
+        return None
+    return fr
+
+
 def _load_frames(seq, positions: list[int], s: CalibrationSettings, viewpoints,
                  report: Callable[[str], None]) -> list[_Frame]:
     from . import cost
 
     out = []
     for i in positions:
-        try:
-            fr = seq.read(i)
-        except InputError as exc:
-            report(f"calibrate: skipping {exc}")
-            continue
-        if fr.points.shape[0] < s.min_points:
-            report(f"calibrate: skipping frame {fr.number}: {fr.points.shape[0]} points")
+        fr = _read_usable(seq, i, s, report)
+        if fr is None:
             continue
         fd = cost.prepare_frame(fr.points, viewpoints, max_points=s.max_points,
                                 seed=s.seed + i)
@@ -676,19 +685,20 @@ def _track_stretch(sequence, positions: list[int], cand: list[_Frame], scale: fl
     {position: FrameFit} of the candidates."""
     from .tracker import FitSettings, Tracker
 
-    want = {c.index for c in cand}
+    known = {c.index: c.points for c in cand}  # read already
     span = [i for i in positions if cand[0].index <= i <= cand[-1].index]
     tr = Tracker(_scaled(scale), FitSettings(seed=s.seed), viewpoints=viewpoints)
     out = {}
     for i in span:
-        try:
-            fr = sequence.read(i)
-        except InputError:
-            continue
-        if fr.points.shape[0] < s.min_points:
-            continue
-        fit = tr.fit(fr.points, i)
-        if i in want and hasattr(fit, "params"):
+        points = known.get(i)
+        if points is None:
+            # Skips between candidates are not reported: the candidates' own were.
+            fr = _read_usable(sequence, i, s, report=lambda line: None)
+            if fr is None:
+                continue
+            points = fr.points
+        fit = tr.fit(points, i)
+        if i in known and hasattr(fit, "params"):
             out[i] = fit
     return out
 
