@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _default_subject() -> dict:
     sys.path.insert(0, str(ROOT))
-    from engine import model
+    from engine.fitting import model
 
     return model.Subject().to_json()
 

@@ -23,8 +23,10 @@ from scipy.optimize import least_squares, minimize
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from engine import cost, io, model, score, wire  # noqa: E402
+from engine import io, wire
 from engine import skeleton as sk  # noqa: E402
+from engine.evaluation import score
+from engine.fitting import cost, model  # noqa: E402
 
 
 def true_pose(joints: np.ndarray, start: np.ndarray, subject: model.Subject) -> tuple[np.ndarray, float]:

@@ -3,7 +3,7 @@ the paper's Table 3, its Figure 6 (hierarchical vs flat convergence), and ablati
 
     .venv/bin/python bench/bench_fit.py [--quick] [--threads N] [--out build/bench]
 
-Clouds: ``engine.evaluate.synth_bvh`` turns BVH files in ../shared/mocap (or
+Clouds: ``engine.cli.evaluate.synth_bvh`` turns BVH files in ../shared/mocap (or
 $HPSO_SHARED) into noisy single-sensor depth clouds with per-frame joint truth (cached
 under OUT/synth/).  Everything printed is measured in this run; results also go to
 OUT/bench_fit.json and the convergence plot to OUT/fig6_convergence.png.
@@ -23,11 +23,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-# As the fit command does (engine.cli.main): OpenMP threads wait passively.
+# As the fit command does (engine.cli.fit.main): OpenMP threads wait passively.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from engine import cost, io, model  # noqa: E402
-from engine.tracker import FitSettings, FrameFit, Tracker  # noqa: E402
+from engine import io  # noqa: E402
+from engine.fitting import cost, model  # noqa: E402
+from engine.fitting.tracker import FitSettings, FrameFit, Tracker  # noqa: E402
 
 SEQUENCES = [  # (name, BVH path under the shared folder, BVH frames)
     ("bandai_bye", "bandai_namco/dataset-1_bye_normal_001.bvh", "0:240"),
@@ -41,7 +42,7 @@ def shared() -> Path:
 
 
 def make_clouds(name: str, rel: str, frames: str, out: Path) -> Path:
-    from engine import evaluate
+    from engine.cli import evaluate
 
     folder = out / "synth" / name
     if not (folder / "truth.npz").exists():

@@ -4,7 +4,7 @@
 
 Prints, for each cost kind, the data->model kernel's point-limb distances per second with
 1 and 2 numba threads, the numpy reference's (tests/naive.py), their ratio, and the time
-of one whole ``engine.cost.evaluate`` call (FK + data->model + model->data) for the swarm.
+of one whole ``engine.fitting.cost.evaluate`` call (FK + data->model + model->data) for the swarm.
 The cloud is the model's own visible surface from one sensor (rendered by tests/naive.py)
 with 1 cm noise; the poses are random around it.  Best of ``--repeat`` timed calls (after a
 warm-up) so other processes on the machine disturb it less; the median is printed too.
@@ -22,8 +22,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from engine import calib_kernel, cost, fk_kernel, model  # noqa: E402
 from engine import skeleton as sk  # noqa: E402
+from engine.calibration import kernel as calib_kernel  # noqa: E402
+from engine.fitting import cost, fk_kernel, model
 from tests import naive  # noqa: E402
 
 
@@ -78,7 +79,7 @@ def main(argv=None) -> None:
     nb_fk, _ = timed(lambda: fk_kernel.segments(params, subject.lengths), args.repeat)
     print(f"FK of {p} particles, 1 thread: numpy model.segments {np_fk * 1e3:.3f} ms, "
           f"numba fk_kernel.segments {nb_fk * 1e3:.3f} ms (inside evaluate() it is fused)")
-    # The calibration's data term (engine.calib_kernel): 6 frames x 400 points x 11
+    # The calibration's data term (engine.calibration.kernel): 6 frames x 400 points x 11
     # segments, the size one residual evaluation of the joint fit measures.
     kf, npts, ns = 6, 400, 11
     cpts = rng.normal(0.0, 0.3, (kf, npts, 3))

@@ -15,7 +15,7 @@ Conventions (metres, degrees in files and here, radians inside kernels):
   neck joint's XYZ turns the head, the collar dofs (paper: clavicle->shoulder X, Z) turn
   the collar bone ("l_shoulder"), the shoulder XYZ the upper arm ("l_elbow"), the elbow X
   the forearm ("l_wrist").
-* Forward kinematics (``engine.model``)::
+* Forward kinematics (``engine.fitting.model``)::
 
       M_trunk = T(root_t) @ REST[trunk] @ R_order(rx, ry, rz)
       M_child = M_parent @ T(0, L_parent, 0) @ REST_parent^T @ REST_child @ R_order(dofs)

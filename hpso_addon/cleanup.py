@@ -1,6 +1,6 @@
 """Clean-up of a keyed fit inside Blender: smooth the parameter curves, re-key them.
 
-The filtering itself is ``engine.smooth`` (numpy only, so it runs in Blender's Python):
+The filtering itself is ``engine.fitting.smooth`` (numpy only, so it runs in Blender's Python):
 the rig's keyed frames are read back as the 24 parameters, smoothed within the joint
 limits, and keyed again.  The per-frame error curve lands on the armature object as two
 keyed custom properties, visible in the Graph Editor: ``hpso_cost`` (the fit's cost,
@@ -44,10 +44,10 @@ def smooth_rig(
     method: str = "savgol",
     report: Report = None,
 ) -> dict:
-    """Smooth the rig's keyed fit in place; returns ``engine.smooth.error_curve``."""
+    """Smooth the rig's keyed fit in place; returns ``engine.fitting.smooth.error_curve``."""
     import numpy as np
 
-    smooth = engine_module("smooth")
+    smooth = engine_module("fitting.smooth")
     if arm_obj is None or getattr(arm_obj, "type", None) != "ARMATURE":
         raise CleanupError(f"{getattr(arm_obj, 'name', arm_obj)!r} is not an armature")
     frames = keyed_frames(arm_obj)

@@ -147,7 +147,7 @@ def run(args: argparse.Namespace) -> None:
     except ImportError:
         raise Failure("the bpy module is not available: run inside Blender "
                       "(blender --background --python ...) or pip install bpy") from None
-    from engine import smooth
+    from engine.fitting import smooth
     from hpso_addon import armature, cleanup, cloud_import, cloud_io, export, fit, retarget
 
     bone_map = retarget.load_map(args.map) if args.map else None

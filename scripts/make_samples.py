@@ -1,8 +1,8 @@
 """Generate sample_scenes/ (seeded, reproducible): procedural gestures of our own model.
 
 No fetched data goes into the repository: the motion is a procedural wave driven by
-``engine.model`` forward kinematics, rendered by the evaluation body (``engine.body``,
-not the fitter's cylinders) and sensor model (``engine.synth``).
+``engine.fitting.model`` forward kinematics, rendered by the evaluation body (``engine.evaluation.body``,
+not the fitter's cylinders) and sensor model (``engine.evaluation.synth``).
 
     .venv/bin/python scripts/make_samples.py            # writes sample_scenes/{wave,tiny}
     .venv/bin/python scripts/make_samples.py --check    # regenerate to a temp dir, compare
@@ -20,9 +20,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from engine import body, model, synth  # noqa: E402
 from engine import skeleton as sk  # noqa: E402
-from engine.evaluate import save_truth  # noqa: E402
+from engine.cli.evaluate import save_truth  # noqa: E402
+from engine.evaluation import body, synth  # noqa: E402
+from engine.fitting import model  # noqa: E402
 from engine.io import save_npz  # noqa: E402
 
 FPS = 30.0

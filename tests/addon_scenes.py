@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import synthetic
 
-from engine import io, model
+from engine import io
+from engine.fitting import model
 
 
 def make_sequence(path: str | Path, n_frames: int = 8, n_points: int = 600, *, first: int = 1,

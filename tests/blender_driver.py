@@ -238,7 +238,7 @@ def main() -> None:
 
     # -- random in-limit poses: Blender's evaluated rig against the engine's FK -------------
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from engine import model  # numpy only; the engine's FK is the reference
+    from engine.fitting import model  # numpy only; the engine's FK is the reference
 
     subj = model.Subject.from_mapping(pkg.armature.subject_of(arm))
     rng = np.random.default_rng(7)

@@ -17,8 +17,8 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from engine import model
 from engine import skeleton as sk
+from engine.fitting import model
 
 IDX = sk.dof_index
 

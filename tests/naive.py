@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine import cost as cost_mod
-from engine import model
+from engine.fitting import cost as cost_mod
+from engine.fitting import model
 
-# ------------------------------------------------------------------ cost (engine.cost)
+# ------------------------------------------------------------------ cost (engine.fitting.cost)
 
 
 def data_to_model(a, b, radii, points, kind="cylinder", tau=0.10, hands=None):
@@ -78,7 +78,7 @@ def golden_samples(count):
 
 
 def model_to_data_samples(rot, head, subject, frame, count, tau, kind="cylinder", semi=None):
-    """Per-sample, per-view penalties (P,L,S,C) of the model->data term (see engine.cost).
+    """Per-sample, per-view penalties (P,L,S,C) of the model->data term (see engine.fitting.cost).
 
     semi: None or (L,3) semi-axes; a limb with semi[l, 0] > 0 (cylinder kind) samples its
     elliptic surface at sa c X + sb s Z with outward normal sb c X + sa s Z.
@@ -236,7 +236,7 @@ def render_model_cloud(params, subject, viewpoint, n=1500, rng=None, noise=0.0, 
     return out
 
 
-# ------------------------------------------------ calibration data term (engine.calib_kernel)
+# ------------------------------------------------ calibration data term (engine.calibration.kernel)
 
 
 def calib_data_distances(pts, axis, head, lengths, radii, round_lo, round_hi, t):

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine import model
 from engine import skeleton as sk
+from engine.fitting import model
 
 
 def sample_surface(params: np.ndarray, subject: model.Subject, n: int, seed: int = 0,

@@ -15,8 +15,9 @@ import numpy as np
 import psutil
 import pytest
 
-from engine import model, wire
 from engine import skeleton as sk
+from engine import wire
+from engine.fitting import model
 from hpso_addon import client, cloud_io, rig
 from hpso_addon.engine_link import ENGINE_ROOT
 

@@ -446,7 +446,7 @@ def _bad_inputs_for_cli(tmp_path: Path) -> list[tuple[Path, str]]:
 
 
 def test_cli_file_level_errors_are_one_line(tmp_path, capsys):
-    from engine import cli
+    from engine.cli import fit as cli
 
     for path, says in _bad_inputs_for_cli(tmp_path):
         code = cli.main([str(path), "--output", str(tmp_path / "out.jsonl"), "--quiet"])

@@ -1,4 +1,4 @@
-"""BVH reader (engine.bvh) and role mapping (engine.roles)."""
+"""BVH reader (engine.io.bvh) and role mapping (engine.evaluation.roles)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,10 @@ import naive_bvh
 import numpy as np
 import pytest
 
-from engine import bvh, roles
 from engine import skeleton as sk
 from engine.errors import InputError
+from engine.evaluation import roles
+from engine.io import bvh
 
 # Three joints, channels in three different orders, an End Site; values chosen so the
 # world positions can be worked out by hand (see test_three_joint_positions).

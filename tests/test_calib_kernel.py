@@ -1,4 +1,4 @@
-"""engine.calib_kernel (the calibration's data term) against its numpy reference."""
+"""engine.calibration.kernel (the calibration's data term) against its numpy reference."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from engine import calib_kernel
+from engine.calibration import kernel as calib_kernel
 from tests import naive
 
 

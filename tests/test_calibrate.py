@@ -1,4 +1,4 @@
-"""Subject calibration (engine.calibrate): lengths recovered from clean clouds of a known
+"""Subject calibration (engine.calibration.calibrate): lengths recovered from clean clouds of a known
 subject, symmetric priors when one arm is hidden, the CLI's file and errors."""
 
 from __future__ import annotations
@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine import calibrate as cal
-from engine import io, model
+from engine import io
 from engine import skeleton as sk
+from engine.calibration import calibrate as cal
+from engine.fitting import model
 from tests.synthetic import VIEW, sample_surface
 from tests.synthetic import test_pose as make_pose
 

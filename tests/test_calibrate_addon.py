@@ -81,7 +81,7 @@ print("RESULT" + json.dumps({"before": before, "after": after, "summary": summar
 
 
 def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
-    from engine import model
+    from engine.fitting import model
 
     lengths = model.Subject().lengths * 0.9
     lengths[4] = lengths[7] = 0.25

@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine import model, wire
 from engine import skeleton as sk
+from engine import wire
+from engine.fitting import model
 from tests.synthetic import VIEW, sample_surface, wave_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,7 +137,7 @@ def test_help_exits_zero():
 
 
 def test_tracking_is_flat_by_default_and_hierarchical_on_request():
-    from engine import cli
+    from engine.cli import fit as cli
 
     def parsed(*extra):
         return cli.settings_from(cli.build_parser().parse_args(["in.npz", "-o", "o.jsonl", *extra]))[0]

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from engine import cost, fk_kernel, model
 from engine import skeleton as sk
+from engine.fitting import cost, fk_kernel, model
 from tests import naive
 
 S = model.Subject()

@@ -1,4 +1,4 @@
-"""``python -m engine evaluate``: synth, score, depth, report (engine.evaluate, engine.report)."""
+"""``python -m engine evaluate``: synth, score, depth, report (engine.cli.evaluate, engine.evaluation.report)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from test_bvh import SCHEMES, _humanoid
 
-from engine import evaluate, io, model
+from engine import io
 from engine import skeleton as sk
+from engine.cli import evaluate
+from engine.fitting import model
 
 
 def _moving_humanoid(tmp_path, frames=4, axis=0, step=2.0):

@@ -2,7 +2,7 @@
 
 BVH: parsed by ``tests/naive_bvh.py`` (no code shared with Blender's exporter), Y-up file
 axes turned back to Blender's (BVH (x, y, z) -> Blender (x, -z, y)), units undone; every
-joint of every frame within 1 mm of ``engine.model.forward_kinematics`` of the keyed
+joint of every frame within 1 mm of ``engine.fitting.model.forward_kinematics`` of the keyed
 params.  FBX: re-imported with Blender's importer into a factory-empty scene; bone heads
 give seven joints, and the three end joints (head top, wrists) are the leaf bones' heads
 plus the subject's length along the imported bone's axis (FBX without leaf bones stores
@@ -22,8 +22,8 @@ import blender_rigs as rigs  # noqa: E402
 import naive_bvh  # noqa: E402
 from mathutils import Matrix  # noqa: E402
 
-from engine import model  # noqa: E402
 from engine import skeleton as sk  # noqa: E402
+from engine.fitting import model  # noqa: E402
 
 pytestmark = pytest.mark.blender
 
@@ -232,7 +232,7 @@ def addon():
 
 
 def test_operators_export_retarget_smooth(addon, tmp_path):
-    from engine import smooth
+    from engine.fitting import smooth
     from hpso_addon import keying
 
     ctx = bpy.context

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from engine import cli, wire
 from engine import io as eio
+from engine import wire
+from engine.cli import fit as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 WAVE = ROOT / "sample_scenes" / "wave" / "cloud.npz"

@@ -155,7 +155,7 @@ def test_arguments_after_double_dash_inside_blender():
 
 def test_pipeline_smoothing_on_a_real_fit(pipeline):
     """On the fitted tiny scene: less jitter, mean error against the truth not worse by 3 mm."""
-    from engine import smooth
+    from engine.fitting import smooth
 
     proc, out = pipeline
     assert proc.returncode == 0, proc.stderr

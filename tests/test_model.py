@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from engine import model
 from engine import skeleton as sk
 from engine.errors import InputError
+from engine.fitting import model
 
 S = model.Subject()
 L = dict(zip(sk.LIMBS, S.lengths))

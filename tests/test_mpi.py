@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine import model, wire
+from engine import wire
+from engine.fitting import model
 from tests.synthetic import VIEW, sample_surface, wave_sequence
 
 pytestmark = pytest.mark.mpi

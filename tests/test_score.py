@@ -1,4 +1,4 @@
-"""The scorer (engine.score) on fits with known errors."""
+"""The scorer (engine.evaluation.score) on fits with known errors."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from engine import score, wire
 from engine import skeleton as sk
+from engine import wire
 from engine.errors import InputError
+from engine.evaluation import score
 
 
 def _truth(tmp_path, n=20):

@@ -11,9 +11,10 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.signal import savgol_filter
 
-from engine import model, smooth, wire
 from engine import skeleton as sk
+from engine import wire
 from engine.__main__ import main as engine_main
+from engine.fitting import model, smooth
 
 S = model.Subject()
 IDX = sk.dof_index

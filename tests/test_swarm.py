@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from engine import comm as comm_mod
-from engine import hierarchy, model
 from engine import skeleton as sk
-from engine.swarm import (
+from engine.fitting import comm as comm_mod
+from engine.fitting import hierarchy, model
+from engine.fitting.swarm import (
     Bounds,
     ParticleStreams,
     PSOParams,

@@ -1,4 +1,4 @@
-"""Synthetic body (engine.body) and depth-sensor rendering with faults (engine.synth)."""
+"""Synthetic body (engine.evaluation.body) and depth-sensor rendering with faults (engine.evaluation.synth)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from engine import body, model, synth
 from engine import skeleton as sk
+from engine.evaluation import body, synth
+from engine.fitting import model
 
 
 def _posed(tpose=False, **dofs):
@@ -148,7 +149,8 @@ def test_two_sensors_see_more_of_the_side():
 
 
 def test_legs_only_on_request(shared_mocap):
-    from engine import bvh, roles
+    from engine.evaluation import roles
+    from engine.io import bvh
 
     path = shared_mocap / "bandai_namco" / "dataset-1_bye_normal_001.bvh"
     if not path.exists():
@@ -174,7 +176,7 @@ def _point_segment_distance(p, a, b):
 
 def test_cloud_and_truth_agree_on_real_motion(shared_mocap, tmp_path):
     """The yardstick itself: the rendered surface sits around the truth skeleton."""
-    from engine import evaluate
+    from engine.cli import evaluate
 
     for path in (shared_mocap / "cmu" / "141_16.bvh",
                  shared_mocap / "bandai_namco" / "dataset-1_bow_normal_001.bvh"):

@@ -13,9 +13,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 
-from engine import cost, model, tracker
 from engine import skeleton as sk
-from engine.tracker import FitSettings, FrameFit, FrameSkip, Tracker
+from engine.fitting import cost, model, tracker
+from engine.fitting.tracker import FitSettings, FrameFit, FrameSkip, Tracker
 from tests.synthetic import VIEW, sample_surface, wave_sequence
 
 S = model.Subject()
@@ -32,7 +32,7 @@ def _cloud(k: int, noise: float = 0.0, n: int = 800) -> np.ndarray:
 
 
 class CheckingCost:
-    """engine.cost, asserting every evaluated particle is inside the (narrowed) limits."""
+    """engine.fitting.cost, asserting every evaluated particle is inside the (narrowed) limits."""
 
     CostSettings = cost.CostSettings
     prepare_frame = staticmethod(cost.prepare_frame)

@@ -14,7 +14,7 @@ and the model lacks (the design notes measured 2-4 cm of bias from exactly these
 * legs only on request: the default is a speaker seated behind a desk, nothing below
   the hips.
 
-The surface is produced as dense samples (world points, metres); ``engine.synth``
+The surface is produced as dense samples (world points, metres); ``engine.evaluation.synth``
 z-buffers them per sensor pixel.  Dimensions scale with the skeleton (shoulder span for
 the torso, arm length for the limbs) and are returned as limb radii for subject files.
 """
@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import model
-from . import skeleton as sk
+from .. import skeleton as sk
+from ..fitting import model
 from .roles import Posed, _unit
 
 HEAD_BELOW_SKULL_BASE = 0.05   # m: the jaw reaches this far below the skull-base joint

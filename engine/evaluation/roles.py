@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import skeleton as sk
-from .bvh import Motion
-from .errors import InputError
+from .. import skeleton as sk
+from ..errors import InputError
+from ..io.bvh import Motion
 
 # Metres per file unit, tried in turn; the one giving a plausible body wins.
 UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "inch": 0.0254,

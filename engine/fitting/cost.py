@@ -14,7 +14,7 @@
     ``| |p-a| + |p-b| - sqrt(L^2 + 4 r^2) | / 2`` (without the offset, truncation would cut
     every point of a long limb).
 
-* Shape (ours, measured on clouds rendered from real motion capture by engine.synth):
+* Shape (ours, measured on clouds rendered from real motion capture by engine.evaluation.synth):
   each forearm continues past the wrist by a hand capsule (``hands``, data->model term
   only; nuisance geometry without dofs: hand points are explained by the hand instead of
   dragging the forearm and, with hanging arms, the trunk towards them; their share is the
@@ -71,9 +71,9 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from .. import skeleton as sk
 from . import kernels as K
 from . import model
-from . import skeleton as sk
 from .fk_kernel import TABLES
 from .model import Subject
 
@@ -464,7 +464,7 @@ def _check_frame(frame: object) -> FrameData:
 
 def _check_subject(subject: object) -> Subject:
     if not isinstance(subject, Subject):
-        raise ValueError(f"subject must be an engine.model.Subject; got {type(subject).__name__}")
+        raise ValueError(f"subject must be an engine.fitting.model.Subject; got {type(subject).__name__}")
     return subject
 
 

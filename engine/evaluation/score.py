@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import skeleton as sk
-from . import wire
-from .errors import InputError
+from .. import skeleton as sk
+from .. import wire
+from ..errors import InputError
 
 PCK_THRESHOLDS = (0.05, 0.10)      # metres: PCK@50 mm and @100 mm
 

@@ -16,7 +16,7 @@ Two filters, one ``strength`` knob in [0, 1] (0 = off):
 Both run on the parameter curves, never on joint positions, so the skeleton stays rigid.
 Angles are unwrapped before filtering (a yaw going 179 -> -179 is a 2 degree step, not a
 358 degree one) and wrapped back afterwards; every result is clipped to the joint limits
-(``engine.model.LO/HI``), so smoothing can never push a dof past its limit.
+(``engine.fitting.model.LO/HI``), so smoothing can never push a dof past its limit.
 
 Runs of consecutive frame numbers are filtered separately: a skipped frame (a gap) is not
 bridged, because what happened inside the gap is unknown.
@@ -39,9 +39,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import model, wire
-from . import skeleton as sk
-from .errors import EngineError, InputError
+from .. import skeleton as sk
+from .. import wire
+from ..errors import EngineError, InputError
+from . import model
 
 METHODS = ("savgol", "one_euro")
 SG_ORDER = 2

@@ -20,8 +20,8 @@ output, so one line cut from an OUT.jsonl works too (a file with several records
 hold exactly one ``frame`` record).
 
 Under ``mpiexec -n P`` the same command splits the swarm over P ranks (rank 0 reads and
-writes; see ``engine.comm``); ``--chunks K`` instead fits K stretches of the sequence in
-parallel (``engine.chunks``).  ``--threads N`` sets numba's threads per process.
+writes; see ``engine.fitting.comm``); ``--chunks K`` instead fits K stretches of the sequence in
+parallel (``engine.fitting.chunks``).  ``--threads N`` sets numba's threads per process.
 
 Records (engine.wire): a ``header`` (dofs, limits, joints, limbs, the lengths and radii
 used, every setting), one ``frame`` per fitted frame, flushed as it is done (``mode``
@@ -53,13 +53,14 @@ from typing import IO
 
 import numpy as np
 
-from . import __version__, model, wire
-from . import skeleton as sk
-from .comm import SerialComm, get_comm
-from .errors import EngineError, InputError
-from .hierarchy import StopRule
-from .swarm import PSOParams
-from .tracker import FitSettings, FrameFit, Tracker
+from .. import __version__, wire
+from .. import skeleton as sk
+from ..errors import EngineError, InputError
+from ..fitting import model
+from ..fitting.comm import SerialComm, get_comm
+from ..fitting.hierarchy import StopRule
+from ..fitting.swarm import PSOParams
+from ..fitting.tracker import FitSettings, FrameFit, Tracker
 
 PROG = "python -m engine fit"
 FAULT_ENV = "HPSO_FAULT"  # test hook: "RANK:INDEX[:KIND]" at that frame index on that rank:
@@ -201,7 +202,7 @@ def _positive(name: str, value: int | float | None, lo: float = 1) -> None:
 
 def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
     """FitSettings for the options (validated; UsageError on a bad value) and the cost's
-    keyword arguments (engine.cost, which compiles kernels, is imported only once the
+    keyword arguments (engine.fitting.cost, which compiles kernels, is imported only once the
     inputs have been checked, so a mistyped path fails in a fraction of a second)."""
     _positive("--particles", args.particles, 2)
     _positive("--starts", args.starts, 1)
@@ -385,17 +386,17 @@ def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
                          f"got --particles {settings.particles}")
     subject = model.Subject.load(args.subject) if args.subject else model.Subject()
     init = load_init(args.init) if args.init else None
-    from . import io
+    from .. import io
 
     seq = io.open_sequence(args.input, scale=args.scale)
     todo = select(seq, frames, seq.source)
     if not args.subject and not args.no_calibrate:
         subject = calibrated_subject(args, seq, todo, comm)
-    from .cost import CostSettings
+    from ..fitting.cost import CostSettings
 
     settings = dataclasses.replace(settings, cost=CostSettings(**cost_kw))
     if args.chunks > 1:
-        from . import chunks
+        from ..fitting import chunks
 
         return chunks.run(args, comm, seq, todo, subject, settings, init, out_holder)
     out = _open_output(args, comm, out_holder)
@@ -423,8 +424,8 @@ def run(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
 
 def calibrated_subject(args, seq, todo: list[int], comm) -> model.Subject:
     """Without --subject: the subject estimated from the first seconds of the selected
-    frames (``engine.calibrate``), on rank 0 and shared; ``--no-calibrate`` skips it."""
-    from . import calibrate
+    frames (``engine.calibration.calibrate``), on rank 0 and shared; ``--no-calibrate`` skips it."""
+    from ..calibration import calibrate
 
     data = None
     if comm.rank == 0:

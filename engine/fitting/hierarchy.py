@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import skeleton as sk
+from .. import skeleton as sk
 
 
 @dataclass(frozen=True)

@@ -76,7 +76,7 @@ from pathlib import Path
 import numpy as np
 import plyfile
 
-from .errors import InputError
+from ..errors import InputError
 
 CLOUD_EXTS = (".ply", ".pcd", ".xyz", ".npy")
 SIDECAR = "sequence.json"

@@ -12,7 +12,7 @@ output only.  Steps:
 3. its Figure 6: hierarchical against flat, best cost against iteration on the first
    (bootstrap) frame with the phase changes marked.  The JSONL frame records carry only
    per-phase totals, so the per-iteration curve is recorded in-process through the
-   tracker's API (``engine.tracker.Tracker`` with a recording ``PhaseMonitor``), on the
+   tracker's API (``engine.fitting.tracker.Tracker`` with a recording ``PhaseMonitor``), on the
    same cloud and settings; the JSONL totals of the subprocess fits are tabulated beside;
 4. accuracy against particles (from 2) and against the noise level (all faults scaled).
 
@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import skeleton as sk
-from .errors import InputError
+from .. import skeleton as sk
+from ..errors import InputError
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CONDITIONS = (("clean", 1), ("noisy", 1), ("clean", 2), ("noisy", 2))
 PARTICLES = (25, 50, 100, 200)
 NOISE_LEVELS = (0.0, 0.5, 1.0, 2.0, 4.0)
@@ -62,7 +62,7 @@ class Runner:
         self.reused = 0
 
     def _synth(self, bvh: Path, where: Path, faults, sensors: int) -> None:
-        from .evaluate import synth_bvh
+        from ..cli.evaluate import synth_bvh
 
         synth_bvh(bvh, where, frames=self.args.frames, stride=self.args.stride,
                   sensors=sensors, faults=faults, seed=self.args.seed,
@@ -169,8 +169,8 @@ def _fit_settings(where: Path, particles: int, seed: int, flat: bool, extra: lis
     """The FitSettings the fit CLI would use for these options (its own parser)."""
     import dataclasses
 
-    from . import cli
-    from .cost import CostSettings
+    from ..cli import fit as cli
+    from ..fitting.cost import CostSettings
 
     argv = [str(where / "cloud.npz"), "--output", str(where / "unused.jsonl"),
             "--particles", str(particles), "--seed", str(seed)] + (["--flat"] if flat else [])
@@ -181,7 +181,8 @@ def _fit_settings(where: Path, particles: int, seed: int, flat: bool, extra: lis
 def _iteration_curves(where: Path, particles: int, seed: int, flat: bool,
                       extra: list[str] = ()) -> dict:
     """Best cost at every iteration of the first frame, via the tracker's API."""
-    from . import hierarchy, io, model, tracker
+    from .. import io
+    from ..fitting import hierarchy, model, tracker
 
     seq = io.open_sequence(where / "cloud.npz")
     frame = seq.read(0)

@@ -1,6 +1,6 @@
 """Forward kinematics for a whole swarm as a numba kernel (the cost kernels call it inline).
 
-The same chain as ``engine.model.bone_frames`` (which stays the readable reference and is
+The same chain as ``engine.fitting.model.bone_frames`` (which stays the readable reference and is
 what the tests compare against), written as scalar loops so it can run per particle
 inside the cost kernels' ``prange`` without allocating.  The model's table enters only as
 arrays (:data:`TABLES`), never as numba globals, so a change to ``engine.skeleton`` can

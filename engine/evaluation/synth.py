@@ -1,7 +1,7 @@
 """Render synthetic depth-sensor clouds of a posed body, with occlusion and sensor faults.
 
 Each sensor is a pinhole camera (defaults: 320x240, f = 285.7 px, the ITOP intrinsics).
-The body surface (``engine.body``) is sampled more densely than a pixel's footprint and
+The body surface (``engine.evaluation.body``) is sampled more densely than a pixel's footprint and
 z-buffered: each pixel keeps its nearest sample, so anything behind an arm is hidden.
 The visible samples are the clean cloud -- they lie exactly on the body surface.
 

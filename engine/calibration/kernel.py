@@ -1,4 +1,4 @@
-"""Numba kernel of the calibration's data term (``engine.calibrate.JointProblem``).
+"""Numba kernel of the calibration's data term (``engine.calibration.calibrate.JointProblem``).
 
 Every residual evaluation of the joint fit measures each point of each chosen frame
 against every limb (K frames x N points x 11 segments), and the Levenberg-Marquardt
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .kernels import JIT
+from ..fitting.kernels import JIT
 
 
 def data_distances(

@@ -1,6 +1,6 @@
-"""Private numba kernels of the cost (callers: ``engine.cost``, ``engine.fk_kernel``).
+"""Private numba kernels of the cost (callers: ``engine.fitting.cost``, ``engine.fitting.fk_kernel``).
 
-Kernels see only arrays; the public wrappers in ``engine.cost`` validate shapes, dtypes
+Kernels see only arrays; the public wrappers in ``engine.fitting.cost`` validate shapes, dtypes
 and contiguity first.  Each kernel has a plain-numpy twin in ``tests/naive.py``.
 
 Layout and precision: cloud points are three contiguous float32 arrays (x, y, z), limbs

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import model, wire
+from .. import wire
+from . import model
 from .comm import SerialComm
 from .tracker import FitSettings, Tracker
 
@@ -61,7 +62,7 @@ def plan(todo: list[int], k: int, overlap: int = OVERLAP) -> list[Job]:
 def fit_job(seq, job: Job, subject: model.Subject, settings: FitSettings,
             init: np.ndarray | None) -> list[dict]:
     """The records of one stretch, fitted with the whole swarm in this process."""
-    from .cli import iter_records
+    from ..cli.fit import iter_records
 
     tracker = Tracker(subject, settings, comm=SerialComm(), viewpoints=seq.viewpoints)
     if init is not None and job.number == 0:
@@ -77,7 +78,7 @@ def _worker(payload: tuple) -> list[dict]:
         import numba
 
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-    from . import io
+    from .. import io
 
     seq = io.open_sequence(path, scale=scale)
     subject = model.Subject.from_mapping(subject_json)
@@ -86,7 +87,7 @@ def _worker(payload: tuple) -> list[dict]:
 
 def run(args, comm, seq, todo, subject, settings, init, out_holder) -> int:
     """``fit --chunks K``: see the module docstring."""
-    from .cli import Progress, _open_output, header_record, progress_text
+    from ..cli.fit import Progress, _open_output, header_record, progress_text
 
     jobs = plan(todo, args.chunks)
     out = _open_output(args, comm, out_holder)

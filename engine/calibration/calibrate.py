@@ -10,7 +10,7 @@ work; this is ours.  Method:
 1. Candidates: up to ``candidates`` frames evenly spread over the stretch (default: the
    first ``seconds`` of the recording, or ``--frames A:B``), posed with the default
    proportions at the global scale that fits the first frame best (a few scales are
-   tried): the ordinary fitter (``engine.tracker``, its defaults) tracks every frame of
+   tried): the ordinary fitter (``engine.fitting.tracker``, its defaults) tracks every frame of
    the stretch, and each candidate is also fitted from scratch; the cheaper pose is kept.
 2. Frame choice: ``count`` frames by farthest-point selection on the fitted poses (trunk
    lean, neck and arm angles), so that varied poses -- a bent elbow, a raised arm -- are
@@ -25,7 +25,7 @@ work; this is ours.  Method:
      below the skull base, ``round_lo``/``round_hi``), through a Cauchy robust function
      (so outliers and parts the model lacks do not drag the fit);
    - model -> data: fixed samples on each limb's side that face a sensor, looked up in
-     that frame's depth buffer (``engine.cost.prepare_frame``): a sample in front of the
+     that frame's depth buffer (``engine.fitting.cost.prepare_frame``): a sample in front of the
      data pays the gap (free space), one on an empty pixel pays its distance to the
      nearest point, one behind the data pays nothing (occluded).  Without this term a
      limb with no child (head, forearm) could grow into empty space for free;
@@ -66,9 +66,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import model
-from . import skeleton as sk
-from .errors import EngineError, InputError
+from .. import skeleton as sk
+from ..errors import EngineError, InputError
+from ..fitting import model
 
 PROG = "python -m engine calibrate"
 L = model.N_LIMB
@@ -232,7 +232,7 @@ class _Frame:
     number: int
     index: int
     points: np.ndarray        # (N,3) float32 as read
-    fd: object                # engine.cost.FrameData
+    fd: object                # engine.fitting.cost.FrameData
     tree: cKDTree             # of fd's prepared points
     sub: np.ndarray           # (n, 3) float64 points used by the data residual
 
@@ -241,7 +241,7 @@ def stretch(seq, frames: tuple[int | None, int | None] | None, seconds: float) -
     """Positions of the frames to calibrate from: ``frames`` (numbers, B exclusive) or the
     first ``seconds`` of the sequence (90 frames if its rate is unknown)."""
     if frames is not None:
-        from .cli import select  # the fit's own --frames rule: numbers, B exclusive
+        from ..cli.fit import select  # the fit's own --frames rule: numbers, B exclusive
 
         return select(seq, frames, seq.source)
     nums = np.asarray(seq.frames)
@@ -307,7 +307,7 @@ class JointProblem:
         segs = SEGMENTS[:self.n_seg]
         self.round_lo = np.array([n in s.round_lo for n in segs])
         self.round_hi = np.array([n in s.round_hi for n in segs])
-        from .calib_kernel import data_distances  # numba: loaded with the first problem
+        from .kernel import data_distances  # numba: loaded with the first problem
 
         self._distances = data_distances
         self.fixed[[HAND_LEN, HAND_RAD]] = not s.hands
@@ -386,7 +386,7 @@ class JointProblem:
         byebye clouds: collar +20 mm, upper arm -35, neck -15).  A soft minimum over limbs
         (temperature ``softmin`` metres): the hard minimum's kinks where the nearest limb
         changes would defeat the Gauss-Newton model.  The numba kernel is
-        ``engine.calib_kernel``; its numpy reference ``tests/naive.py``.
+        ``engine.calibration.kernel``; its numpy reference ``tests/naive.py``.
         """
         return self._distances(self.px, self.py, self.pz, rot[:, :, :, 1], head, lengths,
                                radii, self.round_lo, self.round_hi, self.s.softmin)
@@ -653,7 +653,7 @@ def _read_usable(seq, i: int, s: CalibrationSettings, report: Callable[[str], No
 
 def _load_frames(seq, positions: list[int], s: CalibrationSettings, viewpoints,
                  report: Callable[[str], None]) -> list[_Frame]:
-    from . import cost
+    from ..fitting import cost
 
     out = []
     for i in positions:
@@ -670,7 +670,7 @@ def _load_frames(seq, positions: list[int], s: CalibrationSettings, viewpoints,
 
 
 def _tracker(subject: model.Subject, s: CalibrationSettings, viewpoints, seed_offset: int = 0):
-    from .tracker import FitSettings, Tracker
+    from ..fitting.tracker import FitSettings, Tracker
 
     # Hierarchical tracking (not the fitter's flat default): calibration is offline, and
     # with flat tracking the clean-cloud length test missed by 15 mm (neck) instead of < 8.
@@ -683,7 +683,7 @@ def _track_stretch(sequence, positions: list[int], cand: list[_Frame], scale: fl
     """The fitter's ordinary tracking (its defaults) over every frame from the first
     candidate to the last: consecutive frames keep a fast arm in its basin.  Returns
     {position: FrameFit} of the candidates."""
-    from .tracker import FitSettings, Tracker
+    from ..fitting.tracker import FitSettings, Tracker
 
     known = {c.index: c.points for c in cand}  # read already
     span = [i for i in positions if cand[0].index <= i <= cand[-1].index]
@@ -726,7 +726,7 @@ def calibrate(
         viewpoints = np.asarray(sequence.viewpoints, dtype=np.float64)
     if viewpoints is not None:
         viewpoints = np.atleast_2d(np.asarray(viewpoints, dtype=np.float64))
-    from . import cost
+    from ..fitting import cost
 
     positions = stretch(sequence, frames, s.seconds)
     cand = _load_frames(sequence, _spread_pick(positions, s.candidates), s, viewpoints, report)
@@ -1007,8 +1007,8 @@ def _set_threads(n: int | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .cli import UsageError as FitUsage
-    from .cli import parse_frames, parse_viewpoint
+    from ..cli.fit import UsageError as FitUsage
+    from ..cli.fit import parse_frames, parse_viewpoint
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -1018,7 +1018,7 @@ def main(argv: list[str] | None = None) -> int:
             return int(exc.code or 0)
         s = settings_from(args)
         if args.parent_watch:
-            from .cli import _watch_parent
+            from ..cli.fit import _watch_parent
 
             _watch_parent()
         try:
@@ -1029,7 +1029,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(str(exc).replace("python -m engine fit", PROG)) from None
         if not (math.isfinite(args.scale) and args.scale > 0):
             raise UsageError(f"{PROG}: --scale must be > 0; got {args.scale}")
-        from . import io
+        from .. import io
 
         seq = io.open_sequence(args.input, scale=args.scale)
 
@@ -1049,7 +1049,7 @@ def main(argv: list[str] | None = None) -> int:
         print("error: " + " ".join(str(exc).split()), file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        from .cli import _PARENT_GONE
+        from ..cli.fit import _PARENT_GONE
 
         print("interrupted (stdin closed; --parent-watch)" if _PARENT_GONE.is_set()
               else "interrupted", file=sys.stderr)

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import skeleton as sk
-from .errors import EngineError, InputError
+from .. import skeleton as sk
+from ..errors import EngineError, InputError
 
 CLEARANCE = 1.0   # metres between the sensor and the subject's nearest approach
 
@@ -46,7 +46,9 @@ def synth_bvh(bvh_path: str | Path, out: str | Path, *, frames: str | None = Non
               points: int = 1000, legs: bool = False, units: str | None = None,
               distance: float = 2.0) -> dict:
     """Make ``out``/{cloud.npz, subject.json, truth.npz} from one BVH file."""
-    from . import body, bvh, io, roles, synth
+    from .. import io
+    from ..evaluation import body, roles, synth
+    from ..io import bvh
 
     motion = bvh.load(bvh_path)
     rmap = roles.map_roles(motion, units)
@@ -105,7 +107,7 @@ def save_truth(path: str | Path, posed, source: str, extra: dict | None = None) 
 
 
 def _faults_from(args) -> object:
-    from .synth import Faults
+    from ..evaluation.synth import Faults
 
     f = Faults() if args.noise else Faults.clean()
     upd = {k: getattr(args, k) for k in ("depth", "dropout", "holes", "hole_radius",
@@ -173,7 +175,7 @@ def _add_score(sub) -> None:
 
 
 def _cmd_score(args) -> int:
-    from . import score
+    from ..evaluation import score
 
     summ = score.run(args.fit, args.truth, args.out)
     print(score.table(summ))
@@ -200,7 +202,8 @@ def _add_depth(sub) -> None:
 
 
 def _cmd_depth(args) -> int:
-    from . import depth, io
+    from .. import io
+    from ..io import depth
 
     box = None
     if args.box:
@@ -260,7 +263,7 @@ def _add_report(sub) -> None:
 
 
 def _cmd_report(args) -> int:
-    from . import report
+    from ..evaluation import report
 
     return report.main(args)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import skeleton as sk
-from .errors import InputError
+from .. import skeleton as sk
+from ..errors import InputError
 
 N_DOF = sk.N_DOF
 N_LIMB = len(sk.LIMBS)

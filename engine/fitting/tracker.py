@@ -2,7 +2,7 @@
 
 Per frame (DESIGN.md, "Tracking loop"):
 
-1. ``prepare_frame`` (engine.cost) turns the points into the kernels' arrays; a frame with
+1. ``prepare_frame`` (engine.fitting.cost) turns the points into the kernels' arrays; a frame with
    fewer than ``min_points`` points is a skip (the track carries over it).
 2. Bootstrap (first frame, or when the track is lost): the root translation's limits are
    narrowed to the cloud's bounding box (plus a margin), the yaw is given a
@@ -13,7 +13,7 @@ Per frame (DESIGN.md, "Tracking loop"):
    prediction, a ``warm_fraction`` of the swarm is spread tightly around the last best and
    the rest explores with a wider spread; the previous frame's personal bests are
    re-evaluated on the new frame and kept where they still beat the new positions.
-4. The phases in order (``engine.hierarchy``), each ending on the error-derivative test or
+4. The phases in order (``engine.fitting.hierarchy``), each ending on the error-derivative test or
    its cap.  Inactive dofs keep the canonical pose (bootstrap) or the last estimate.
 5. Optional compass local search on the best (the paper's memetic suggestion).
 6. Lost-limb detection: a limb whose cost is far above its recent median has its dofs
@@ -23,7 +23,7 @@ Per frame (DESIGN.md, "Tracking loop"):
 
 Everything that decides the control flow (global bests, phase ends, lost flags) is the
 same number on every MPI rank, so the ranks walk the same path; particle randomness is
-keyed to global particle indices (``engine.swarm.ParticleStreams``).
+keyed to global particle indices (``engine.fitting.swarm.ParticleStreams``).
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from types import ModuleType
 
 import numpy as np
 
+from .. import skeleton as sk
 from . import model
-from . import skeleton as sk
 from .comm import SerialComm, split
 from .hierarchy import Phase, PhaseMonitor, StopRule, phases
 from .swarm import Bounds, ParticleStreams, PSOParams, SwarmState, ring_best, update, update_bests
@@ -120,7 +120,7 @@ class FitSettings:
     root_margin: float = 0.35
     yaw_window: float = 75.0
     viewpoint: tuple[float, float, float] | None = None
-    cost: object = None  # engine.cost.CostSettings; None = its defaults
+    cost: object = None  # engine.fitting.cost.CostSettings; None = its defaults
 
     def __post_init__(self) -> None:
         if self.particles < 2:
@@ -188,7 +188,7 @@ class Tracker:
         self.subject = subject
         self.s = settings
         self.comm = comm or SerialComm()
-        self.cost = cost or importlib.import_module("engine.cost")
+        self.cost = cost or importlib.import_module("engine.fitting.cost")
         self.cost_settings = settings.cost if settings.cost is not None \
             else self.cost.CostSettings()
         if settings.viewpoint is not None:
@@ -295,7 +295,7 @@ class Tracker:
 
     def _phase_cost(self, phase: Phase, bootstrap: bool) -> object:
         """Cost settings for a phase: from scratch, limbs still at their canonical pose
-        carry no model->data weight (engine.cost.phase_limb_weights), so an idle arm
+        carry no model->data weight (engine.fitting.cost.phase_limb_weights), so an idle arm
         hanging in free space does not bend the trunk; otherwise the full cost."""
         cs = self.cost_settings
         if (bootstrap and self.s.phase_weights and 1 <= phase.number <= sk.N_PHASES
@@ -321,7 +321,7 @@ class Tracker:
     def _yaw_prior(self) -> tuple[float | None, bool]:
         """(yaw facing the sensor, whether the sensor is known).
 
-        Without known sensors, the cost's virtual viewpoint (engine.cost: the side the
+        Without known sensors, the cost's virtual viewpoint (engine.fitting.cost: the side the
         one-sided surface bulges towards) gives a guess, which may be the wrong side."""
         known = self.viewpoints is not None and len(self.viewpoints) > 0
         views = self.viewpoints if known else getattr(self._fd, "sensors", None)
