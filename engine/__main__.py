@@ -82,8 +82,8 @@ def _abort_mpi_peers(code: int) -> None:
 COMMANDS = {
     "fit": ("engine.cli.fit", "fit the model to a point-cloud sequence, writing JSON Lines"),
     "evaluate": ("engine.cli.evaluate", "synthesise clouds from BVH, score fits, write reports"),
-    "calibrate": ("engine.calibration.calibrate", "estimate limb lengths and radii from a recording"),
-    "smooth": ("engine.fitting.smooth", "smooth a fitted JSON Lines run within the joint limits"),
+    "calibrate": ("engine.cli.calibrate", "estimate limb lengths and radii from a recording"),
+    "smooth": ("engine.cli.smooth", "smooth a fitted JSON Lines run within the joint limits"),
 }
 
 

@@ -20,16 +20,16 @@ from __future__ import annotations
 
 
 def _classes() -> tuple:
-    from . import (
-        calibrate_op,
+    from .ui import armature_ops as ops_armature
+    from .ui import calibrate_ops as calibrate_op
+    from .ui import cloud_ops as ops_cloud
+    from .ui import (
         export_ops,
-        ops_armature,
-        ops_cloud,
-        ops_fit,
         panel,
         preferences,
         properties,
     )
+    from .ui import fit_ops as ops_fit
 
     return (
         preferences.HPSO_AddonPreferences,
@@ -58,7 +58,9 @@ classes: tuple = ()
 def register() -> None:
     import bpy
 
-    from . import cloud_import, ops_armature, ops_cloud
+    from .blender import cloud as cloud_import
+    from .ui import armature_ops as ops_armature
+    from .ui import cloud_ops as ops_cloud
 
     global classes
     classes = _classes()
@@ -73,7 +75,11 @@ def register() -> None:
 def unregister() -> None:
     import bpy
 
-    from . import calibrate_op, cloud_import, ops_armature, ops_cloud, ops_fit
+    from .blender import cloud as cloud_import
+    from .ui import armature_ops as ops_armature
+    from .ui import calibrate_ops as calibrate_op
+    from .ui import cloud_ops as ops_cloud
+    from .ui import fit_ops as ops_fit
 
     session = ops_fit.ACTIVE.get("session")
     if session is not None:

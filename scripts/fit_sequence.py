@@ -148,7 +148,9 @@ def run(args: argparse.Namespace) -> None:
         raise Failure("the bpy module is not available: run inside Blender "
                       "(blender --background --python ...) or pip install bpy") from None
     from engine.fitting import smooth
-    from hpso_addon import armature, cleanup, cloud_import, cloud_io, export, fit, retarget
+    from hpso_addon.blender import armature, cleanup, export, fit, retarget
+    from hpso_addon.blender import cloud as cloud_import
+    from hpso_addon.core import cloud as cloud_io
 
     bone_map = retarget.load_map(args.map) if args.map else None
     subject = _load_subject(args.subject)
@@ -225,9 +227,9 @@ def _quiet(level: set, message: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(script_argv() if argv is None else argv)
     try:
-        from hpso_addon.cleanup import CleanupError
-        from hpso_addon.export import ExportError
-        from hpso_addon.retarget import RetargetError
+        from hpso_addon.blender.cleanup import CleanupError
+        from hpso_addon.blender.export import ExportError
+        from hpso_addon.blender.retarget import RetargetError
     except ImportError:  # no bpy: run() says so in one line
         CleanupError = ExportError = RetargetError = Failure  # noqa: N806
     try:

@@ -158,9 +158,15 @@ def main() -> None:
     pkg_name = "bl_ext.user_default.hpso_mocap"
     enabled = pkg_name in ctx.preferences.addons
     step("install", install_result=sorted(res), enabled=enabled)
-    pkg = sys.modules[pkg_name + ".hpso_addon"]
-    for mod in ("armature", "keying", "rig", "fit", "cloud_import", "ops_fit", "engine_link"):
-        __import__(f"{pkg_name}.hpso_addon.{mod}")
+    import importlib
+    import types
+
+    pkg = types.SimpleNamespace(**{  # the add-on's modules by the short names used below
+        short: importlib.import_module(f"{pkg_name}.hpso_addon.{path}")
+        for short, path in (("armature", "blender.armature"), ("keying", "blender.keying"),
+                            ("rig", "core.rig"), ("fit", "blender.fit"),
+                            ("cloud_import", "blender.cloud"), ("ops_fit", "ui.fit_ops"),
+                            ("engine_link", "core.engine_link"))})
     RESULT["engine_root"] = str(pkg.engine_link.ENGINE_ROOT)
     RESULT["prefs_found"] = ctx.preferences.addons[pkg_name].preferences is not None
     RESULT["panel_before"] = draw_panels(ctx)
@@ -380,7 +386,7 @@ def main() -> None:
         op_report = None
     except RuntimeError as exc:  # bpy.ops raises what the operator reported as ERROR
         op_result, op_report = {"CANCELLED"}, str(exc)
-    prefs_problem = sys.modules[pkg_name + ".hpso_addon.preferences"].engine_check(str(fake))
+    prefs_problem = sys.modules[pkg_name + ".hpso_addon.ui.preferences"].engine_check(str(fake))
     prefs.python_path = ""
     step("failure", fail_message=fail_message, nonumba_message=nonumba_message,
          nonumba_op_result=sorted(op_result), nonumba_op_report=op_report,

@@ -35,7 +35,8 @@ import blender_driver  # noqa: E402  (its panel recorder)
 
 import hpso_addon  # noqa: E402
 from engine import wire  # noqa: E402
-from hpso_addon import armature, keying, ops_fit  # noqa: E402
+from hpso_addon.blender import armature, keying  # noqa: E402
+from hpso_addon.ui import fit_ops as ops_fit  # noqa: E402
 
 RESULT: dict = {"steps": []}
 DEADLINE = time.monotonic() + 240

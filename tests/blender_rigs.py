@@ -53,7 +53,7 @@ def motion(n: int = 12, seed: int = 3) -> np.ndarray:
 
 
 def hpso_rig(context, params: np.ndarray, subject: dict | None = None, start: int = 1):
-    from hpso_addon import armature, keying
+    from hpso_addon.blender import armature, keying
 
     arm = armature.build_armature(context, subject)
     for i, p in enumerate(params):

@@ -18,8 +18,9 @@ import pytest
 from engine import skeleton as sk
 from engine import wire
 from engine.fitting import model
-from hpso_addon import client, cloud_io, rig
-from hpso_addon.engine_link import ENGINE_ROOT
+from hpso_addon.core import client, rig
+from hpso_addon.core import cloud as cloud_io
+from hpso_addon.core.engine_link import ENGINE_ROOT
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,7 +60,7 @@ def test_engine_env_puts_this_engine_first():
 
 def test_bpy_free_modules_import_without_bpy():
     code = ("import sys; sys.modules['bpy'] = None; sys.modules['mathutils'] = None; "
-            "import hpso_addon, hpso_addon.client, hpso_addon.cloud_io, hpso_addon.rig; "
+            "import hpso_addon, hpso_addon.core.client, hpso_addon.core.cloud, hpso_addon.core.rig; "
             "assert 'numba' not in sys.modules, 'numba leaked into the add-on'")
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
 
@@ -469,7 +470,7 @@ def test_without_plyfile_npz_still_reads_and_ply_says_how_to_fix(tmp_path):
                 if name == "plyfile":
                     raise ModuleNotFoundError("No module named 'plyfile'", name="plyfile")
         sys.meta_path.insert(0, NoPly())
-        from hpso_addon import cloud_io
+        from hpso_addon.core import cloud as cloud_io
         seq = cloud_io.open_sequence({str(tmp_path / "s.npz")!r})
         assert type(seq).__name__ == "NpzSequence" and cloud_io.engine_io() is None
         assert seq.read(0).shape == (5, 3)

@@ -1,5 +1,5 @@
 """Calibrate Subject in Blender (the bpy module): the engine command it runs, and the rig
-rebuilt with new lengths keeping its keys (hpso_addon.calibrate_op)."""
+rebuilt with new lengths keeping its keys (hpso_addon.ui.calibrate_ops)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,9 @@ import json, sys
 sys.path.insert(0, sys.argv[1])
 import bpy
 import hpso_addon
-from hpso_addon import armature, calibrate_op, rig
+from hpso_addon.blender import armature
+from hpso_addon.ui import calibrate_ops as calibrate_op
+from hpso_addon.core import rig
 hpso_addon.register()
 assert hasattr(bpy.ops.hpso, "calibrate_subject")
 ctx = bpy.context

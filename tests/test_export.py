@@ -64,7 +64,7 @@ def _bvh_joints(path, scale: float, y_up: bool = True) -> np.ndarray:
 
 @pytest.mark.parametrize("scale, factor", [("m", 1.0), ("cm", 100.0)])
 def test_bvh_round_trip(tmp_path, scale, factor):
-    from hpso_addon import export
+    from hpso_addon.blender import export
 
     ctx, arm = _scene_with_rig()
     path = export.export_bvh(ctx, arm, tmp_path / "take.bvh", scale=scale)
@@ -92,7 +92,7 @@ def test_bvh_agrees_with_the_bvh_package(tmp_path):
     """A second, unrelated reader (PyPI ``bvh``) sees the same channels and frames."""
     import bvh as bvh_pkg
 
-    from hpso_addon import export
+    from hpso_addon.blender import export
 
     ctx, arm = _scene_with_rig()
     path = export.export_bvh(ctx, arm, tmp_path / "take.bvh")
@@ -108,7 +108,7 @@ def test_bvh_agrees_with_the_bvh_package(tmp_path):
 
 
 def test_bvh_placed_object_and_z_up(tmp_path):
-    from hpso_addon import export
+    from hpso_addon.blender import export
 
     placement = Matrix.Translation((0.4, -1.0, 0.2)) @ Matrix.Rotation(math.radians(30), 4, "Z")
     ctx, arm = _scene_with_rig(placement)
@@ -145,7 +145,7 @@ def _fcurves(obj):
 
 @pytest.mark.parametrize("preset", ["unity", "unreal", "blender"])
 def test_fbx_round_trip(tmp_path, preset):
-    from hpso_addon import export
+    from hpso_addon.blender import export
 
     ctx, arm = _scene_with_rig()
     # a control bone that does not deform, and a second action: neither may be exported
@@ -198,7 +198,7 @@ def test_fbx_round_trip(tmp_path, preset):
 
 
 def test_export_errors(tmp_path):
-    from hpso_addon import export
+    from hpso_addon.blender import export
 
     ctx, arm = _scene_with_rig()
     empty = bpy.data.objects.new("Empty", None)
@@ -233,7 +233,7 @@ def addon():
 
 def test_operators_export_retarget_smooth(addon, tmp_path):
     from engine.fitting import smooth
-    from hpso_addon import keying
+    from hpso_addon.blender import keying
 
     ctx = bpy.context
     ctx.scene.render.fps = FPS
@@ -273,7 +273,7 @@ def test_operators_export_retarget_smooth(addon, tmp_path):
 def test_bvh_of_a_retargeted_character(tmp_path):
     """The script's default with --retarget: the character (a cm rig under a turned, 0.01
     scaled object) exported as BVH holds its world joint positions, in metres."""
-    from hpso_addon import export, retarget
+    from hpso_addon.blender import export, retarget
 
     ctx, arm = _scene_with_rig()
     char = rigs.mixamo_rig(ctx)

@@ -349,7 +349,7 @@ def test_missing_or_broken_subject_file(tmp_path):
 def test_the_addon_client_names_a_rank_that_died_under_mpi(long_seq, tmp_path):
     """What the add-on shows when a rank vanishes: MPICH prints nothing, so the client
     explains the launcher's status; the frames before it arrive as records."""
-    from hpso_addon import client
+    from hpso_addon.core import client
 
     out = tmp_path / "client_mpi.jsonl"
     cmd = client.engine_command(sys.executable, long_seq, out,
@@ -372,7 +372,7 @@ def test_the_addon_client_names_a_rank_that_died_under_mpi(long_seq, tmp_path):
 def test_the_addon_client_shows_what_mpiexec_and_the_rank_said(long_seq, tmp_path, kind):
     """Rank 1 SIGKILLed: MPICH's banner (on the launcher's stdout) reaches the user's error
     line.  Rank 1 raising: its own one-line error, not MPICH's MPI_Abort echo after it."""
-    from hpso_addon import client
+    from hpso_addon.core import client
 
     out = tmp_path / f"client_mpi_{kind}.jsonl"
     cmd = client.engine_command(sys.executable, long_seq, out,
@@ -397,7 +397,7 @@ def test_the_addon_client_shows_what_mpiexec_and_the_rank_said(long_seq, tmp_pat
 
 def test_the_addon_client_does_not_mistake_a_progress_line_for_the_error(long_seq, tmp_path):
     """A serial engine vanishing after progress lines: the status, not the last progress."""
-    from hpso_addon import client
+    from hpso_addon.core import client
 
     out = tmp_path / "client.jsonl"
     opts = [a for a in FAST if a != "--quiet"]  # progress lines on stderr

@@ -52,7 +52,7 @@ def _angle(a, b) -> np.ndarray:
 
 
 def _build(kind):
-    from hpso_addon import retarget
+    from hpso_addon.blender import retarget
 
     ctx = rigs.fresh()
     src = rigs.hpso_rig(ctx, PARAMS)
@@ -118,7 +118,7 @@ def test_generated_rigify_fk_controls():
 
 def test_rest_pose_difference_is_corrected():
     """Without the rest alignment an A-pose target's arms would hang 35 degrees low."""
-    from hpso_addon import retarget
+    from hpso_addon.blender import retarget
 
     ctx = rigs.fresh()
     src = rigs.hpso_rig(ctx, PARAMS[:2])
@@ -132,7 +132,7 @@ def test_rest_pose_difference_is_corrected():
 
 
 def test_user_map_and_errors(tmp_path):
-    from hpso_addon import retarget
+    from hpso_addon.blender import retarget
 
     ctx = rigs.fresh()
     src = rigs.hpso_rig(ctx, PARAMS[:3])
@@ -165,7 +165,7 @@ def test_user_map_and_errors(tmp_path):
 
 
 def test_presets_parse_and_name_our_bones():
-    from hpso_addon import retarget
+    from hpso_addon.blender import retarget
 
     names = retarget.preset_names()
     assert {"rigify_metarig", "rigify", "mixamo"} <= set(names)
@@ -177,7 +177,7 @@ def test_presets_parse_and_name_our_bones():
 
 def test_mapped_root_turns_and_moves():
     """A user map whose root bone is also mapped: the hips take the trunk's turn and move."""
-    from hpso_addon import retarget
+    from hpso_addon.blender import retarget
 
     ctx = rigs.fresh()
     src = rigs.hpso_rig(ctx, PARAMS)

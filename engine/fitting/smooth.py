@@ -31,17 +31,15 @@ CLI: ``python -m engine smooth IN.jsonl --output OUT.jsonl --strength S
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from .. import skeleton as sk
 from .. import wire
-from ..errors import EngineError, InputError
+from ..errors import InputError
 from . import model
 
 METHODS = ("savgol", "one_euro")
@@ -332,32 +330,3 @@ def smooth_file(
         for rec in out:
             wire.write(fh, rec)
     return [r for r in out if r["type"] == "frame"]
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m engine smooth",
-        description="Smooth a fitted JSON Lines run (parameter curves, within joint limits).",
-    )
-    ap.add_argument("input", help="JSON Lines from `python -m engine fit`")
-    ap.add_argument("--output", required=True, help="smoothed JSON Lines to write")
-    ap.add_argument("--strength", type=float, default=0.5, help="0 (off) .. 1 (strongest)")
-    ap.add_argument("--method", choices=METHODS, default="savgol")
-    ap.add_argument("--curve", help="also write the per-frame error curve as CSV")
-    args = ap.parse_args(argv)
-    try:
-        _check_strength(args.strength)
-        frames = smooth_file(args.input, args.output, args.strength, method=args.method)
-        curve = error_curve(frames)
-        if args.curve:
-            write_curve(args.curve, curve)
-    except (EngineError, ValueError, OSError) as exc:
-        print(f"engine smooth: {exc}", file=sys.stderr)
-        return 1
-    bad = curve["frame"][curve["bad"]].tolist()
-    print(
-        f"smoothed {len(frames)} frames (strength {args.strength}, {args.method}); "
-        f"max shift {1000.0 * curve['shift'].max():.1f} mm; "
-        f"flagged frames: {bad if bad else 'none'}"
-    )
-    return 0

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import bpy
 
-from . import client
+from ..core import client
 
 ACTIVE: dict = {"proc": None}
 
@@ -43,7 +43,8 @@ def calibrate_command(python: str, input_path: str | Path, output_path: str | Pa
 
 def operator_command(context, output_path: str | Path) -> list[str]:
     """The command Calibrate Subject runs for the scene's imported sequence."""
-    from . import cloud_import, fit
+    from ..blender import cloud as cloud_import
+    from ..blender import fit
 
     s = context.scene.hpso
     return calibrate_command(fit.engine_python(context), cloud_import.resolved_path(s.cloud),
@@ -88,7 +89,8 @@ def rebuild_rig(obj: bpy.types.Object, subject: dict) -> None:
     them; pose bones, their channels, constraints and the action are untouched, so every
     keyed rotation (and the root's keyed location) means the same dof values as before.
     """
-    from . import armature, rig
+    from ..blender import armature
+    from ..core import rig
 
     specs = rig.bone_specs(subject)
     context = bpy.context
@@ -121,8 +123,8 @@ def rebuild_rig(obj: bpy.types.Object, subject: dict) -> None:
 def apply_result(context, path: str | Path) -> str:
     """Read the calibrated subject file, set it as the scene's subject, rebuild the rig
     (if there is one); returns a one-line summary.  ValueError on a bad file."""
-    from .armature import is_rig
-    from .ops_armature import read_subject
+    from ..blender.armature import is_rig
+    from .armature_ops import read_subject
 
     subject = read_subject(str(path))
     s = context.scene.hpso
@@ -146,7 +148,7 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
     _timer = None
 
     def invoke(self, context, event):
-        from . import cloud_import
+        from ..blender import cloud as cloud_import
 
         s = context.scene.hpso
         if ACTIVE["proc"] is not None:

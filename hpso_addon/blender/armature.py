@@ -13,7 +13,7 @@ import json
 import bpy
 from mathutils import Matrix
 
-from . import rig
+from ..core import rig
 
 SUBJECT_PROP = "hpso_subject"
 RIG_PROP = "hpso_rig"

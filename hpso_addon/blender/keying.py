@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import rig
+from ..core import rig
 from .armature import subject_of
 
 COST_PROP = "hpso_cost"

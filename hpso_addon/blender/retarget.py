@@ -42,7 +42,7 @@ from mathutils import Matrix, Quaternion, Vector
 
 Report = Callable[[set, str], None] | None
 
-PRESET_DIR = Path(__file__).resolve().parent / "presets"
+PRESET_DIR = Path(__file__).resolve().parents[1] / "presets"
 # Our bones whose lengths set the proportion ratio (upper arms and forearms).
 ARM_BONES = ("l_elbow", "l_wrist", "r_elbow", "r_wrist")
 ROOT_MODES = ("first_frame", "rest", "none")

@@ -20,7 +20,7 @@ RECORDS_PER_TICK = 50
 
 
 def _settings_options(context, frames=None, init=None):
-    from . import client
+    from ..core import client
     from .preferences import addon_preferences
 
     s = context.scene.hpso
@@ -49,8 +49,8 @@ def _sequence_end(context) -> int:
 def resume_from(context) -> int | None:
     """The frame a resumed fit starts at -- the one after the last keyed frame -- or None
     when nothing is keyed or no frame is left after it."""
-    from . import keying
-    from .armature import is_rig
+    from ..blender import keying
+    from ..blender.armature import is_rig
 
     s = context.scene.hpso
     if s.cloud is None or not is_rig(s.armature):
@@ -68,7 +68,7 @@ def _resume_hint(context) -> str:
 
 
 def _check_ready(op, context) -> bool:
-    from .armature import is_rig
+    from ..blender.armature import is_rig
 
     s = context.scene.hpso
     if ACTIVE["session"] is not None:
@@ -85,7 +85,7 @@ def _check_ready(op, context) -> bool:
 
 def _init_file(params, frame: int) -> str:
     """A warm-start pose file (``--init``) for the engine, in a fresh temporary folder."""
-    from . import fit
+    from ..blender import fit
 
     return str(fit.write_init_pose(
         Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, frame))
@@ -99,7 +99,8 @@ class _FitBase:
         return options, ranks
 
     def _session(self, context):
-        from . import cloud_import, fit
+        from ..blender import cloud as cloud_import
+        from ..blender import fit
 
         s = context.scene.hpso
         options, ranks = self._fit_args(context)
@@ -124,7 +125,7 @@ class _FitBase:
         return str(p.with_name(f"{p.stem}_{tag}{p.suffix or '.jsonl'}"))
 
     def _problem(self, context) -> str | None:
-        from . import fit
+        from ..blender import fit
         from .preferences import engine_check
 
         return engine_check(fit.engine_python(context))
@@ -256,7 +257,7 @@ class HPSO_OT_fit_current_frame(_FitBase, bpy.types.Operator):
         return self._output_beside(context, f"frame{context.scene.frame_current}")
 
     def _fit_args(self, context):
-        from . import keying
+        from ..blender import keying
 
         frame = context.scene.frame_current
         init = None
@@ -284,7 +285,7 @@ class HPSO_OT_resume_fit(_FitBase, bpy.types.Operator):
         return self._output_beside(context, f"from{self.start}")
 
     def _fit_args(self, context):
-        from . import keying
+        from ..blender import keying
 
         self.start = resume_from(context)
         if self.start is None:
@@ -322,7 +323,7 @@ class HPSO_OT_key_jsonl(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        from .armature import is_rig
+        from ..blender.armature import is_rig
 
         return is_rig(context.scene.hpso.armature)
 
@@ -331,8 +332,8 @@ class HPSO_OT_key_jsonl(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from . import fit
-        from .engine_link import wire
+        from ..blender import fit
+        from ..core.engine_link import wire
 
         try:
             frames = fit.key_jsonl(context.scene.hpso.armature, self.filepath)
@@ -350,7 +351,7 @@ class HPSO_OT_check_engine(bpy.types.Operator):
     bl_label = "Check Engine"
 
     def execute(self, context):
-        from . import fit
+        from ..blender import fit
         from .preferences import engine_check
 
         python = fit.engine_python(context)

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from ..core.engine_link import engine_module
 from . import keying
 from .armature import subject_of
-from .engine_link import engine_module
 
 SHIFT_PROP = "hpso_smooth_shift"
 Report = Callable[[set, str], None] | None

@@ -33,7 +33,8 @@ class HPSO_OT_import_cloud(bpy.types.Operator, ImportHelper):
                                 unit="LENGTH", description="Display radius of each point")
 
     def execute(self, context):
-        from . import cloud_import, cloud_io
+        from ..blender import cloud as cloud_import
+        from ..core import cloud as cloud_io
 
         path = Path(self.filepath)
         if path.suffix.lower() != ".npz" and path.is_file() and self.whole_folder:

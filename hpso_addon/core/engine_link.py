@@ -13,7 +13,7 @@ import importlib
 from pathlib import Path
 from types import ModuleType
 
-_ROOT_PACKAGE = __package__.rpartition(".")[0]
+_ROOT_PACKAGE = ".".join(__package__.split(".")[:-2])  # above hpso_addon.core
 ENGINE_PACKAGE = f"{_ROOT_PACKAGE}.engine" if _ROOT_PACKAGE else "engine"
 
 

@@ -37,7 +37,7 @@ class _RangeProps:
 
 def _run_export(op, context, worker: str) -> set[str]:
     """The export operators' shared execute: gather the options, call the worker lazily."""
-    from . import export
+    from ..blender import export
 
     kw = op.as_keywords(ignore=("filepath", "filter_glob", "check_existing", "use_range",
                                 "frame_start", "frame_end"))
@@ -98,7 +98,7 @@ _MAP_ITEMS: list = []  # Blender needs the dynamic enum's strings kept alive by 
 
 
 def _map_items(self, context):
-    from . import retarget
+    from ..blender import retarget
 
     items = [(name, name.replace("_", " ").title(), f"Shipped bone map {name}.json")
              for name in retarget.preset_names()]
@@ -128,7 +128,7 @@ class HPSO_OT_retarget(bpy.types.Operator):
         return src is not None and tgt is not None and tgt.type == "ARMATURE" and tgt != src
 
     def execute(self, context):
-        from . import retarget
+        from ..blender import retarget
 
         which = self.map_path if self.bone_map == "FILE" else self.bone_map
         try:
@@ -158,7 +158,7 @@ class HPSO_OT_smooth(bpy.types.Operator):
         return _hpso_rig(context) is not None
 
     def execute(self, context):
-        from . import cleanup
+        from ..blender import cleanup
 
         try:
             cleanup.smooth_rig(context, _hpso_rig(context), **self.as_keywords(),

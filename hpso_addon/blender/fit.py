@@ -20,7 +20,8 @@ from pathlib import Path
 
 import bpy
 
-from . import client, keying
+from ..core import client
+from . import keying
 from .armature import subject_of
 
 
@@ -44,7 +45,7 @@ def engine_mpiexec(context: bpy.types.Context | None = None) -> str:
 
 
 def _prefs(context):
-    from .preferences import addon_preferences
+    from ..ui.preferences import addon_preferences
 
     return addon_preferences(context or bpy.context)
 
@@ -263,7 +264,7 @@ def write_init_pose(path: str | os.PathLike, params: list[float], frame: int) ->
     Values read back from F-curves are float32: clip them into the limits the engine
     checks, so a key sitting on a limit is not refused for a rounding error.
     """
-    from .engine_link import skeleton
+    from ..core.engine_link import skeleton
 
     lo, hi = skeleton.limits()
     params = [min(max(float(v), a), b) for v, a, b in zip(params, lo, hi)]

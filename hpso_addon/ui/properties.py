@@ -23,7 +23,7 @@ def _is_rig(_self, obj) -> bool:
 
 
 def _limits_update(self, context):
-    from .armature import is_rig, set_limits_enabled
+    from ..blender.armature import is_rig, set_limits_enabled
 
     if is_rig(self.armature):
         set_limits_enabled(self.armature, self.enforce_limits)

@@ -34,7 +34,8 @@ class HPSO_OT_add_armature(bpy.types.Operator):
                                  description="Subject JSON; empty = the scene's subject setting")
 
     def execute(self, context):
-        from . import armature, rig
+        from ..blender import armature
+        from ..core import rig
 
         settings = context.scene.hpso
         path = self.subject_path or settings.subject_path

@@ -19,7 +19,7 @@ from pathlib import Path
 import bpy
 from bpy.app.handlers import persistent
 
-from . import cloud_io
+from ..core import cloud as cloud_io
 
 PATH_PROP = "hpso_cloud_path"
 SHOWN_PROP = "hpso_cloud_shown"

@@ -5,11 +5,11 @@ from __future__ import annotations
 import bpy
 from bpy.props import IntProperty, StringProperty
 
-from . import client
+from ..core import client
 
 # The extension's root package (e.g. "bl_ext.user_default.hpso_mocap"): Blender looks
 # preferences up by the name of the package it enabled.
-ADDON_ID = __package__.rpartition(".")[0] or __package__
+ADDON_ID = ".".join(__package__.split(".")[:-2]) or __package__.split(".")[0]  # above hpso_addon.ui
 
 
 def addon_preferences(context: bpy.types.Context | None = None):

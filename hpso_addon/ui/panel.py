@@ -40,7 +40,7 @@ class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
     bl_parent_id = "HPSO_PT_main"
 
     def draw(self, context):
-        from .armature import is_rig, subject_of
+        from ..blender.armature import is_rig, subject_of
 
         layout = self.layout
         s = context.scene.hpso
@@ -64,8 +64,9 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
     bl_parent_id = "HPSO_PT_main"
 
     def draw(self, context):
-        from . import keying, ops_fit
-        from .armature import is_rig
+        from ..blender import keying
+        from ..blender.armature import is_rig
+        from . import fit_ops as ops_fit
 
         layout = self.layout
         s = context.scene.hpso

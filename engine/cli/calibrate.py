@@ -1,0 +1,149 @@
+"""``python -m engine calibrate``: estimate the subject's limb lengths and radii from a recording.
+
+    python -m engine calibrate INPUT --output SUBJECT.json [--frames A:B]
+        [--viewpoint X,Y,Z] [--seed S] [--count K] [--particles N] [--rounds R]
+        [--scale F] [--threads N] [--quiet] [--parent-watch]
+
+The method is ``engine.calibration``; this module is its command line only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from ..calibration.calibrate import CalibrationResult, CalibrationSettings, calibrate
+from ..errors import EngineError, InputError
+
+PROG = "python -m engine calibrate"
+
+class UsageError(EngineError):
+    """A bad option value (exit code 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise UsageError(f"{PROG}: {message} (see --help)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = CalibrationSettings()
+    p = _Parser(prog=PROG, description="Estimate the subject's nine limb lengths and radii "
+                "from a stretch of the recording, with uncertainties, and write a subject "
+                "file for 'fit --subject'.")
+    p.add_argument("input", metavar="INPUT", help="sequence .npz, folder of clouds, or one cloud")
+    p.add_argument("--output", "-o", required=True, metavar="SUBJECT.json",
+                   help="subject file to write ('-' for stdout)")
+    p.add_argument("--frames", metavar="A:B",
+                   help=f"frame numbers A (incl.) to B (excl.); default the first {d.seconds:g} s")
+    p.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position (metres)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--count", type=int, default=d.count,
+                   help=f"frames in the joint fit (default {d.count})")
+    p.add_argument("--candidates", type=int, default=d.candidates,
+                   help=f"frames tracked to choose them from (default {d.candidates})")
+    p.add_argument("--particles", type=int, default=d.particles,
+                   help=f"swarm size of the pose fits (default {d.particles})")
+    p.add_argument("--rounds", type=int, default=d.rounds,
+                   help=f"pose re-fit + joint fit rounds (default {d.rounds})")
+    p.add_argument("--scale", type=float, default=1.0, help="coordinate scale (0.001 for mm)")
+    p.add_argument("--threads", type=int, help="numba threads (default: all)")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress, only the table")
+    p.add_argument("--parent-watch", action="store_true",
+                   help="end when stdin closes (the program that started us has gone), "
+                   "as 'fit --parent-watch' does")
+    return p
+
+
+def settings_from(args: argparse.Namespace) -> CalibrationSettings:
+    for name, lo in (("count", 1), ("candidates", 1), ("particles", 2), ("rounds", 0)):
+        v = getattr(args, name)
+        if v < lo:
+            raise UsageError(f"{PROG}: --{name} must be >= {lo}; got {v}")
+    if args.seed < 0:
+        raise UsageError(f"{PROG}: --seed must be >= 0; got {args.seed}")
+    return CalibrationSettings(count=args.count, candidates=max(args.candidates, args.count),
+                               particles=args.particles, rounds=args.rounds, seed=args.seed)
+
+
+def write_subject(result: CalibrationResult, output: str) -> None:
+    text = json.dumps(result.to_json(), indent=2) + "\n"
+    if output == "-":
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return
+    try:
+        Path(output).write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise InputError(output, f"cannot write: {exc.strerror or exc}") from None
+
+
+def _set_threads(n: int | None) -> None:
+    if n is None:
+        return
+    import numba
+
+    top = numba.config.NUMBA_NUM_THREADS
+    if not 1 <= n <= top:
+        raise UsageError(f"{PROG}: --threads must be 1..{top}; got {n}")
+    numba.set_num_threads(n)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .fit import UsageError as FitUsage
+    from .fit import parse_frames, parse_viewpoint
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as exc:
+            return int(exc.code or 0)
+        s = settings_from(args)
+        if args.parent_watch:
+            from .fit import _watch_parent
+
+            _watch_parent()
+        try:
+            frames = parse_frames(args.frames) if args.frames else None
+            vp = parse_viewpoint(args.viewpoint) if args.viewpoint else None
+            _set_threads(args.threads)
+        except FitUsage as exc:
+            raise UsageError(str(exc).replace("python -m engine fit", PROG)) from None
+        if not (math.isfinite(args.scale) and args.scale > 0):
+            raise UsageError(f"{PROG}: --scale must be > 0; got {args.scale}")
+        from .. import io
+
+        seq = io.open_sequence(args.input, scale=args.scale)
+
+        def say(line: str) -> None:
+            if not args.quiet:
+                print(line, file=sys.stderr, flush=True)
+
+        result = calibrate(seq, frames=frames, viewpoints=None if vp is None else [vp],
+                           settings=s, report=say)
+        print(result.table(), file=sys.stderr, flush=True)
+        write_subject(result, args.output)
+        return 0
+    except UsageError as exc:
+        print(" ".join(str(exc).split()), file=sys.stderr)
+        return 2
+    except EngineError as exc:
+        print("error: " + " ".join(str(exc).split()), file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        from .fit import _PARENT_GONE
+
+        print("interrupted (stdin closed; --parent-watch)" if _PARENT_GONE.is_set()
+              else "interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # never a traceback; HPSO_DEBUG=1 shows one
+        import os
+
+        if os.environ.get("HPSO_DEBUG"):
+            raise
+        print(f"internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
