@@ -3,7 +3,7 @@ the paper's Table 3, its Figure 6 (hierarchical vs flat convergence), and ablati
 
     .venv/bin/python bench/bench_fit.py [--quick] [--threads N] [--out build/bench]
 
-Clouds: ``engine.cli.evaluate.synth_bvh`` turns BVH files in ../shared/mocap (or
+Clouds: ``engine.evaluation.takes.synth_bvh`` turns BVH files in ../shared/mocap (or
 $HPSO_SHARED) into noisy single-sensor depth clouds with per-frame joint truth (cached
 under OUT/synth/).  Everything printed is measured in this run; results also go to
 OUT/bench_fit.json and the convergence plot to OUT/fig6_convergence.png.
@@ -42,14 +42,14 @@ def shared() -> Path:
 
 
 def make_clouds(name: str, rel: str, frames: str, out: Path) -> Path:
-    from engine.cli import evaluate
+    from engine.evaluation import takes
 
     folder = out / "synth" / name
     if not (folder / "truth.npz").exists():
         src = shared() / rel
         if not src.exists():
             raise SystemExit(f"bench_fit: {src} not found (set HPSO_SHARED)")
-        evaluate.synth_bvh(src, folder, frames=frames)
+        takes.synth_bvh(src, folder, frames=frames)
     return folder
 
 

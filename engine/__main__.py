@@ -1,4 +1,4 @@
-"""``python -m engine COMMAND ...``: fit, evaluate, calibrate.
+"""``python -m engine COMMAND ...``: fit, evaluate, calibrate, smooth.
 
 Each command lives in its own module, imported only when asked for, so ``--help`` and
 errors are fast and a command's dependencies never load for another.

@@ -7,6 +7,7 @@
 # Needs root (debootstrap, chroot, mount).
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
+REPO=$(dirname "$HERE")
 ROOT=${HPSO_GUI_ROOT:-/var/cache/hpso-gui-root}
 SUITE=trixie
 ENGINE_VENV=/opt/hpso-engine
@@ -47,9 +48,16 @@ host_mirror() {
 }
 MIRROR=$(host_mirror)
 
+# The engine venv's pins: the engine's lines of the project's requirements.txt (the one place
+# versions are pinned), their python_version markers evaluated for the root's Python 3.13 here,
+# since `pip download --python-version` does not apply that version to the markers.
+HOST_PY=${HOST_PYTHON:-python3}
+ENGINE_PINS=$("$HOST_PY" -c 'import sys; sys.path.insert(0, sys.argv[1])
+from hpso_addon.core.requirements import pins
+print("\n".join(pins(("numpy", "numba", "llvmlite", "scipy", "plyfile"), python=(3, 13))))' "$REPO")
+
 # What the finished root was built from; a change to any of it re-runs the package and venv steps.
-WANT=$(printf '%s\n' "$SUITE" "$MIRROR" "${PACKAGES[*]}" | cat - "$HERE/requirements-engine.txt" \
-       | sha256sum | cut -c1-16)
+WANT=$(printf '%s\n' "$SUITE" "$MIRROR" "${PACKAGES[*]}" "$ENGINE_PINS" | sha256sum | cut -c1-16)
 STAMP=$ROOT/.hpso-ready-$WANT
 if [ -e "$STAMP" ]; then
     log "reusing $ROOT"; exit 0
@@ -85,18 +93,17 @@ quiet in_root "$ROOT" apt-get clean
 
 log "engine venv $ENGINE_VENV"
 quiet in_root "$ROOT" python3 -m venv "$ENGINE_VENV"
-cp "$HERE/requirements-engine.txt" "$ROOT$ENGINE_VENV/requirements.txt"
+printf '%s\n' "$ENGINE_PINS" >"$ROOT$ENGINE_VENV/requirements.txt"
 # The wheels are fetched by the HOST's pip for the root's Python (3.13, manylinux x86_64) and
 # installed offline: the host's pip is already set up for this network, while Python 3.13's
 # stricter certificate checks (VERIFY_X509_STRICT) reject some re-signing TLS proxies' CAs.
 WHEELS=$ROOT$ENGINE_VENV/wheels
 mkdir -p "$WHEELS"
-HOST_PY=${HOST_PYTHON:-python3}
 quiet "$HOST_PY" -m pip download -q --no-deps --only-binary=:all: --dest "$WHEELS" \
     --python-version 3.13 --implementation cp --abi cp313 --abi abi3 --abi none \
     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
     --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform any \
-    -r "$HERE/requirements-engine.txt"
+    -r "$ROOT$ENGINE_VENV/requirements.txt"
 quiet in_root "$ROOT" PIP_CONFIG_FILE=/dev/null "$ENGINE_VENV/bin/python" -m pip install -q \
     --disable-pip-version-check --no-index --find-links "$ENGINE_VENV/wheels" \
     -r "$ENGINE_VENV/requirements.txt"

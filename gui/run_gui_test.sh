@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # `make gui-test`: the add-on in a real Blender window (Blender 4.3 from Debian trixie, Xvfb,
 # Mesa llvmpipe), driven by gui/driver.py, judged by gui/check.py.  Screenshots and the
-# observations land in build/gui/.  Needs root (chroot, mount).  See /work/notes/README_gui.md.
+# observations land in build/gui/.  Needs root (chroot, mount).
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
 REPO=$(dirname "$HERE")

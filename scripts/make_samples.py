@@ -21,8 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from engine import skeleton as sk  # noqa: E402
-from engine.cli.evaluate import save_truth  # noqa: E402
 from engine.evaluation import body, synth  # noqa: E402
+from engine.evaluation.takes import save_truth  # noqa: E402
 from engine.fitting import model  # noqa: E402
 from engine.io import save_npz  # noqa: E402
 

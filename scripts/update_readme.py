@@ -1,12 +1,12 @@
-"""Paste the generated benchmark report's accuracy table into README.md (not typed by hand).
+"""Paste the generated benchmark report's accuracy table into docs/benchmarks.md (not typed by hand).
 
     .venv/bin/python -m engine evaluate report ../shared/mocap --quick --frames 0:90 --stride 3 \
         --threads 1 --out build/report_final
     .venv/bin/python scripts/update_readme.py build/report_final
 
 Copies REPORT_DIR/report.md and its PNGs to docs/report/, then replaces the text between
-the ``<!-- report:begin -->`` and ``<!-- report:end -->`` markers in README.md with the
-report's first paragraphs and its "Accuracy per file and condition" section.
+the ``<!-- report:begin -->`` and ``<!-- report:end -->`` markers in docs/benchmarks.md with
+the report's first paragraphs and its "Accuracy per file and condition" section.
 """
 
 from __future__ import annotations
@@ -41,14 +41,14 @@ def main(argv: list[str]) -> int:
         print(f"update_readme: {report}: no accuracy section found", file=sys.stderr)
         return 1
     block = f"{BEGIN}\n{m.group(1).strip()}\n\n{m.group(2).strip()}\n{END}"
-    readme = ROOT / "README.md"
-    body = readme.read_text(encoding="utf-8")
+    page = ROOT / "docs" / "benchmarks.md"
+    body = page.read_text(encoding="utf-8")
     if BEGIN not in body or END not in body:
-        print(f"update_readme: {readme}: markers {BEGIN} / {END} missing", file=sys.stderr)
+        print(f"update_readme: {page}: markers {BEGIN} / {END} missing", file=sys.stderr)
         return 1
     body = re.sub(re.escape(BEGIN) + r".*?" + re.escape(END), lambda _: block, body, flags=re.S)
-    readme.write_text(body, encoding="utf-8")
-    print(f"README.md: accuracy table from {report}")
+    page.write_text(body, encoding="utf-8")
+    print(f"{page.relative_to(ROOT)}: accuracy table from {report}")
     return 0
 
 

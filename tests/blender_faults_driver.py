@@ -35,7 +35,7 @@ import blender_driver  # noqa: E402  (its panel recorder)
 
 import hpso_addon  # noqa: E402
 from engine import wire  # noqa: E402
-from hpso_addon.blender import armature, keying  # noqa: E402
+from hpso_addon.blender import armature, fit_settings, keying  # noqa: E402
 from hpso_addon.ui import fit_ops as ops_fit  # noqa: E402
 
 RESULT: dict = {"steps": []}
@@ -129,13 +129,13 @@ def scenario_kill(args, work: Path) -> None:
     RESULT.update(
         killed_result=sorted(result), killed_log=op.log, killed_status=s.status,
         killed_keyed=keyed, killed_written=valid_frames(work / "fit.jsonl"), total=total,
-        killed_children=engine_tree(), resume_from=ops_fit.resume_from(ctx),
+        killed_children=engine_tree(), resume_from=fit_settings.resume_from(ctx),
         resume_poll=bpy.ops.hpso.resume_fit.poll(), killed_panel_ops=panel["operators"],
         killed_panel_missing=panel["missing_operators"], active_after_kill=ops_fit.ACTIVE["session"],
     )
 
     # -- 2. Resume Fit: the frames after the last keyed one, warm-started from it -------------
-    start = ops_fit.resume_from(ctx)
+    start = fit_settings.resume_from(ctx)
     res = bpy.ops.hpso.resume_fit()
     out = work / f"fit_from{start}.jsonl"
     with open(out, encoding="utf-8") as fh:
@@ -152,7 +152,7 @@ def scenario_kill(args, work: Path) -> None:
         killed_costs=[r["cost"] for r in wire.load(str(work / "fit.jsonl"))[1]],
         keyed_after_resume=keyed_frames(arm),
         old_keys_max_change=max(abs(a - b) for f in before for a, b in zip(before[f], after[f])),
-        resume_from_after=ops_fit.resume_from(ctx), resume_status=s.status,
+        resume_from_after=fit_settings.resume_from(ctx), resume_status=s.status,
         resume_panel_ops=blender_driver.draw_panels(ctx)["operators"],
         sequence_output_untouched=valid_frames(work / "fit.jsonl") == RESULT["killed_written"],
     )

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-# numba's OpenMP threads spin while waiting by default; on a shared 2-core machine that made
-# 2 threads 3x slower than 1 (measured in test_tracker).  Set before numba starts its pool;
-# the engine's own CLI does the same for its subprocesses.
+# numba's OpenMP threads spin while waiting by default, which starves the other threads of a
+# shared machine.  Set before numba starts its pool; the engine's own CLI does the same for
+# its subprocesses.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 ROOT = Path(__file__).resolve().parents[1]

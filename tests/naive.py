@@ -1,15 +1,99 @@
 """Plain-numpy references that the numba kernels are tested against (obviously correct,
 slow).  Other helpers may append their own references at the end of this file.
 
-Everything here is float64 broadcasting over (particles, points, limbs); no tricks.
+Everything here is float64 broadcasting over (particles, points, limbs); no tricks.  Nothing
+is imported from the code under test: the model enters only as ``engine.skeleton``'s table
+(data), and ``subject`` / ``frame`` / ``settings`` arguments are read as plain records
+(``.lengths``, ``.radii``; ``.px``, ``.cams``, ``.depth``; ``.kind``, ``.tau``, ...).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from engine.fitting import cost as cost_mod
-from engine.fitting import model
+from engine import skeleton as sk
+
+N_LIMB = len(sk.LIMBS)
+
+# ------------------------------------------------------------------ body model (engine.fitting.model)
+
+
+def bone_frames(params, lengths):
+    """World rotation (P,L,3,3) and head (P,L,3) of every bone, by 4x4 transforms down the
+    chain exactly as ``engine.skeleton``'s docstring writes it::
+
+        M_trunk = T(root_t) @ REST[trunk] @ R_order(rx, ry, rz)
+        M_child = M_parent @ T(0, L_parent, 0) @ REST_parent^T @ REST_child @ R_order(dofs)
+
+    REST has the bone's local axes (world directions) as columns; R_order is a Blender Euler
+    rotation (``'XYZ'``: X applied first), i.e. scipy's extrinsic ``'xyz'``.
+    """
+    params = np.atleast_2d(np.asarray(params, np.float64))
+    lengths = np.asarray(lengths, np.float64)
+    n = params.shape[0]
+    names = list(sk.LIMBS)
+    world = {}
+    for bone in sk.BONES:
+        rest = np.array(bone["rest"], np.float64).T
+        dofs = {d["axis"]: i for i, d in enumerate(sk.DOFS) if d["bone"] == bone["name"]
+                and d["kind"] == "r"}
+        order = bone["order"]
+        angles = np.stack([params[:, dofs[a.lower()]] if a.lower() in dofs else np.zeros(n)
+                           for a in order], axis=1)
+        local = np.zeros((n, 4, 4))
+        local[:, 3, 3] = 1.0
+        if bone["parent"] is None:
+            local[:, :3, :3] = rest @ Rotation.from_euler(order.lower(), angles, degrees=True).as_matrix()
+            trans = [next(i for i, d in enumerate(sk.DOFS) if d["name"] == f"root_t{a}") for a in "xyz"]
+            local[:, :3, 3] = params[:, trans]
+            world[bone["name"]] = local
+        else:
+            parent = sk.BONES[names.index(bone["parent"])]
+            prest = np.array(parent["rest"], np.float64).T
+            local[:, :3, :3] = prest.T @ rest @ Rotation.from_euler(order.lower(), angles,
+                                                                    degrees=True).as_matrix()
+            shift = np.eye(4)
+            shift[1, 3] = lengths[names.index(bone["parent"])]
+            world[bone["name"]] = world[bone["parent"]] @ shift @ local
+    mats = np.stack([world[name] for name in names], axis=1)  # (P,L,4,4)
+    return mats[:, :, :3, :3], mats[:, :, :3, 3]
+
+
+def segments(params, lengths):
+    """Limb heads and tails (P,L,3) each: a bone's tail is M_bone @ (0, L_bone, 0)."""
+    rot, head = bone_frames(params, lengths)
+    return head, head + np.einsum("plij,j->pli", rot, [0.0, 1.0, 0.0]) * np.asarray(lengths)[None, :, None]
+
+
+def hand_geometry(subject, hands=True):
+    """Per-limb hand segment length and radius (L,) each: on each forearm of
+    ``skeleton.HAND_LIMBS`` a capsule whose tip reaches HAND_LENGTH past the wrist (segment
+    HAND_LENGTH - HAND_RADIUS, radius HAND_RADIUS), both scaled by the subject's arm (upper
+    arm + forearm) over the default arm; zeros elsewhere or without hands."""
+    hlen, hrad = np.zeros(N_LIMB), np.zeros(N_LIMB)
+    if hands:
+        for name in sk.HAND_LIMBS:
+            fore = sk.LIMBS.index(name)
+            upper_name = next(b["parent"] for b in sk.BONES if b["name"] == name)
+            upper = sk.LIMBS.index(upper_name)
+            scale = ((subject.lengths[fore] + subject.lengths[upper])
+                     / (sk.DEFAULT_LENGTHS[name] + sk.DEFAULT_LENGTHS[upper_name]))
+            hlen[fore] = (sk.HAND_LENGTH - sk.HAND_RADIUS) * scale
+            hrad[fore] = sk.HAND_RADIUS * scale
+    return hlen, hrad
+
+
+def limb_ellipses(subject, kind="cylinder", aspect=1.0):
+    """Semi-axes (L,3) (X, Z, end caps); only the trunk, for the cylinder kind and aspect < 1:
+    half-width a and half-depth aspect * a averaging the trunk radius r, caps r."""
+    semi = np.zeros((N_LIMB, 3))
+    if kind == "cylinder" and aspect < 1.0:
+        r = subject.radii[0]
+        a = 2.0 * r / (1.0 + aspect)
+        semi[0] = a, aspect * a, r
+    return semi
+
 
 # ------------------------------------------------------------------ cost (engine.fitting.cost)
 
@@ -129,15 +213,21 @@ def model_to_data(rot, head, subject, frame, count=24, tau=0.10, kind="cylinder"
     return model_to_data_samples(rot, head, subject, frame, count, tau, kind).mean(axis=(1, 2, 3))
 
 
+def _geometry(params, subject, frame, settings):
+    """Limb ends, bone frames, cloud and per-point limb distances (P,N,L) of a settings."""
+    params = np.atleast_2d(params)
+    a, b = segments(params, subject.lengths)
+    rot, head = bone_frames(params, subject.lengths)
+    pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
+    semi = limb_ellipses(subject, settings.kind, settings.trunk_aspect)
+    d = limb_distances(a, b, subject.radii, pts, settings.kind,
+                       hand_geometry(subject, settings.hands), (semi, rot))
+    return rot, head, semi, d
+
+
 def evaluate(params, subject, frame, settings):
     """The whole cost (P,) from numpy FK, the references above and the frame's buffers."""
-    params = np.atleast_2d(params)
-    a, b = model.segments(params, subject)
-    pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
-    rot, head = model.bone_frames(params, subject)
-    semi = cost_mod.limb_ellipses(subject, settings)
-    d = limb_distances(a, b, subject.radii, pts, settings.kind,
-                       cost_mod.hand_geometry(subject, settings), (semi, rot))
+    rot, head, semi, d = _geometry(params, subject, frame, settings)
     cost = np.minimum(d.min(axis=2), settings.tau).mean(axis=1)
     if settings.model_weight:
         pen = model_to_data_samples(rot, head, subject, frame, settings.samples_per_limb,
@@ -149,23 +239,17 @@ def evaluate(params, subject, frame, settings):
 
 def _limb_w(settings):
     if settings.limb_weights is None:
-        return np.ones(model.N_LIMB)
+        return np.ones(N_LIMB)
     return np.array(settings.limb_weights)
 
 
 def evaluate_limbs(params, subject, frame, settings):
     """Per-limb shares (P,L): a point's truncated D goes to its nearest limb."""
-    params = np.atleast_2d(params)
-    a, b = model.segments(params, subject)
-    pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
-    rot, head = model.bone_frames(params, subject)
-    semi = cost_mod.limb_ellipses(subject, settings)
-    d = limb_distances(a, b, subject.radii, pts, settings.kind,
-                       cost_mod.hand_geometry(subject, settings), (semi, rot))  # (P,N,L)
+    rot, head, semi, d = _geometry(params, subject, frame, settings)  # d (P,N,L)
     owner = d.argmin(axis=2)
-    term = np.minimum(d.min(axis=2), settings.tau) / pts.shape[0]
-    out = np.zeros((params.shape[0], model.N_LIMB))
-    for p in range(params.shape[0]):
+    term = np.minimum(d.min(axis=2), settings.tau) / d.shape[1]
+    out = np.zeros((d.shape[0], N_LIMB))
+    for p in range(d.shape[0]):
         np.add.at(out[p], owner[p], term[p])
     if settings.model_weight:
         pen = model_to_data_samples(rot, head, subject, frame, settings.samples_per_limb,
@@ -184,7 +268,7 @@ def render_model_cloud(params, subject, viewpoint, n=1500, rng=None, noise=0.0, 
     survives: the visible surface), then ``n`` of them chosen, plus Gaussian noise.
     """
     rng = np.random.default_rng(0) if rng is None else rng
-    a, b = model.segments(np.atleast_2d(params), subject)
+    a, b = segments(params, subject.lengths)
     a, b = a[0], b[0]
     pts = []
     for li in range(a.shape[0]):

@@ -69,6 +69,7 @@ def test_zip_is_built_and_validated(session):
     names = zipfile.ZipFile(session["zip"]).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
     assert "engine/cli/fit.py" in names and "hpso_addon/core/client.py" in names
+    assert "requirements.txt" in names  # the add-on's pip hint reads the engine's pins from it
     assert not [n for n in names if n.startswith(("tests/", "bench/", ".venv/", "build/", "dist/"))
                 or "__pycache__" in n or n.endswith(".jsonl")]
 

@@ -18,7 +18,7 @@ import pytest
 from engine import skeleton as sk
 from engine import wire
 from engine.fitting import model
-from hpso_addon.core import client, rig
+from hpso_addon.core import client, commands, requirements, rig
 from hpso_addon.core import cloud as cloud_io
 from hpso_addon.core.engine_link import ENGINE_ROOT
 
@@ -27,14 +27,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # -- argument lists ------------------------------------------------------------------------
 def test_engine_command_minimal():
-    cmd = client.engine_command("/py", "in.npz", "out.jsonl")
+    cmd = commands.engine_command("/py", "in.npz", "out.jsonl")
     assert cmd == ["/py", "-m", "engine", "fit", "in.npz", "--output", "out.jsonl"]
 
 
 def test_engine_command_every_option_and_mpi():
-    opts = client.FitOptions(subject="s.json", particles=40, seed=7, cost="endpoints", flat=True,
+    opts = commands.FitOptions(subject="s.json", particles=40, seed=7, cost="endpoints", flat=True,
                              viewpoint=(0, -2.5, 1.25), threads=2, frames=(3, 9), init="p.json")
-    cmd = client.engine_command("/py", Path("a b/in.npz"), "o.jsonl", opts, ranks=4,
+    cmd = commands.engine_command("/py", Path("a b/in.npz"), "o.jsonl", opts, ranks=4,
                                 mpiexec="/bin/mpiexec")
     assert cmd[:3] == ["/bin/mpiexec", "-n", "4"]
     assert cmd[3:9] == ["/py", "-m", "engine", "fit", "a b/in.npz", "--output"]
@@ -49,7 +49,39 @@ def test_engine_command_every_option_and_mpi():
                                     {"viewpoint": (1.0, 2.0)}])
 def test_engine_command_rejects_bad_options(kwargs):
     with pytest.raises(ValueError):
-        client.engine_command("/py", "i", "o", client.FitOptions(**kwargs))
+        commands.engine_command("/py", "i", "o", commands.FitOptions(**kwargs))
+
+
+def test_calibrate_command_and_one_number_format():
+    cmd = commands.calibrate_command("/py", "in.npz", "out.json", viewpoint=(0, -2, 0.5),
+                                     seed=3, threads=1, parent_watch=True)
+    assert cmd == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
+                   "--seed", "3", "--viewpoint", "0.0,-2.0,0.5", "--threads", "1",
+                   "--parent-watch"]
+    with pytest.raises(ValueError):
+        commands.calibrate_command("/py", "i", "o", viewpoint=(1.0, 2.0))
+    # fit and calibrate spell a viewpoint alike, and it reads back as the very floats
+    view = (0.1 + 0.2, -1 / 3, 1e-17)
+    fit = commands.engine_command("/py", "i", "o", commands.FitOptions(viewpoint=view))
+    cal = commands.calibrate_command("/py", "i", "o", viewpoint=view)
+    text = fit[fit.index("--viewpoint") + 1]
+    assert text == cal[cal.index("--viewpoint") + 1]
+    assert tuple(float(v) for v in text.split(",")) == view
+
+
+def test_engine_pins_come_from_requirements_txt(tmp_path):
+    pinned = dict(line.split("==") for line in requirements.pins())
+    text = (ROOT / "requirements.txt").read_text()
+    for name, version in pinned.items():
+        assert f"{name}=={version}" in text
+    assert requirements.install_args().startswith("numba==")
+    req = tmp_path / "requirements.txt"
+    req.write_text('# c\nnumpy==1.0; python_version < "3.13"  # old\n'
+                   "numpy==2.0; python_version >= '3.13'\nscipy==3\n")
+    assert requirements.pins(("numpy", "scipy", "plyfile"), path=req, python=(3, 11)) == [
+        "numpy==1.0", "scipy==3", "plyfile"]
+    assert requirements.pins(("numpy",), path=req, python=(3, 13)) == ["numpy==2.0"]
+    assert requirements.pins(("numpy",), path=tmp_path / "none.txt") == ["numpy"]
 
 
 def test_engine_env_puts_this_engine_first():
@@ -348,15 +380,14 @@ def _write_npz(path, clouds, compressed=False, **extra):
     save(path, points=np.concatenate(clouds).astype(np.float32), offsets=offsets, **extra)
 
 
-@pytest.mark.parametrize("use_engine", [True, False])
 @pytest.mark.parametrize("compressed", [False, True])
-def test_npz_frames_read_lazily(tmp_path, use_engine, compressed):
+def test_npz_frames_read_lazily(tmp_path, compressed):
     rng = np.random.default_rng(0)
     clouds = [(rng.normal(0, 0.3, (n, 3)) + [0, 0, 1]).astype(np.float32) for n in (50, 80, 30)]
     path = tmp_path / "s.npz"
     _write_npz(path, clouds, compressed, frames=np.array([10, 11, 13]), fps=np.float64(30.0),
                viewpoints=np.array([[0.0, -2.0, 1.0]]))
-    seq = cloud_io.open_sequence(path, use_engine=use_engine)
+    seq = cloud_io.open_sequence(path)
     assert seq.frames == [10, 11, 13] and seq.fps == 30.0
     np.testing.assert_allclose(seq.viewpoints, [[0, -2, 1]])
     assert seq.index_of(12) is None and seq.index_of(13) == 2
@@ -364,34 +395,32 @@ def test_npz_frames_read_lazily(tmp_path, use_engine, compressed):
         np.testing.assert_array_equal(seq.read(i), clouds[i])
 
 
-@pytest.mark.parametrize("use_engine", [True, False])
-def test_folder_of_frames(tmp_path, use_engine):
+def test_folder_of_frames(tmp_path):
     rng = np.random.default_rng(1)
     for n in (3, 1, 2):
         np.savetxt(tmp_path / f"take_{n:03d}.xyz", rng.normal(0, 0.3, (20, 3)) + [0, 0, 1])
-    seq = cloud_io.open_sequence(tmp_path, use_engine=use_engine)
+    seq = cloud_io.open_sequence(tmp_path)
     assert seq.frames == [1, 2, 3]
     assert seq.read(0).shape == (20, 3) and seq.read(0).dtype == np.float32
 
 
-@pytest.mark.parametrize("use_engine", [True, False])
-def test_bad_clouds_give_one_line_errors(tmp_path, use_engine):
+def test_bad_clouds_give_one_line_errors(tmp_path):
     bad = tmp_path / "bad.npz"
     np.savez(bad, points=np.zeros((4, 3), np.float32))
     with pytest.raises(cloud_io.InputError, match="offsets"):
-        cloud_io.open_sequence(bad, use_engine=use_engine)
+        cloud_io.open_sequence(bad)
     obj = tmp_path / "obj.npz"
     np.savez(obj, points=np.array([None, 1], dtype=object), offsets=np.array([0, 2]))
     with pytest.raises(cloud_io.InputError) as info:
-        cloud_io.open_sequence(obj, use_engine=use_engine)
+        cloud_io.open_sequence(obj)
     assert "obj.npz" in str(info.value) and "\n" not in str(info.value)
     with pytest.raises(cloud_io.InputError, match="no such"):
-        cloud_io.open_sequence(tmp_path / "missing.npz", use_engine=use_engine)
+        cloud_io.open_sequence(tmp_path / "missing.npz")
     torn = tmp_path / "torn.npz"
     _write_npz(torn, [np.ones((10, 3))])
     torn.write_bytes(torn.read_bytes()[:200])
     with pytest.raises(cloud_io.InputError):
-        cloud_io.open_sequence(torn, use_engine=use_engine)
+        cloud_io.open_sequence(torn)
 
 
 def test_frame_cache_is_bounded(tmp_path):
@@ -407,15 +436,16 @@ def test_frame_cache_is_bounded(tmp_path):
 
 
 def test_stored_npz_member_is_sliced_not_loaded(tmp_path):
-    """The own reader seeks into points.npy: reading a frame reads only its bytes."""
-    clouds = [np.full((1000, 3), i, np.float32) for i in range(50)]
+    """A stored points.npy is read from the file frame by frame, never loaded at open."""
+    base = np.random.default_rng(2).normal(0, 0.3, (1000, 3)).astype(np.float32)
+    clouds = [base + np.float32(0.01 * i) for i in range(50)]
     path = tmp_path / "big.npz"
     _write_npz(path, clouds)
     with zipfile.ZipFile(path) as zf:
         assert zf.getinfo("points.npy").compress_type == zipfile.ZIP_STORED
-    seq = cloud_io.open_sequence(path, use_engine=False)
-    assert isinstance(seq, cloud_io.NpzSequence)
-    np.testing.assert_array_equal(seq.read(37), clouds[37])
+    seq = cloud_io.open_sequence(path)
+    _write_npz(path, [c + np.float32(0.5) for c in clouds])  # same layout, new values
+    np.testing.assert_array_equal(seq.read(37), clouds[37] + np.float32(0.5))
 
 
 def test_subject_json_from_engine_round_trips(tmp_path):
@@ -439,8 +469,8 @@ def test_cancel_under_mpiexec_leaves_no_rank_behind(tmp_path):
         cloud = tmp_path / "seq.npz"
         addon_scenes.make_sequence(cloud, n_frames=40, n_points=600)
     out = tmp_path / "mpi.jsonl"
-    cmd = client.engine_command(sys.executable, cloud, out,
-                                client.FitOptions(particles=40, threads=1), ranks=2,
+    cmd = commands.engine_command(sys.executable, cloud, out,
+                                commands.FitOptions(particles=40, threads=1), ranks=2,
                                 mpiexec=str(mpiexec))
     run = client.EngineRun(cmd, out).start()
     frames, deadline = [], time.monotonic() + 180
@@ -458,8 +488,9 @@ def test_cancel_under_mpiexec_leaves_no_rank_behind(tmp_path):
 
 
 def test_without_plyfile_npz_still_reads_and_ply_says_how_to_fix(tmp_path):
-    """Blender's own Python usually lacks plyfile: engine.io cannot import there, so the
-    add-on's own reader takes over; a .ply names the missing package and the install."""
+    """Blender's own Python has numpy but usually not plyfile, scipy or numba: the engine's
+    reader still imports and reads an npz there; a .ply names the missing package and the
+    install."""
     clouds = [np.full((5, 3), 0.5, np.float32)]
     _write_npz(tmp_path / "s.npz", clouds)
     (tmp_path / "f_1.ply").write_text("ply\nformat ascii 1.0\nend_header\n")
@@ -467,12 +498,12 @@ def test_without_plyfile_npz_still_reads_and_ply_says_how_to_fix(tmp_path):
         import sys
         class NoPly:
             def find_spec(self, name, path=None, target=None):
-                if name == "plyfile":
-                    raise ModuleNotFoundError("No module named 'plyfile'", name="plyfile")
+                top = name.split(".")[0]
+                if top in ("plyfile", "scipy", "numba"):
+                    raise ModuleNotFoundError(f"No module named {{top!r}}", name=top)
         sys.meta_path.insert(0, NoPly())
         from hpso_addon.core import cloud as cloud_io
         seq = cloud_io.open_sequence({str(tmp_path / "s.npz")!r})
-        assert type(seq).__name__ == "NpzSequence" and cloud_io.engine_io() is None
         assert seq.read(0).shape == (5, 3)
         try:
             cloud_io.open_sequence({str(tmp_path / "f_1.ply")!r}).read(0)

@@ -1,7 +1,7 @@
 """The bad-input catalogue for the readers (issue 7): each bad input and what the user sees.
 
 Every check asserts the one-line message names the file (and frame where there is one) and
-says the problem, and that a sequence goes on past a bad frame.  The README's table
+says the problem, and that a sequence goes on past a bad frame.  The table in docs/robustness.md
 "bad input -> what the user sees" is this file in prose.
 """
 

@@ -1,5 +1,5 @@
 """Calibrate Subject in Blender (the bpy module): the engine command it runs, and the rig
-rebuilt with new lengths keeping its keys (hpso_addon.ui.calibrate_ops)."""
+rebuilt with new lengths keeping its keys (hpso_addon.blender.calibrate)."""
 
 from __future__ import annotations
 
@@ -20,8 +20,8 @@ sys.path.insert(0, sys.argv[1])
 import bpy
 import hpso_addon
 from hpso_addon.blender import armature
-from hpso_addon.ui import calibrate_ops as calibrate_op
-from hpso_addon.core import rig
+from hpso_addon.blender import calibrate
+from hpso_addon.core import commands, rig
 hpso_addon.register()
 assert hasattr(bpy.ops.hpso, "calibrate_subject")
 ctx = bpy.context
@@ -34,7 +34,7 @@ obj.pose.bones["clavicle"].location = (0.1, 0.0, 0.05)
 obj.pose.bones["clavicle"].keyframe_insert("location", frame=3)
 before = {b.name: b.length for b in obj.data.bones}
 subject = json.load(open(sys.argv[2]))
-summary = calibrate_op.apply_result(ctx, sys.argv[2])
+summary = calibrate.apply_result(ctx, sys.argv[2])
 after = {b.name: b.length for b in obj.data.bones}
 pb.rotation_euler = (0.0, 0.0, 0.0)  # the keys must bring the values back
 obj.pose.bones["clavicle"].location = (0.0, 0.0, 0.0)
@@ -48,37 +48,37 @@ try:  # no sequence imported: refused with a message (bpy raises it as RuntimeEr
     refused = str(bpy.ops.hpso.calibrate_subject())
 except RuntimeError as exc:
     refused = str(exc)
-cmd = calibrate_op.calibrate_command("/py", "in.npz", "out.json", viewpoint=(0, -2, 0.5),
-                                     seed=3, threads=1)
+cmd = commands.calibrate_command("/py", "in.npz", "out.json", viewpoint=(0, -2, 0.5),
+                                  seed=3, threads=1)
 # The command the operator itself runs, for a really imported sequence.
 assert sorted(bpy.ops.hpso.import_cloud(filepath=sys.argv[3])) == ["FINISHED"]
-op_cmd = calibrate_op.operator_command(ctx, "out.json")
+op_cmd = calibrate.command(ctx, "out.json")
 # The operator's launch: stdin is a pipe held open until release() closes it.  The child
 # blocks reading stdin, so it only exits (with 7) once our end is closed.
 import tempfile, time
 log = tempfile.TemporaryFile(mode="w+")
-child = calibrate_op.start_engine(
+child = calibrate.start_engine(
     [sys.executable, "-c", "import sys; sys.stdin.read(); sys.stderr.write('eof'); sys.exit(7)"],
     log)
 time.sleep(0.5)
 alive_while_held = child.poll() is None
-calibrate_op.release(child)
+calibrate.release(child)
 t0 = time.monotonic()
 code = child.wait(timeout=20)
 released_after = time.monotonic() - t0
 log.seek(0)
 # stop_active (the add-on being disabled) ends a running one too.
-calibrate_op.ACTIVE["proc"] = calibrate_op.start_engine(
+calibrate.ACTIVE["proc"] = calibrate.start_engine(
     [sys.executable, "-c", "import time; time.sleep(60)"], log)
-stopping = calibrate_op.ACTIVE["proc"]
-calibrate_op.stop_active(grace=5.0)
+stopping = calibrate.ACTIVE["proc"]
+calibrate.stop_active(grace=5.0)
 print("RESULT" + json.dumps({"before": before, "after": after, "summary": summary,
       "keys": {f"{k[0]}[{k[1]}]": v for k, v in fc.items()}, "heads": heads,
       "stored": json.loads(obj[armature.SUBJECT_PROP]), "cmd": cmd, "op_cmd": op_cmd,
       "subject_path": ctx.scene.hpso.subject_path, "refused": refused,
       "alive_while_held": alive_while_held, "child_code": code, "child_log": log.read(),
       "released_after": released_after, "stopped_code": stopping.poll(),
-      "active_after_stop": calibrate_op.ACTIVE["proc"] is not None}))
+      "active_after_stop": calibrate.ACTIVE["proc"] is not None}))
 """
 
 
@@ -113,7 +113,7 @@ def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
     assert "rebuilt, keys kept" in r["summary"]
     assert "Import a point-cloud sequence first" in r["refused"]
     assert r["cmd"] == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
-                        "--seed", "3", "--viewpoint", "0,-2,0.5", "--threads", "1"]
+                        "--seed", "3", "--viewpoint", "0.0,-2.0,0.5", "--threads", "1"]
     # The operator's own command watches its parent: --parent-watch, on the imported file.
     op = r["op_cmd"]
     assert op[1:4] == ["-m", "engine", "calibrate"] and op[-1] == "--parent-watch", op

@@ -51,6 +51,23 @@ def test_fk_kernel_matches_model():
     a, b = fk_kernel.segments(params, S.lengths)
     a_ref, b_ref = model.segments(params, S)
     np.testing.assert_allclose(b, b_ref, atol=1e-12)
+    # both against the independent reference (4x4 transforms, scipy's Euler angles)
+    rot_naive, head_naive = naive.bone_frames(params, S.lengths)
+    np.testing.assert_allclose(rot_ref, rot_naive, atol=1e-12)
+    np.testing.assert_allclose(head_ref, head_naive, atol=1e-12)
+    np.testing.assert_allclose(a_ref, naive.segments(params, S.lengths)[0], atol=1e-12)
+    np.testing.assert_allclose(b_ref, naive.segments(params, S.lengths)[1], atol=1e-12)
+
+
+@pytest.mark.parametrize("hands, kind, aspect", [(True, "cylinder", 1.0), (False, "cylinder", 0.6),
+                                                 (True, "endpoints", 0.5)])
+def test_hand_and_trunk_geometry_match_numpy(hands, kind, aspect):
+    subject = model.Subject(lengths=S.lengths * 1.1, radii=S.radii * 0.9)
+    s = cost.CostSettings(kind=kind, hands=hands, trunk_aspect=aspect)
+    for got, want in zip(cost.hand_geometry(subject, s), naive.hand_geometry(subject, hands)):
+        np.testing.assert_allclose(got, want, atol=1e-15)
+    np.testing.assert_allclose(cost.limb_ellipses(subject, s),
+                               naive.limb_ellipses(subject, kind, aspect), atol=1e-15)
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -103,10 +120,10 @@ def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w, h
     limbs = cost.evaluate_limbs(params, S, frame, s)
     # a point whose two nearest limbs are equally near (to float32 precision) may go to
     # either: compare per limb only the particles without such ties
-    a, b = model.segments(params, S)
-    rot, _ = model.bone_frames(params, S)
-    d = np.sort(naive.limb_distances(a, b, S.radii, frame.points, kind, cost.hand_geometry(S, s),
-                                     (cost.limb_ellipses(S, s), rot)), axis=2)
+    a, b = naive.segments(params, S.lengths)
+    rot, _ = naive.bone_frames(params, S.lengths)
+    d = np.sort(naive.limb_distances(a, b, S.radii, frame.points, kind, naive.hand_geometry(S, hands),
+                                     (naive.limb_ellipses(S, kind, aspect), rot)), axis=2)
     clear = ((d[:, :, 1] - d[:, :, 0]) > 1e-5 * (1 + d[:, :, 0])).all(axis=1)
     np.testing.assert_allclose(limbs[clear], naive.evaluate_limbs(params, S, frame, s)[clear],
                                rtol=1e-4, atol=1e-6)

@@ -1,4 +1,4 @@
-"""``python -m engine evaluate``: synth, score, depth, report (engine.cli.evaluate, engine.evaluation.report)."""
+"""``python -m engine evaluate``: synth, score, depth, report (engine.cli.evaluate, engine.evaluation.takes, engine.evaluation.report)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from test_bvh import SCHEMES, _humanoid
 from engine import io
 from engine import skeleton as sk
 from engine.cli import evaluate
+from engine.evaluation import takes
 from engine.fitting import model
 
 
@@ -66,12 +67,12 @@ def test_synth_no_noise_and_stride(tmp_path):
 def test_sensor_steps_back_from_a_walker(tmp_path):
     # Walking 1.5 m forward (BVH +Z is the humanoid's front, world -Y: at the sensor).
     bvh = _moving_humanoid(tmp_path, frames=4, axis=2, step=50.0)
-    info = evaluate.synth_bvh(bvh, tmp_path / "walk", points=200)
+    info = takes.synth_bvh(bvh, tmp_path / "walk", points=200)
     seq = io.open_sequence(tmp_path / "walk" / "cloud.npz")
     sensor_y = np.asarray(seq.viewpoints)[0, 1]
     joints = np.load(tmp_path / "walk" / "truth.npz")["joints"]
     assert joints[-1, 0, 1] == pytest.approx(-1.5)
-    assert joints[..., 1].min() - sensor_y == pytest.approx(evaluate.CLEARANCE)
+    assert joints[..., 1].min() - sensor_y == pytest.approx(takes.CLEARANCE)
     assert info["distance"] > 2.0
 
 

@@ -22,6 +22,7 @@ import pytest
 
 from engine import io as eio
 from engine import wire
+from engine.cli import common
 from engine.cli import fit as cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -217,7 +218,7 @@ class FullDisk:
 
 def test_the_writer_turns_enospc_after_k_lines_into_one_error(tmp_path):
     fake = FullDisk(k=3)
-    out = cli.OutputFile(fake, "take 1/out.jsonl")
+    out = common.OutputFile(fake, "take 1/out.jsonl")
     recs = [{"type": "log", "message": f"line {i}"} for i in range(10)]
     written = 0
     with pytest.raises(cli.InputError) as info:
@@ -237,7 +238,7 @@ def test_the_writer_turns_enospc_after_k_lines_into_one_error(tmp_path):
 def test_the_error_record_after_a_full_disk_is_not_a_second_failure(monkeypatch, capsys):
     """``_fail`` tries to append an error record to the full output: it must not raise."""
     fake = FullDisk(k=0)
-    holder = [cli.OutputFile(fake, "out.jsonl"), 0.0]
+    holder = [common.OutputFile(fake, "out.jsonl"), 0.0]
     code = cli._fail(cli.SerialComm(), "error: out.jsonl: cannot write: No space left on device",
                      holder, 1)
     assert code == 1
@@ -349,13 +350,13 @@ def test_missing_or_broken_subject_file(tmp_path):
 def test_the_addon_client_names_a_rank_that_died_under_mpi(long_seq, tmp_path):
     """What the add-on shows when a rank vanishes: MPICH prints nothing, so the client
     explains the launcher's status; the frames before it arrive as records."""
-    from hpso_addon.core import client
+    from hpso_addon.core import client, commands
 
     out = tmp_path / "client_mpi.jsonl"
-    cmd = client.engine_command(sys.executable, long_seq, out,
-                                client.FitOptions(particles=10, threads=1, parent_watch=True,
-                                                  subject=FAST[-1], extra=FAST[2:8]),
-                                ranks=2, mpiexec=str(MPIEXEC))
+    cmd = commands.engine_command(sys.executable, long_seq, out,
+                                  commands.FitOptions(particles=10, threads=1, parent_watch=True,
+                                                      subject=FAST[-1], extra=FAST[2:8]),
+                                  ranks=2, mpiexec=str(MPIEXEC))
     run = client.EngineRun(cmd, out, env=client.engine_env(_env(HPSO_FAULT="1:3:exit"))).start()
     try:
         assert run.wait(TIMEOUT), "the client never saw the run end"
@@ -372,13 +373,13 @@ def test_the_addon_client_names_a_rank_that_died_under_mpi(long_seq, tmp_path):
 def test_the_addon_client_shows_what_mpiexec_and_the_rank_said(long_seq, tmp_path, kind):
     """Rank 1 SIGKILLed: MPICH's banner (on the launcher's stdout) reaches the user's error
     line.  Rank 1 raising: its own one-line error, not MPICH's MPI_Abort echo after it."""
-    from hpso_addon.core import client
+    from hpso_addon.core import client, commands
 
     out = tmp_path / f"client_mpi_{kind}.jsonl"
-    cmd = client.engine_command(sys.executable, long_seq, out,
-                                client.FitOptions(particles=10, threads=1, parent_watch=True,
-                                                  subject=FAST[-1], extra=FAST[2:8]),
-                                ranks=2, mpiexec=str(MPIEXEC))
+    cmd = commands.engine_command(sys.executable, long_seq, out,
+                                  commands.FitOptions(particles=10, threads=1, parent_watch=True,
+                                                      subject=FAST[-1], extra=FAST[2:8]),
+                                  ranks=2, mpiexec=str(MPIEXEC))
     fault = f"1:3:{kind}" if kind == "kill" else "1:3"
     run = client.EngineRun(cmd, out, env=client.engine_env(_env(HPSO_FAULT=fault))).start()
     try:
@@ -397,12 +398,12 @@ def test_the_addon_client_shows_what_mpiexec_and_the_rank_said(long_seq, tmp_pat
 
 def test_the_addon_client_does_not_mistake_a_progress_line_for_the_error(long_seq, tmp_path):
     """A serial engine vanishing after progress lines: the status, not the last progress."""
-    from hpso_addon.core import client
+    from hpso_addon.core import client, commands
 
     out = tmp_path / "client.jsonl"
     opts = [a for a in FAST if a != "--quiet"]  # progress lines on stderr
-    cmd = client.engine_command(sys.executable, long_seq, out,
-                                client.FitOptions(extra=opts, parent_watch=True))
+    cmd = commands.engine_command(sys.executable, long_seq, out,
+                                  commands.FitOptions(extra=opts, parent_watch=True))
     run = client.EngineRun(cmd, out, env=client.engine_env(_env(HPSO_FAULT="0:40:exit"))).start()
     try:
         assert run.wait(TIMEOUT)

@@ -1,6 +1,6 @@
 """Retargeting onto a Rigify metarig, a Mixamo-named rig and a generated Rigify rig.
 
-Tolerances (stated in README_export.md), per frame, both arms:
+Tolerances (stated in docs/blender.md), per frame, both arms:
 
 * direction of the target's upper arm (shoulder -> elbow) and forearm (elbow -> wrist)
   within DIR_TOL_DEG of ours;

@@ -176,14 +176,14 @@ def _point_segment_distance(p, a, b):
 
 def test_cloud_and_truth_agree_on_real_motion(shared_mocap, tmp_path):
     """The yardstick itself: the rendered surface sits around the truth skeleton."""
-    from engine.cli import evaluate
+    from engine.evaluation import takes
 
     for path in (shared_mocap / "cmu" / "141_16.bvh",
                  shared_mocap / "bandai_namco" / "dataset-1_bow_normal_001.bvh"):
         if not path.exists():
             pytest.skip(f"{path} absent")
         out = tmp_path / path.stem
-        evaluate.synth_bvh(path, out, frames="0:120", stride=40, faults=synth.Faults.clean(),
+        takes.synth_bvh(path, out, frames="0:120", stride=40, faults=synth.Faults.clean(),
                            points=0)
         from engine import io
 

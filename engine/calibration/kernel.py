@@ -1,9 +1,8 @@
-"""Numba kernel of the calibration's data term (``engine.calibration.calibrate.JointProblem``).
+"""Numba kernel of the calibration's data term (``engine.calibration.problem.JointProblem``).
 
 Every residual evaluation of the joint fit measures each point of each chosen frame
-against every limb (K frames x N points x 11 segments), and the Levenberg-Marquardt
-finite differences evaluate it ~15,000 times per calibration; the numpy broadcast of it
-was a fifth of calibration's time.  ``data_distances`` validates and calls the private
+against every segment (K frames x N points x 11 segments), and the finite-difference
+Jacobian evaluates it many times.  ``data_distances`` validates and calls the private
 kernel; ``tests/naive.py::calib_data_distances`` is its plain-numpy reference.
 
 float64, not the fitter's float32: the residuals are differenced over steps of 0.1 % of
@@ -16,7 +15,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..fitting.kernels import JIT
+from ..fitting.jit import JIT
 
 
 def data_distances(

@@ -11,27 +11,29 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 from ..calibration.calibrate import CalibrationResult, CalibrationSettings, calibrate
-from ..errors import EngineError, InputError
+from ..errors import InputError
+from .common import (
+    Parser,
+    UsageError,
+    check_scale,
+    parse_args,
+    parse_frames,
+    parse_viewpoint,
+    set_threads,
+    watch_parent,
+)
+from .common import run as run_command
 
 PROG = "python -m engine calibrate"
-
-class UsageError(EngineError):
-    """A bad option value (exit code 2)."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        raise UsageError(f"{PROG}: {message} (see --help)")
 
 
 def build_parser() -> argparse.ArgumentParser:
     d = CalibrationSettings()
-    p = _Parser(prog=PROG, description="Estimate the subject's nine limb lengths and radii "
+    p = Parser(prog=PROG, description="Estimate the subject's nine limb lengths and radii "
                 "from a stretch of the recording, with uncertainties, and write a subject "
                 "file for 'fit --subject'.")
     p.add_argument("input", metavar="INPUT", help="sequence .npz, folder of clouds, or one cloud")
@@ -81,41 +83,21 @@ def write_subject(result: CalibrationResult, output: str) -> None:
         raise InputError(output, f"cannot write: {exc.strerror or exc}") from None
 
 
-def _set_threads(n: int | None) -> None:
-    if n is None:
-        return
-    import numba
-
-    top = numba.config.NUMBA_NUM_THREADS
-    if not 1 <= n <= top:
-        raise UsageError(f"{PROG}: --threads must be 1..{top}; got {n}")
-    numba.set_num_threads(n)
-
-
 def main(argv: list[str] | None = None) -> int:
-    from .fit import UsageError as FitUsage
-    from .fit import parse_frames, parse_viewpoint
-
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
-        try:
-            args = build_parser().parse_args(argv)
-        except SystemExit as exc:
-            return int(exc.code or 0)
+
+    def body() -> int:
+        args = parse_args(build_parser(), argv)
+        if isinstance(args, int):
+            return args
         s = settings_from(args)
         if args.parent_watch:
-            from .fit import _watch_parent
-
-            _watch_parent()
-        try:
-            frames = parse_frames(args.frames) if args.frames else None
-            vp = parse_viewpoint(args.viewpoint) if args.viewpoint else None
-            _set_threads(args.threads)
-        except FitUsage as exc:
-            raise UsageError(str(exc).replace("python -m engine fit", PROG)) from None
-        if not (math.isfinite(args.scale) and args.scale > 0):
-            raise UsageError(f"{PROG}: --scale must be > 0; got {args.scale}")
-        from .. import io
+            watch_parent()
+        frames = parse_frames(args.frames, PROG)
+        vp = parse_viewpoint(args.viewpoint, PROG)
+        set_threads(args.threads, PROG)
+        check_scale(PROG, args.scale)
+        from .. import io  # the readers: once the options are known to be good
 
         seq = io.open_sequence(args.input, scale=args.scale)
 
@@ -128,22 +110,5 @@ def main(argv: list[str] | None = None) -> int:
         print(result.table(), file=sys.stderr, flush=True)
         write_subject(result, args.output)
         return 0
-    except UsageError as exc:
-        print(" ".join(str(exc).split()), file=sys.stderr)
-        return 2
-    except EngineError as exc:
-        print("error: " + " ".join(str(exc).split()), file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        from .fit import _PARENT_GONE
 
-        print("interrupted (stdin closed; --parent-watch)" if _PARENT_GONE.is_set()
-              else "interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # never a traceback; HPSO_DEBUG=1 shows one
-        import os
-
-        if os.environ.get("HPSO_DEBUG"):
-            raise
-        print(f"internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+    return run_command(body)

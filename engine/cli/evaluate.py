@@ -10,105 +10,23 @@ depth   a real depth frame (.npy mm / .mat m) with intrinsics -> a cloud (.npz)
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
-from .. import skeleton as sk
-from ..errors import EngineError, InputError
+from ..errors import InputError
+from ..evaluation import report, score
+from ..evaluation.synth import Faults
+from ..evaluation.takes import CLEARANCE, synth_bvh
+from . import fit as fit_cli
+from .common import Parser, parse_args, parse_frames
+from .common import run as run_command
 
-CLEARANCE = 1.0   # metres between the sensor and the subject's nearest approach
-
-
-def parse_frames(text: str | None, n: int, source: str = "--frames") -> np.ndarray:
-    """'A:B' (half-open, like Python; either end may be empty) -> frame numbers."""
-    if text is None:
-        return np.arange(n)
-    a, sep, b = text.partition(":")
-    try:
-        lo = int(a) if a.strip() else 0
-        hi = int(b) if b.strip() else n
-        if not sep:
-            hi = lo + 1
-    except ValueError:
-        raise InputError(source, f"{text!r} is not A:B (frame numbers)") from None
-    lo, hi = max(lo, 0), min(hi, n)
-    if lo >= hi:
-        raise InputError(source, f"{text!r} selects no frame of 0..{n - 1}")
-    return np.arange(lo, hi)
+PROG = "python -m engine evaluate"
 
 
-def synth_bvh(bvh_path: str | Path, out: str | Path, *, frames: str | None = None,
-              stride: int = 1, sensors: int = 1, faults=None, seed: int = 0,
-              points: int = 1000, legs: bool = False, units: str | None = None,
-              distance: float = 2.0) -> dict:
-    """Make ``out``/{cloud.npz, subject.json, truth.npz} from one BVH file."""
-    from .. import io
-    from ..evaluation import body, roles, synth
-    from ..io import bvh
-
-    motion = bvh.load(bvh_path)
-    rmap = roles.map_roles(motion, units)
-    if stride < 1:
-        raise InputError("--stride", f"{stride} must be at least 1")
-    sel = parse_frames(frames, motion.n_frames)[::stride]
-    posed = roles.pose(motion, rmap, sel)
-    dims = body.dimensions(posed.joints)
-    # A subject who walks towards the sensor must not walk into it: keep the nearest
-    # approach at least CLEARANCE in front of the sensor (the sensor steps back).
-    nearest = float(posed.joints[..., 1].min())
-    distance = max(distance, CLEARANCE - nearest)
-    opts = synth.Options(synth.default_sensors(sensors, distance=distance),
-                         synth.Faults() if faults is None else faults, seed, points, legs)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    fps = motion.fps / stride
-    counts: list[int] = []
-
-    def clouds():
-        for c in synth.synthesise(posed, dims, opts):
-            counts.append(len(c))
-            yield c
-
-    io.save_npz(out / "cloud.npz", clouds(), frames=posed.frames, fps=fps,
-                viewpoints=np.array([s.position for s in opts.sensors]))
-    subject = {"lengths": roles.limb_lengths(posed.joints), "radii": dims.radii(),
-               "source": f"measured from {Path(bvh_path).name} (evaluate synth)"}
-    (out / "subject.json").write_text(json.dumps(subject, indent=2) + "\n", encoding="utf-8")
-    save_truth(out / "truth.npz", posed, source=str(bvh_path), extra={
-        "units": rmap.units, "scale": rmap.scale, "head_mode": rmap.head_mode,
-        "roles": json.dumps(rmap.names), "settings": json.dumps(_settings(opts, stride)),
-    })
-    return {"frames": int(len(sel)), "points_mean": float(np.mean(counts)),
-            "distance": distance,
-            "units": rmap.units, "head": rmap.head_mode, "roles": rmap.names, "fps": fps}
-
-
-def _settings(opts, stride: int) -> dict:
-    from dataclasses import asdict
-    return {"faults": asdict(opts.faults), "seed": opts.seed, "points": opts.points,
-            "legs": opts.legs, "stride": stride,
-            "sensors": [asdict(s) for s in opts.sensors]}
-
-
-def save_truth(path: str | Path, posed, source: str, extra: dict | None = None) -> None:
-    """Truth joints (F,10,3) m with frame numbers, names and the BVH->world transform."""
-    data = {
-        "joints": posed.joints.astype(np.float64), "frames": posed.frames.astype(np.int64),
-        "names": np.array(sk.JOINTS, dtype=str), "fps": np.array(float(posed.fps)),
-        "transform": posed.transform, "source": np.array(source, dtype=str),
-    }
-    for k, v in (extra or {}).items():
-        data[k] = np.array(v) if not isinstance(v, str) else np.array(v, dtype=str)
-    np.savez(path, **data)
-
-
-def _faults_from(args) -> object:
-    from ..evaluation.synth import Faults
-
+def _faults_from(args) -> Faults:
     f = Faults() if args.noise else Faults.clean()
     upd = {k: getattr(args, k) for k in ("depth", "dropout", "holes", "hole_radius",
                                           "flying", "outliers") if getattr(args, k) is not None}
@@ -151,10 +69,39 @@ def _add_synth(sub) -> None:
                    help="points per frame over all sensors (0: every visible pixel)")
     p.add_argument("--legs", action="store_true", help="render legs (default: seated, none)")
     p.add_argument("--units", help="force BVH units: m, dm, cm, mm, inch, cmu (else guessed)")
+    p.add_argument("--room", action="store_true",
+                   help="a depth camera in a room instead: the whole body (legs and feet) "
+                   "with floor, walls and a cabinet seen by a tilted 320x240 camera; writes "
+                   "DIR/depth/ (16-bit PNGs + intrinsics.json) and DIR/cloud.npz in the camera "
+                   "frame, DIR/truth.npz (camera frame), DIR/truth_world.npz and DIR/cut/ (the "
+                   "take cut to the person by hand)")
+    p.add_argument("--desk", action="store_true", help="--room: a desk in front of the person")
+
+
+def _cmd_room(args, frames) -> int:
+    from ..evaluation import room
+    from ..evaluation.room_scene import Noise
+    from ..io import bvh
+
+    opts = room.RoomOptions(desk=args.desk, seed=args.seed,
+                            noise=Noise() if args.noise else Noise.clean())
+    sel = None
+    if frames is not None:
+        lo, hi = frames
+        sel = np.arange(lo or 0, hi if hi is not None else bvh.load(args.bvh).n_frames)
+    info = room.synth_room(args.bvh, args.out, frames=sel, stride=args.stride,
+                           units=args.units, opts=opts)
+    print(f"{args.out}: {info['frames']} frames, {info['points_mean']:.0f} points/frame, "
+          f"camera {info['camera_height']:.2f} m up, pitched {info['pitch']:.1f} deg, "
+          f"{info['distance']:.2f} m away")
+    return 0
 
 
 def _cmd_synth(args) -> int:
-    info = synth_bvh(args.bvh, args.out, frames=args.frames, stride=args.stride,
+    frames = parse_frames(args.frames, f"{PROG} synth")
+    if args.room:
+        return _cmd_room(args, frames)
+    info = synth_bvh(args.bvh, args.out, frames=frames, stride=args.stride,
                      sensors=args.sensors, faults=_faults_from(args), seed=args.seed,
                      points=args.points, legs=args.legs, units=args.units,
                      distance=args.distance)
@@ -175,9 +122,14 @@ def _add_score(sub) -> None:
 
 
 def _cmd_score(args) -> int:
-    from ..evaluation import score
+    from ..evaluation import room
 
-    summ = score.run(args.fit, args.truth, args.out)
+    with np.load(args.truth, allow_pickle=False) as z:
+        camera = "frame" in z.files and str(z["frame"]) == "camera"
+    if camera:  # a room take: the fit's world mapped back by its header's world_from_input
+        summ = room.score_in_camera(args.fit, args.truth, args.out)
+    else:
+        summ = score.run(args.fit, args.truth, args.out)
     print(score.table(summ))
     return 0
 
@@ -263,26 +215,39 @@ def _add_report(sub) -> None:
 
 
 def _cmd_report(args) -> int:
-    from ..evaluation import report
+    parse_frames(args.frames, f"{PROG} report")  # checked here; the report keeps the text
+    return report.main(args, settings_for=_fit_settings)
 
-    return report.main(args)
+
+def _fit_settings(particles: int, seed: int, flat: bool, extra: list[str]):
+    """The FitSettings ``fit`` would use for these options (the Figure 6 re-run)."""
+    argv = ["cloud.npz", "--output", "unused.jsonl", "--particles", str(particles),
+            "--seed", str(seed)] + (["--flat"] if flat else [])
+    return fit_cli.settings_for(argv + list(extra))
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m engine evaluate", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> Parser:
+    ap = Parser(prog=PROG, description=__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     _add_synth(sub)
     _add_score(sub)
     _add_report(sub)
     _add_depth(sub)
-    args = ap.parse_args(argv)
-    try:
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+
+    def body() -> int:
+        args = parse_args(build_parser(), argv)
+        if isinstance(args, int):
+            return args
         return {"synth": _cmd_synth, "score": _cmd_score, "report": _cmd_report,
                 "depth": _cmd_depth}[args.cmd](args)
-    except EngineError as exc:
-        print(f"evaluate {args.cmd}: {exc}", file=sys.stderr)
-        return 1
+
+    return run_command(body)
 
 
 if __name__ == "__main__":

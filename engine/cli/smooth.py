@@ -5,37 +5,51 @@ The filters are ``engine.fitting.smooth``; this module is their command line onl
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from ..errors import EngineError
 from ..fitting.smooth import METHODS, _check_strength, error_curve, smooth_file, write_curve
+from .common import Parser, UsageError, parse_args
+from .common import run as run_command
+
+PROG = "python -m engine smooth"
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m engine smooth",
-        description="Smooth a fitted JSON Lines run (parameter curves, within joint limits).",
-    )
+def build_parser() -> Parser:
+    ap = Parser(prog=PROG, description="Smooth a fitted JSON Lines run (parameter curves, "
+                "within joint limits).")
     ap.add_argument("input", help="JSON Lines from `python -m engine fit`")
     ap.add_argument("--output", required=True, help="smoothed JSON Lines to write")
     ap.add_argument("--strength", type=float, default=0.5, help="0 (off) .. 1 (strongest)")
     ap.add_argument("--method", choices=METHODS, default="savgol")
     ap.add_argument("--curve", help="also write the per-frame error curve as CSV")
-    args = ap.parse_args(argv)
-    try:
-        _check_strength(args.strength)
-        frames = smooth_file(args.input, args.output, args.strength, method=args.method)
-        curve = error_curve(frames)
-        if args.curve:
-            write_curve(args.curve, curve)
-    except (EngineError, ValueError, OSError) as exc:
-        print(f"engine smooth: {exc}", file=sys.stderr)
-        return 1
-    bad = curve["frame"][curve["bad"]].tolist()
-    print(
-        f"smoothed {len(frames)} frames (strength {args.strength}, {args.method}); "
-        f"max shift {1000.0 * curve['shift'].max():.1f} mm; "
-        f"flagged frames: {bad if bad else 'none'}"
-    )
-    return 0
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+
+    def body() -> int:
+        args = parse_args(build_parser(), argv)
+        if isinstance(args, int):
+            return args
+        try:
+            _check_strength(args.strength)
+        except ValueError as exc:
+            raise UsageError(f"{PROG}: --{exc}") from None
+        try:
+            frames = smooth_file(args.input, args.output, args.strength, method=args.method)
+            curve = error_curve(frames)
+            if args.curve:
+                write_curve(args.curve, curve)
+        except (ValueError, OSError) as exc:
+            raise EngineError(str(exc)) from None
+        bad = curve["frame"][curve["bad"]].tolist()
+        print(
+            f"smoothed {len(frames)} frames (strength {args.strength}, {args.method}); "
+            f"max shift {1000.0 * curve['shift'].max():.1f} mm; "
+            f"flagged frames: {bad if bad else 'none'}"
+        )
+        return 0
+
+    return run_command(body)

@@ -12,7 +12,7 @@ output only.  Steps:
 3. its Figure 6: hierarchical against flat, best cost against iteration on the first
    (bootstrap) frame with the phase changes marked.  The JSONL frame records carry only
    per-phase totals, so the per-iteration curve is recorded in-process through the
-   tracker's API (``engine.fitting.tracker.Tracker`` with a recording ``PhaseMonitor``), on the
+   tracker's API (``engine.fitting.tracker.Tracker``'s ``on_phase_end`` hook), on the
    same cloud and settings; the JSONL totals of the subprocess fits are tabulated beside;
 4. accuracy against particles (from 2) and against the noise level (all faults scaled).
 
@@ -28,12 +28,23 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
+from .. import io
 from .. import skeleton as sk
 from ..errors import InputError
+from ..fitting import model
+from ..fitting.settings import FitSettings
+from ..fitting.tracker import Tracker
+from . import score
+from .report_plots import figure6, line_plot
+from .score import load_truth
+from .synth import Faults
+from .takes import synth_bvh
 
 REPO = Path(__file__).resolve().parents[2]
 CONDITIONS = (("clean", 1), ("noisy", 1), ("clean", 2), ("noisy", 2))
@@ -62,18 +73,12 @@ class Runner:
         self.reused = 0
 
     def _synth(self, bvh: Path, where: Path, faults, sensors: int) -> None:
-        from ..cli.evaluate import synth_bvh
-
         synth_bvh(bvh, where, frames=self.args.frames, stride=self.args.stride,
                   sensors=sensors, faults=faults, seed=self.args.seed,
                   points=self.args.points)
 
     def run(self, bvh: Path, tag: str, faults, sensors: int, particles: int,
             flat: bool = False) -> dict:
-        from dataclasses import asdict
-
-        from . import score
-
         where = self.out / "runs" / bvh.stem / tag
         where.mkdir(parents=True, exist_ok=True)
         synth_key = {"bvh": str(bvh), "mtime": bvh.stat().st_mtime, "faults": asdict(faults),
@@ -158,105 +163,18 @@ def _accuracy_rows(results: list[dict]) -> list[list]:
     return rows
 
 
-def _plots():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def _fit_settings(where: Path, particles: int, seed: int, flat: bool, extra: list[str]):
-    """The FitSettings the fit CLI would use for these options (its own parser)."""
-    import dataclasses
-
-    from ..cli import fit as cli
-    from ..fitting.cost import CostSettings
-
-    argv = [str(where / "cloud.npz"), "--output", str(where / "unused.jsonl"),
-            "--particles", str(particles), "--seed", str(seed)] + (["--flat"] if flat else [])
-    settings, cost_kw = cli.settings_from(cli.build_parser().parse_args(argv + list(extra)))
-    return dataclasses.replace(settings, cost=CostSettings(**cost_kw))
-
-
-def _iteration_curves(where: Path, particles: int, seed: int, flat: bool,
-                      extra: list[str] = ()) -> dict:
+def _iteration_curves(where: Path, settings: FitSettings) -> dict:
     """Best cost at every iteration of the first frame, via the tracker's API."""
-    from .. import io
-    from ..fitting import hierarchy, model, tracker
-
     seq = io.open_sequence(where / "cloud.npz")
     frame = seq.read(0)
     subject = model.Subject.load(where / "subject.json")
     histories: list[list[float]] = []
-    phases: list = []
-
-    class Recording(hierarchy.PhaseMonitor):
-        def record(self, best: float) -> bool:
-            stop = super().record(best)
-            if stop:
-                histories.append(list(self.history))
-            return stop
-
-    original = tracker.PhaseMonitor
-    tracker.PhaseMonitor = Recording
-    try:
-        settings = _fit_settings(where, particles, seed, flat, extra)
-        tr = tracker.Tracker(subject, settings, viewpoints=seq.viewpoints)
-        res = tr.fit(frame.points, 0)
-    finally:
-        tracker.PhaseMonitor = original
+    tr = Tracker(subject, settings, viewpoints=seq.viewpoints,
+                 on_phase_end=lambda number, history: histories.append(history))
+    res = tr.fit(frame.points, 0)
     phases = [p for p in res.phases if p.get("phase") != "local"]
     return {"histories": histories, "phases": phases, "joints": res.joints.tolist(),
             "seconds": res.seconds}
-
-
-def _figure6(curves: dict, truth_joints: np.ndarray, path: Path) -> list[list]:
-    plt = _plots()
-    fig, ax = plt.subplots(figsize=(10, 5.5))
-    rows = []
-    for label, colour in (("hierarchical", "tab:blue"), ("flat", "tab:red")):
-        c = curves[label]
-        hist, log = c["histories"], c["phases"]
-        if len(log) != len(hist):     # cannot align: draw in order, one group
-            log = [{"start": 0} for _ in hist]
-        groups: dict = {}
-        extra = []                    # refinement after the starts (continues the best)
-        for h, p in zip(hist, log):
-            if "start" in p:
-                groups.setdefault(p["start"], []).append(h)
-            else:
-                extra.append((h, p))
-        ends = {k: g[-1][-1] for k, g in groups.items()}
-        best = min(ends, key=ends.get) if ends else None
-        for k, g in groups.items():
-            seq = g + ([h for h, _ in extra] if k == best else [])
-            x0, xs, ys, marks = 0, [], [], []
-            for h in seq:
-                xs += list(range(x0 + 1, x0 + len(h) + 1))
-                ys += h
-                x0 += len(h)
-                marks.append(x0)
-            ax.plot(xs, ys, color=colour, lw=2.0 if k == best else 0.8,
-                    alpha=1.0 if k == best else 0.45,
-                    label=f"{label} (best of {len(groups)} starts)" if k == best else None)
-            if k == best:
-                for m in marks[:-1]:
-                    ax.axvline(m + 0.5, color=colour, ls=":", lw=1)
-        err = 1000 * float(np.mean(np.linalg.norm(np.array(c["joints"]) - truth_joints, axis=1)))
-        total = sum(len(h) for h in hist)
-        rows.append([label, len(groups), len(extra), total,
-                     f"{min(ends.values()):.4g}" if ends else "-", f"{err:.1f}",
-                     f"{c['seconds']:.2f}"])
-    ax.set_xlabel("iteration (dotted: phase changes of the best start, then its refinements)")
-    ax.set_ylabel("best cost")
-    ax.set_yscale("log")
-    ax.set_title("Figure 6: hierarchical vs flat PSO, bootstrap frame")
-    ax.legend()
-    ax.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return rows
 
 
 def _phase_note(phases: list | None) -> str:
@@ -271,25 +189,6 @@ def _phase_note(phases: list | None) -> str:
             f"{total} iterations")
 
 
-def _line_plot(xs, series: dict, xlabel: str, ylabel: str, title: str, path: Path,
-               logx: bool = False) -> None:
-    plt = _plots()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for label, ys in series.items():
-        ax.plot(xs, ys, "o-", label=label)
-    if logx:
-        ax.set_xscale("log", base=2)
-        ax.set_xticks(list(xs), [str(x) for x in xs])
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def _git_commit() -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO,
@@ -299,9 +198,9 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def main(args) -> int:
-    from .synth import Faults
-
+def main(args, settings_for: Callable[[int, int, bool, list[str]], FitSettings]) -> int:
+    """Run the suite for the ``evaluate report`` options ``args``; ``settings_for(particles,
+    seed, flat, extra fit arguments)`` is the FitSettings the fit command would use."""
     folder = Path(args.folder)
     if not folder.is_dir():
         raise InputError(str(folder), "no such folder")
@@ -346,17 +245,15 @@ def main(args) -> int:
         extras = {"table3": table3, "flat": flat, "noise": noise}
         hier = next(r for r in results if r["file"] == first.name and r["tag"] == "noisy-1s")
         try:
+            where = out / "runs" / first.stem / "noisy-1s"
             curves = {
-                "hierarchical": _iteration_curves(out / "runs" / first.stem / "noisy-1s",
-                                                  args.particles, args.seed, False,
-                                                  args.fit_arg),
-                "flat": _iteration_curves(out / "runs" / first.stem / "noisy-1s",
-                                          args.particles, args.seed, True, args.fit_arg),
+                "hierarchical": _iteration_curves(where, settings_for(
+                    args.particles, args.seed, False, args.fit_arg)),
+                "flat": _iteration_curves(where, settings_for(
+                    args.particles, args.seed, True, args.fit_arg)),
             }
-            from .score import load_truth
-
             truth0 = load_truth(out / "runs" / first.stem / "noisy-1s" / "truth.npz").joints[0]
-            extras["figure6_rows"] = _figure6(curves, truth0, out / "figure6.png")
+            extras["figure6_rows"] = figure6(curves, truth0, out / "figure6.png")
 
             def runs(phases):
                 return [(p["phase"], p["iterations"]) for p in phases or []
@@ -432,7 +329,7 @@ def write_report(args, out: Path, files, results, extras, wall: float,
                             rows), ""]
         good = [(p, r) for p, r in zip(PARTICLES, t3) if "error" not in r]
         if good:
-            _line_plot([p for p, _ in good],
+            line_plot([p for p, _ in good],
                        {"mean error (mm)": [r["summary"]["mean_mm"] for _, r in good],
                         "seconds per frame x100": [100 * np.mean(r["seconds"]) for _, r in good]},
                        "particles", "mm  /  s x100", "accuracy and time against particles",
@@ -477,7 +374,7 @@ def write_report(args, out: Path, files, results, extras, wall: float,
                               f"{r['summary']['pck50']:.2f}", f"{r['summary']['pck100']:.2f}"]
                              for lv, r in nz]), ""]
         if nz:
-            _line_plot([lv for lv, _ in nz],
+            line_plot([lv for lv, _ in nz],
                        {"mean": [r["summary"]["mean_mm"] for _, r in nz],
                         "median": [r["summary"]["median_mm"] for _, r in nz]},
                        "noise level (x defaults)", "joint error (mm)",

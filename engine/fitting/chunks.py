@@ -12,12 +12,6 @@ fitting its stretches with the whole swarm on its own; otherwise a pool of
 sequence order, a stretch at a time as each is finished (so records arrive in bursts,
 not one per frame).  Random streams are keyed to the frame index, so a stretch's fit is
 the same whichever process fits it.
-
-When it pays: the swarm split (plain ``mpiexec``) keeps one track and pays a collective
-every iteration, which is cheap only on fast interconnects and only when a frame's work
-is large (big swarms, many points); chunks need no communication while fitting and
-scale to as many processes as stretches, at the price of K bootstraps (a second or so
-each) and K-1 joins.  Long offline recordings: chunks; live or short sequences: ranks.
 """
 
 from __future__ import annotations
@@ -25,15 +19,16 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing as mp
 import os
-import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-from .. import wire
 from . import model
 from .comm import SerialComm
-from .tracker import FitSettings, Tracker
+from .run import iter_records
+from .settings import FitSettings
+from .tracker import Tracker
 
 OVERLAP = 5  # lead-in frames of every stretch after the first
 
@@ -62,8 +57,6 @@ def plan(todo: list[int], k: int, overlap: int = OVERLAP) -> list[Job]:
 def fit_job(seq, job: Job, subject: model.Subject, settings: FitSettings,
             init: np.ndarray | None) -> list[dict]:
     """The records of one stretch, fitted with the whole swarm in this process."""
-    from ..cli.fit import iter_records
-
     tracker = Tracker(subject, settings, comm=SerialComm(), viewpoints=seq.viewpoints)
     if init is not None and job.number == 0:
         tracker.set_pose(init)
@@ -73,57 +66,37 @@ def fit_job(seq, job: Job, subject: model.Subject, settings: FitSettings,
 
 def _worker(payload: tuple) -> list[dict]:
     """Pool entry point: reopen the input (nothing big crosses processes) and fit."""
-    path, scale, job, subject_json, settings, init, threads = payload
+    reopen, job, subject_json, settings, init, threads = payload
     if threads:
         import numba
 
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-    from .. import io
-
-    seq = io.open_sequence(path, scale=scale)
+    seq = reopen()
     subject = model.Subject.from_mapping(subject_json)
     return fit_job(seq, job, subject, settings, init)
 
 
-def run(args, comm, seq, todo, subject, settings, init, out_holder) -> int:
-    """``fit --chunks K``: see the module docstring."""
-    from ..cli.fit import Progress, _open_output, header_record, progress_text
-
-    jobs = plan(todo, args.chunks)
-    out = _open_output(args, comm, out_holder)
-    if comm.rank == 0:
-        wire.write(out, header_record(args, seq, subject, settings, len(todo), comm))
-    progress = Progress(len(todo), args.quiet or comm.rank != 0)
-    counts = {"frame": 0, "skip": 0}
-    done = 0
-
-    def emit(recs: list[dict]) -> None:
-        nonlocal done
-        for rec in recs:
-            done += 1
-            counts[rec["type"]] += 1
-            wire.write(out, rec)
-            progress(done, progress_text(rec))
-
+def records(seq, todo: list[int], k: int, subject: model.Subject, settings: FitSettings,
+            init: np.ndarray | None, comm: SerialComm, *, reopen: Callable[[], object],
+            threads: int | None) -> Iterator[dict]:
+    """``fit --chunks K``: the ``frame``/``skip`` records in sequence order, on rank 0 (the
+    other ranks yield nothing).  ``reopen()`` opens the input again in a pool worker: a
+    picklable callable, e.g. ``functools.partial(engine.io.open_sequence, path)``."""
+    jobs = plan(todo, k)
     if comm.size > 1:
         for job in jobs:
             owner = job.number % comm.size
             if comm.rank == owner:
                 recs = fit_job(seq, job, subject, settings, init)
                 if owner != 0:
-                    comm.comm.send(recs, dest=0, tag=job.number)
+                    comm.send(recs, dest=0, tag=job.number)
             if comm.rank == 0:
-                emit(recs if owner == 0 else comm.comm.recv(source=owner, tag=job.number))
-    else:
-        workers = max(1, min(len(jobs), os.cpu_count() or 1))
-        threads = args.threads or max(1, (os.cpu_count() or 1) // workers)
-        payloads = [(str(args.input), args.scale, job, subject.to_json(), settings,
-                     init, threads) for job in jobs]
-        ctx = mp.get_context("spawn")  # never fork a process that holds numba threads
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            for recs in pool.map(_worker, payloads):  # in order, as each completes
-                emit(recs)
-    if comm.rank == 0:
-        wire.write(out, {"type": "end", "frames": counts["frame"], "skipped": counts["skip"],
-                         "seconds": round(time.perf_counter() - out_holder[1], 3)})
-    return 0
+                yield from (recs if owner == 0 else comm.recv(source=owner, tag=job.number))
+        return
+    workers = max(1, min(len(jobs), os.cpu_count() or 1))
+    threads = threads or max(1, (os.cpu_count() or 1) // workers)
+    payloads = [(reopen, job, subject.to_json(), settings, init, threads) for job in jobs]
+    ctx = mp.get_context("spawn")  # never fork a process that holds numba threads
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        for recs in pool.map(_worker, payloads):  # in order, as each completes
+            yield from recs

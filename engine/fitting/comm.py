@@ -73,6 +73,16 @@ class SerialComm:
         """Rank 0's decision, seen by every rank."""
         return bool(flag)
 
+    def gather(self, obj: object, root: int = 0) -> list | None:
+        """Every rank's ``obj`` in rank order on ``root`` (None elsewhere)."""
+        return [obj]
+
+    def send(self, obj: object, dest: int, tag: int = 0) -> None:
+        raise RuntimeError("a communicator of one has no other rank to send to")
+
+    def recv(self, source: int, tag: int = 0) -> object:
+        raise RuntimeError("a communicator of one has no other rank to receive from")
+
     def barrier(self) -> None:
         pass
 
@@ -157,6 +167,15 @@ class MPIComm(SerialComm):
             self.bytes_sent += self.size - 1
         self.comm_seconds += time.perf_counter() - t
         return bool(buf[0])
+
+    def gather(self, obj: object, root: int = 0) -> list | None:
+        return self.comm.gather(obj, root=root)
+
+    def send(self, obj: object, dest: int, tag: int = 0) -> None:
+        self.comm.send(obj, dest=dest, tag=tag)
+
+    def recv(self, source: int, tag: int = 0) -> object:
+        return self.comm.recv(source=source, tag=tag)
 
     def barrier(self) -> None:
         self.comm.Barrier()

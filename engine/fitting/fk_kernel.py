@@ -1,18 +1,18 @@
-"""Forward kinematics for a whole swarm as a numba kernel (the cost kernels call it inline).
+"""Forward kinematics for a whole swarm as a numba kernel; the cost kernels call ``fk_one`` inline.
 
-The same chain as ``engine.fitting.model.bone_frames`` (which stays the readable reference and is
-what the tests compare against), written as scalar loops so it can run per particle
-inside the cost kernels' ``prange`` without allocating.  The model's table enters only as
-arrays (:data:`TABLES`), never as numba globals, so a change to ``engine.skeleton`` can
-never be hidden by numba's on-disk cache.
+The same chain as ``engine.fitting.model.bone_frames``, written as scalar loops so it runs
+per particle inside the cost kernels' ``prange`` without allocating.  The model's table
+enters only as arrays (:data:`TABLES`), never as numba globals.  Reference:
+``tests/naive.py`` (``bone_frames``, ``segments``).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
 from . import model
-from .kernels import fk_batch
+from .jit import JIT
 
 # Rotation order of every bone as axis indices in the order applied ('XYZ' -> 0, 1, 2).
 ORDER_IDX = np.array([["XYZ".index(c) for c in o] for o in model.ORDER], dtype=np.int64)
@@ -25,6 +25,80 @@ TABLES = (
     ORDER_IDX,
     np.ascontiguousarray(model.TRANS_DOF, dtype=np.int64),
 )
+
+
+@njit(**JIT)
+def fk_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot, head):
+    """One particle: ``q`` (24,) metres/degrees -> ``rot`` (L,3,3), ``head`` (L,3), float64.
+
+    ``rot[b]`` has the bone's local axes as columns (local Y along the limb), as in
+    ``model.bone_frames``; writes into the given arrays.
+    """
+    deg = np.pi / 180.0
+    euler = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    ax = np.empty((3, 3))
+    for b in range(rest_rel.shape[0]):
+        # R = R_last @ ... @ R_first (Blender: the first letter is applied first)
+        for i in range(3):
+            for j in range(3):
+                euler[i, j] = 1.0 if i == j else 0.0
+        for step in range(3):
+            k = order[b, step]
+            d = axis_dof[b, k]
+            if d < 0:
+                continue
+            ang = q[d] * deg
+            c = np.cos(ang)
+            s = np.sin(ang)
+            for i in range(3):
+                for j in range(3):
+                    ax[i, j] = 1.0 if i == j else 0.0
+            i1 = (k + 1) % 3
+            j1 = (k + 2) % 3
+            ax[i1, i1] = c
+            ax[j1, j1] = c
+            ax[i1, j1] = -s
+            ax[j1, i1] = s
+            for i in range(3):
+                for j in range(3):
+                    tmp[i, j] = ax[i, 0] * euler[0, j] + ax[i, 1] * euler[1, j] + ax[i, 2] * euler[2, j]
+            for i in range(3):
+                for j in range(3):
+                    euler[i, j] = tmp[i, j]
+        # local = REST_REL[b] @ euler
+        for i in range(3):
+            for j in range(3):
+                tmp[i, j] = (rest_rel[b, i, 0] * euler[0, j] + rest_rel[b, i, 1] * euler[1, j]
+                             + rest_rel[b, i, 2] * euler[2, j])
+        p = parent[b]
+        if p < 0:
+            for i in range(3):
+                for j in range(3):
+                    rot[b, i, j] = tmp[i, j]
+                head[b, i] = q[trans_dof[i]]
+        else:
+            for i in range(3):
+                for j in range(3):
+                    rot[b, i, j] = (rot[p, i, 0] * tmp[0, j] + rot[p, i, 1] * tmp[1, j]
+                                    + rot[p, i, 2] * tmp[2, j])
+                head[b, i] = head[p, i] + rot[p, i, 1] * lengths[p]
+
+
+@njit(parallel=True, **JIT)
+def _fk_batch(params, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot, head):
+    """FK for a swarm: params (P,24) -> rot (P,L,3,3), head (P,L,3), float64."""
+    for p in prange(params.shape[0]):
+        fk_one(params[p], lengths, rest_rel, parent, axis_dof, order, trans_dof, rot[p], head[p])
+
+
+@njit(**JIT)
+def segments_f32(rot, head, lengths, a, b):
+    """Limb heads/tails of one particle as float32 (L,3) each."""
+    for li in range(head.shape[0]):
+        for i in range(3):
+            a[li, i] = np.float32(head[li, i])
+            b[li, i] = np.float32(head[li, i] + rot[li, i, 1] * lengths[li])
 
 
 def bone_frames(params: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -41,7 +115,7 @@ def bone_frames(params: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np
     n = params.shape[0]
     rot = np.empty((n, model.N_LIMB, 3, 3))
     head = np.empty((n, model.N_LIMB, 3))
-    fk_batch(params, lengths, *TABLES, rot, head)
+    _fk_batch(params, lengths, *TABLES, rot, head)
     return rot, head
 
 

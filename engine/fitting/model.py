@@ -125,6 +125,13 @@ class Subject:
         Path(path).write_text(json.dumps(self.to_json(), indent=2) + "\n", encoding="utf-8")
 
 
+def check_subject(subject: object) -> Subject:
+    """``subject`` itself if it is a Subject, else ValueError."""
+    if not isinstance(subject, Subject):
+        raise ValueError(f"subject must be an engine.fitting.model.Subject; got {type(subject).__name__}")
+    return subject
+
+
 def _axis_rot(angle: np.ndarray, axis: int) -> np.ndarray:
     """Rotation matrices (P,3,3) about local axis 0/1/2 by ``angle`` radians (P,)."""
     c, s = np.cos(angle), np.sin(angle)

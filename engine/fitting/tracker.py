@@ -1,6 +1,6 @@
 """Frame-by-frame fitting: bootstrap or warm start, the phases, recovery of lost limbs.
 
-Per frame (DESIGN.md, "Tracking loop"):
+Per frame:
 
 1. ``prepare_frame`` (engine.fitting.cost) turns the points into the kernels' arrays; a frame with
    fewer than ``min_points`` points is a skip (the track carries over it).
@@ -33,7 +33,7 @@ import importlib
 import math
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
 from types import ModuleType
 
 import numpy as np
@@ -42,7 +42,8 @@ from .. import skeleton as sk
 from . import model
 from .comm import SerialComm, split
 from .hierarchy import Phase, PhaseMonitor, StopRule, phases
-from .swarm import Bounds, ParticleStreams, PSOParams, SwarmState, ring_best, update, update_bests
+from .settings import FitSettings, FrameFit, FrameSkip
+from .swarm import Bounds, ParticleStreams, SwarmState, ring_best, update, update_bests
 
 D = sk.N_DOF
 YAW = sk.dof_index("root_ry")
@@ -81,89 +82,6 @@ GROUP_NAME = {sk.DOF_NAMES[_ARM["l"][0]]: "left arm", sk.DOF_NAMES[_ARM["r"][0]]
               sk.DOF_NAMES[_NECK[0]]: "neck"}
 
 
-@dataclass(frozen=True)
-class FitSettings:
-    """Every knob of the fit (written into the output header)."""
-
-    particles: int = 100
-    seed: int = 0
-    topology: str = "global"
-    flat: bool = False  # all 24 dofs at once, bootstrap and tracking (the comparison mode)
-    # hierarchical bootstrap, then one 24-dof phase per tracked frame (False: the paper's
-    # phases on every frame); as accurate and 2-4x faster on real-mocap clouds
-    track_flat: bool = True
-    pso: PSOParams = field(default_factory=PSOParams)
-    bootstrap_stop: StopRule = field(
-        default_factory=lambda: StopRule(window=10, rel_slope=1e-3, min_iter=20, cap=80))
-    track_stop: StopRule = field(  # per phase of a hierarchical tracked frame
-        default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=4, cap=6))
-    # The one 24-dof phase of a flat tracked frame needs more room than a phase of five:
-    # with min 4 / cap 6 the track lagged a rising arm and never caught up (sample wave,
-    # 4 seeds: 39.0 -> 32.1 mm mean joint error with min 8 / cap 16; real-mocap synth bye
-    # 43.0 -> 36.2 mm, CMU 141_16 43.7 -> 39.9 mm, 2 seeds each).
-    track_flat_stop: StopRule = field(
-        default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=8, cap=16))
-    starts: int = 3
-    warm_fraction: float = 0.6
-    track_spread: float = 0.4
-    explore_scale: float = 3.0
-    # Off by default: on clouds from real mocap it lowered the cost but raised the joint
-    # error (the cost's minimum is biased there; bench/bench_fit.py measures it).
-    local_search: int = 0
-    arm_refine: bool = True
-    phase_weights: bool = True  # bootstrap phases weigh only fitted limbs' model->data term
-    min_points: int = 30
-    max_points: int = 1500
-    lost_factor: float = 3.0
-    lost_floor: float = 0.1
-    lost_window: int = 10
-    root_margin: float = 0.35
-    yaw_window: float = 75.0
-    viewpoint: tuple[float, float, float] | None = None
-    cost: object = None  # engine.fitting.cost.CostSettings; None = its defaults
-
-    def __post_init__(self) -> None:
-        if self.particles < 2:
-            raise ValueError("need at least 2 particles")
-        if self.topology not in ("global", "ring"):
-            raise ValueError(f"topology must be 'global' or 'ring', not {self.topology!r}")
-        if self.starts < 1 or self.starts > 8:
-            raise ValueError("starts must be 1..8")
-        if not 0.0 <= self.warm_fraction <= 1.0:
-            raise ValueError("warm_fraction must be in [0, 1]")
-
-    def to_json(self) -> dict:
-        """Plain JSON-able settings (the cost's own settings included)."""
-        out = asdict(self)
-        out["cost"] = asdict(self.cost) if _is_dc(self.cost) else None
-        if self.viewpoint is not None:
-            out["viewpoint"] = list(self.viewpoint)
-        return out
-
-
-def _is_dc(obj: object) -> bool:
-    return hasattr(obj, "__dataclass_fields__")
-
-
-@dataclass
-class FrameFit:
-    """One fitted frame (what the ``frame`` record carries)."""
-
-    params: np.ndarray  # (24,)
-    joints: np.ndarray  # (10, 3)
-    cost: float
-    iterations: int
-    seconds: float
-    mode: str
-    phases: list[dict]
-    limb_cost: np.ndarray  # (9,)
-
-
-@dataclass
-class FrameSkip:
-    reason: str
-
-
 def yaw_facing(direction: np.ndarray) -> float:
     """The root yaw (degrees) that turns the subject's front towards ``direction``.
 
@@ -184,7 +102,10 @@ class Tracker:
 
     def __init__(self, subject: model.Subject, settings: FitSettings,
                  comm: SerialComm | None = None, cost: ModuleType | None = None,
-                 viewpoints: np.ndarray | None = None):
+                 viewpoints: np.ndarray | None = None,
+                 on_phase_end: Callable[[int, list[float]], None] | None = None):
+        """``on_phase_end(phase number, best cost per iteration)`` is called as every
+        swarm phase ends (convergence plots); ``trace`` below records every iteration."""
         self.subject = subject
         self.s = settings
         self.comm = comm or SerialComm()
@@ -213,6 +134,7 @@ class Tracker:
         # When a list: one (phase number, best cost, best pose) per PSO iteration, for
         # convergence plots (bench/bench_fit.py); None in normal runs.
         self.trace: list | None = None
+        self.on_phase_end = on_phase_end
         self._fd = None
         self._index = 0
 
@@ -439,6 +361,8 @@ class Tracker:
                     self.trace.append((phase.number, best_f, best_x.copy()))
                 if self.comm.decide(mon.record(best_f)):
                     break
+            if self.on_phase_end is not None:
+                self.on_phase_end(phase.number, list(mon.history))
             log.append({"phase": phase.number, "iterations": mon.iterations,
                         "cost": float(best_f)})
         self.state = st

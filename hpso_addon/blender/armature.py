@@ -9,6 +9,7 @@ constraints (local space) and IK limits all come from the same table.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import bpy
 from mathutils import Matrix
@@ -124,3 +125,51 @@ def set_limits_enabled(obj: bpy.types.Object, enabled: bool) -> None:
         con = pb.constraints.get(LIMIT_CONSTRAINT)
         if con is not None and pb.name in specs:
             con.enabled = enabled or rig.limit_constraint_exact(specs[pb.name])
+
+
+def read_subject(path: str) -> dict:
+    """A subject JSON as a dict, or ValueError with one line naming the file."""
+    p = Path(bpy.path.abspath(path))
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: not a readable subject JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: expected an object with 'lengths' and 'radii'")
+    return data
+
+
+def rebuild_rig(obj: bpy.types.Object, subject: dict) -> None:
+    """Give an HPSO rig the lengths (and stored radii) of ``subject``, keeping its keys.
+
+    The edit bones are re-laid from the model table exactly as ``build_armature`` lays
+    them; pose bones, their channels, constraints and the action are untouched, so every
+    keyed rotation (and the root's keyed location) means the same dof values as before.
+    """
+    specs = rig.bone_specs(subject)
+    view_layer = bpy.context.view_layer
+    previous = view_layer.objects.active
+    mode = previous.mode if previous is not None else "OBJECT"
+    if mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    ebs = obj.data.edit_bones
+    for spec in specs:  # parents first, so a connected child follows its parent's tail
+        eb = ebs[spec.name]
+        eb.use_connect = False
+        eb.head = (0.0, 0.0, 0.0)
+        eb.tail = (0.0, spec.length, 0.0)
+        eb.matrix = _rest_matrix(spec)
+    for spec in specs:
+        if spec.parent is not None:
+            ebs[spec.name].use_connect = True
+    bpy.ops.object.mode_set(mode="OBJECT")
+    obj[SUBJECT_PROP] = json.dumps(
+        {"lengths": {s.name: s.length for s in specs}, "radii": rig.subject_radii(subject)},
+        sort_keys=True)
+    view_layer.objects.active = previous
+    if previous is not None and mode != "OBJECT":
+        bpy.ops.object.mode_set(mode=mode)

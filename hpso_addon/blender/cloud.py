@@ -1,15 +1,10 @@
 """Import a point-cloud sequence as ONE object whose points follow the timeline.
 
-Design (why not one object per frame, nor baked shape keys): a mesh object holds only the
-current frame's points; a persistent ``frame_change_pre`` handler swaps its vertices for
-the frame the scene moves to, reading that frame lazily from the file whose path is stored
-on the object (``hpso_cloud_path``) through a small LRU cache (``cloud_io.FrameCache``).
-So the .blend stays small (one frame of vertices), memory is bounded whatever the length of
-the recording, and reopening the file works because the handler is registered by the
-add-on (``@persistent``) and ``load_post`` refreshes every cloud.  A Geometry Nodes
-"Mesh to Points" modifier makes the loose vertices visible as points in the viewport and
-in renders.  ``pre`` rather than ``post`` so the depsgraph evaluates the new points for the
-very frame being drawn or rendered.
+The mesh holds only the current frame's points (the path is on the object,
+``hpso_cloud_path``); a persistent ``frame_change_pre`` handler swaps in the frame the scene
+moves to, read lazily through a small LRU cache (``cloud_io.FrameCache``), and ``load_post``
+refreshes every cloud of a reopened file.  A Geometry Nodes "Mesh to Points" modifier draws
+the vertices as points.  ``register_handlers`` / ``unregister_handlers`` install them.
 """
 
 from __future__ import annotations

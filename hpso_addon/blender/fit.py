@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -20,7 +19,8 @@ from pathlib import Path
 
 import bpy
 
-from ..core import client
+from ..core import client, requirements
+from ..core.commands import FitOptions, engine_command
 from . import keying
 from .armature import subject_of
 
@@ -30,21 +30,22 @@ class FitError(RuntimeError):
 
 
 def engine_python(context: bpy.types.Context | None = None) -> str:
-    prefs = _prefs(context)
+    prefs = addon_prefs(context)
     return (prefs.python_path.strip() if prefs and prefs.python_path.strip() else "") or (
         client.default_python()
     )
 
 
 def engine_mpiexec(context: bpy.types.Context | None = None) -> str:
-    prefs = _prefs(context)
+    prefs = addon_prefs(context)
     if prefs and prefs.mpiexec_path.strip():
         return prefs.mpiexec_path.strip()
     beside = Path(engine_python(context)).with_name("mpiexec")
     return str(beside) if beside.exists() else (shutil.which("mpiexec") or "mpiexec")
 
 
-def _prefs(context):
+def addon_prefs(context):
+    """The add-on's preferences (None when it is not enabled as an add-on)."""
     from ..ui.preferences import addon_preferences
 
     return addon_preferences(context or bpy.context)
@@ -59,7 +60,7 @@ class FitSession:
         input_path: str | os.PathLike | None,
         *,
         output_path: str | os.PathLike | None = None,
-        options: client.FitOptions | None = None,
+        options: FitOptions | None = None,
         python: str | None = None,
         ranks: int = 1,
         mpiexec: str = "mpiexec",
@@ -67,7 +68,7 @@ class FitSession:
         replay: bool = False,
     ):
         self.arm_obj = arm_obj
-        self.options = options or client.FitOptions()
+        self.options = options or FitOptions()
         self.on_record = on_record
         self.workdir = Path(tempfile.mkdtemp(prefix="hpso_fit_"))
         # Absolute: the engine runs with the extension's folder as its cwd, so a path relative
@@ -89,7 +90,7 @@ class FitSession:
                     path.write_text(json.dumps(subject), encoding="utf-8")
                     self.options.subject = str(path)
             self.options.parent_watch = True  # no engine left behind if Blender goes
-            argv = client.engine_command(
+            argv = engine_command(
                 python or client.default_python(), Path(input_path).resolve(), self.output_path,
                 self.options, ranks=ranks, mpiexec=mpiexec,
             )
@@ -177,7 +178,7 @@ class FitSession:
         ):
             # The engine's Python lacks a dependency: say how to install it.
             python = self.run.argv[self.run.argv.index("-m") - 1]
-            message += f'; fix: "{python}" -m pip install {client.ENGINE_REQUIREMENTS}'
+            message += f'; fix: "{python}" -m pip install {requirements.install_args()}'
         return message
 
 
@@ -218,7 +219,7 @@ def run_fit(
     """Fit ``input_path`` synchronously, keying every frame on ``arm_obj``; returns the
     frame records.  Raises ``FitError`` with the engine's message if it fails (the frames
     keyed before the failure stay keyed)."""
-    options = client.FitOptions(
+    options = FitOptions(
         subject=str(subject_path) if subject_path else None, particles=particles, seed=seed,
         cost=cost, flat=flat, viewpoint=viewpoint, threads=threads, frames=frames,
         init=str(init) if init else None,
@@ -274,7 +275,3 @@ def write_init_pose(path: str | os.PathLike, params: list[float], frame: int) ->
         "params": [float(v) for v in params],
     }), encoding="utf-8")
     return path
-
-
-def python_hint() -> str:
-    return f'"{sys.executable}" -m pip install {client.ENGINE_REQUIREMENTS}'

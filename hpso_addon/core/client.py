@@ -1,7 +1,7 @@
 """Run the engine as a separate process and stream its JSON Lines back (no bpy).
 
 The engine needs numba; Blender's Python may not have it and must never import it, so the
-add-on only ever starts ``python -m engine fit ...`` (argument lists, never a shell) with
+add-on only ever starts ``python -m engine ...`` (``commands``' argument lists) with
 the extension's own folder on ``PYTHONPATH`` and as ``cwd``, so this copy of ``engine``
 is the one that runs.  A background thread follows the output file as the engine appends
 to it (the same reader replays a file an earlier run wrote) and puts decoded records on a
@@ -21,10 +21,9 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import requirements
 from .engine_link import ENGINE_ROOT, wire
 
 _PROGRESS = re.compile(r"fit: \d+/\d+ frames ")  # the engine's progress lines, not errors
@@ -35,79 +34,6 @@ _MPI_ABORT = re.compile(r"Abort\(\d+\) on node \d+ \(rank \d+ in comm \d+\): app
 _LAUNCHER_NOISE = ("CLEANING UP REMAINING PROCESSES", "YOU CAN IGNORE THE BELOW CLEANUP",
                    "This typically refers to a problem with your application",
                    "Please see the FAQ page")
-ENGINE_REQUIREMENTS = "numba==0.68.1 numpy==1.26.4 scipy==1.17.1 plyfile==1.1.3"
-COSTS = ("cylinder", "endpoints")
-
-
-@dataclass
-class FitOptions:
-    """The engine's ``fit`` options (None = the engine's default)."""
-
-    subject: str | None = None
-    particles: int | None = None
-    seed: int | None = None
-    cost: str | None = None
-    flat: bool = False
-    viewpoint: Sequence[float] | None = None
-    threads: int | None = None
-    frames: tuple[int, int] | None = None
-    init: str | None = None
-    parent_watch: bool = False  # the engine ends when our end of its stdin pipe closes
-    extra: list[str] = field(default_factory=list)
-
-    def argv(self) -> list[str]:
-        out: list[str] = []
-        if self.subject:
-            out += ["--subject", str(self.subject)]
-        if self.particles is not None:
-            if self.particles < 1:
-                raise ValueError(f"particles must be at least 1, got {self.particles}")
-            out += ["--particles", str(int(self.particles))]
-        if self.seed is not None:
-            out += ["--seed", str(int(self.seed))]
-        if self.cost is not None:
-            if self.cost not in COSTS:
-                raise ValueError(f"cost must be one of {COSTS}, got {self.cost!r}")
-            out += ["--cost", self.cost]
-        if self.flat:
-            out.append("--flat")
-        if self.viewpoint is not None:
-            if len(self.viewpoint) != 3:
-                raise ValueError("viewpoint must be three numbers x, y, z")
-            out += ["--viewpoint", ",".join(repr(float(v)) for v in self.viewpoint)]
-        if self.threads is not None and self.threads > 0:
-            out += ["--threads", str(int(self.threads))]
-        if self.frames is not None:
-            a, b = self.frames
-            out += ["--frames", f"{int(a)}:{int(b)}"]
-        if self.init:
-            out += ["--init", str(self.init)]
-        if self.parent_watch:
-            out.append("--parent-watch")
-        return out + list(self.extra)
-
-
-def engine_command(
-    python: str,
-    input_path: str | os.PathLike,
-    output_path: str | os.PathLike,
-    options: FitOptions | None = None,
-    *,
-    ranks: int = 1,
-    mpiexec: str = "mpiexec",
-) -> list[str]:
-    """The argument list that fits ``input_path`` into ``output_path``.
-
-    ``ranks > 1`` runs the engine under ``mpiexec -n ranks`` (the engine's MPI backend).
-    """
-    options = options or FitOptions()
-    cmd = [str(python), "-m", "engine", "fit", str(input_path), "--output", str(output_path)]
-    cmd += options.argv()
-    if ranks > 1:
-        cmd = [str(mpiexec), "-n", str(int(ranks)), *cmd]
-    elif ranks < 1:
-        raise ValueError(f"ranks must be at least 1, got {ranks}")
-    return cmd
 
 
 def engine_env(base: dict | None = None, root: Path = ENGINE_ROOT) -> dict[str, str]:
@@ -137,7 +63,7 @@ def check_python(python: str, timeout: float = 60.0) -> str | None:
     last = (result.stderr.strip().splitlines() or ["(no message)"])[-1]
     return (
         f"the engine needs numba in {python!r} ({last}); fix: "
-        f'"{python}" -m pip install {ENGINE_REQUIREMENTS}'
+        f'"{python}" -m pip install {requirements.install_args()}'
     )
 
 

@@ -2,25 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import bpy
 from bpy.props import StringProperty
-
-
-def read_subject(path: str) -> dict:
-    """A subject JSON as a dict, or ValueError with one line naming the file."""
-    p = Path(bpy.path.abspath(path))
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{p}: not a readable subject JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{p}: expected an object with 'lengths' and 'radii'")
-    return data
 
 
 class HPSO_OT_add_armature(bpy.types.Operator):
@@ -42,7 +27,7 @@ class HPSO_OT_add_armature(bpy.types.Operator):
         subject = None
         try:
             if path:
-                subject = read_subject(path)
+                subject = armature.read_subject(path)
             rig.subject_lengths(subject)
             rig.subject_radii(subject)
         except ValueError as exc:

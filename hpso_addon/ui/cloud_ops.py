@@ -1,4 +1,4 @@
-"""File > Import > Point Cloud Sequence: a thin operator over ``cloud_import.load``."""
+"""File > Import > Point Cloud Sequence: a thin operator over ``blender.cloud.load``."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ class HPSO_OT_import_cloud(bpy.types.Operator, ImportHelper):
                                 unit="LENGTH", description="Display radius of each point")
 
     def execute(self, context):
-        from ..blender import cloud as cloud_import
+        from ..blender import cloud
         from ..core import cloud as cloud_io
 
         path = Path(self.filepath)
@@ -41,7 +41,7 @@ class HPSO_OT_import_cloud(bpy.types.Operator, ImportHelper):
             path = path.parent
         try:
             keywords = self.as_keywords(ignore=("filepath", "filter_glob", "whole_folder"))
-            obj = cloud_import.load(context, str(path), report=self.report, **keywords)
+            obj = cloud.load(context, str(path), report=self.report, **keywords)
         except cloud_io.InputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -34,7 +34,6 @@ class _RangeProps:
     frame_end: IntProperty(name="End", default=250)
 
 
-
 def _run_export(op, context, worker: str) -> set[str]:
     """The export operators' shared execute: gather the options, call the worker lazily."""
     from ..blender import export
@@ -48,6 +47,7 @@ def _run_export(op, context, worker: str) -> set[str]:
         op.report({"ERROR"}, str(exc))
         return {"CANCELLED"}
     return {"FINISHED"}
+
 
 class HPSO_OT_export_bvh(bpy.types.Operator, ExportHelper, _RangeProps):
     """Export the fitted rig as BVH (Blender's exporter; T-pose rest, root translation)"""

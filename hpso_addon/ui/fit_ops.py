@@ -8,9 +8,6 @@ modal timers never fire) runs the same session synchronously.
 
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
-
 import bpy
 from bpy.props import StringProperty
 
@@ -19,51 +16,10 @@ ACTIVE: dict = {"session": None, "cancel": False}
 RECORDS_PER_TICK = 50
 
 
-def _settings_options(context, frames=None, init=None):
-    from ..core import client
-    from .preferences import addon_preferences
-
-    s = context.scene.hpso
-    prefs = addon_preferences(context)
-    threads = s.threads or (prefs.default_threads if prefs else 0)
-    if frames is None and s.use_scene_range:
-        frames = (context.scene.frame_start, context.scene.frame_end + 1)  # B exclusive
-    options = client.FitOptions(
-        particles=s.particles or None, seed=s.seed,
-        cost=None if s.cost == "DEFAULT" else s.cost, flat=s.method == "FLAT",
-        viewpoint=tuple(s.viewpoint) if s.use_viewpoint else None,
-        threads=threads or None, frames=frames, init=init,
-    )
-    ranks = s.ranks or (prefs.default_ranks if prefs else 1)
-    return options, ranks
-
-
-def _sequence_end(context) -> int:
-    """One past the last frame a fit covers (the scene range's or the sequence's end)."""
-    s = context.scene.hpso
-    if s.use_scene_range or s.cloud is None or "hpso_cloud_last" not in s.cloud:
-        return context.scene.frame_end + 1
-    return int(s.cloud["hpso_cloud_last"]) + 1
-
-
-def resume_from(context) -> int | None:
-    """The frame a resumed fit starts at -- the one after the last keyed frame -- or None
-    when nothing is keyed or no frame is left after it."""
-    from ..blender import keying
-    from ..blender.armature import is_rig
-
-    s = context.scene.hpso
-    if s.cloud is None or not is_rig(s.armature):
-        return None
-    keyed = keying.keyed_costs(s.armature)
-    if not keyed:
-        return None
-    start = max(f for f, _ in keyed) + 1
-    return start if start < _sequence_end(context) else None
-
-
 def _resume_hint(context) -> str:
-    start = resume_from(context)
+    from ..blender import fit_settings
+
+    start = fit_settings.resume_from(context)
     return "" if start is None else f"; Resume Fit continues from frame {start}"
 
 
@@ -83,46 +39,24 @@ def _check_ready(op, context) -> bool:
     return True
 
 
-def _init_file(params, frame: int) -> str:
-    """A warm-start pose file (``--init``) for the engine, in a fresh temporary folder."""
-    from ..blender import fit
-
-    return str(fit.write_init_pose(
-        Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, frame))
-
-
 class _FitBase:
     bl_options = {"REGISTER"}
 
     def _fit_args(self, context):
-        options, ranks = _settings_options(context)
-        return options, ranks
+        from ..blender import fit_settings
+
+        return fit_settings.options(context)
 
     def _session(self, context):
-        from ..blender import cloud as cloud_import
-        from ..blender import fit
+        from ..blender import fit_settings
 
-        s = context.scene.hpso
         options, ranks = self._fit_args(context)
-        output = self._output_path(context)
-        return fit.FitSession(
-            s.armature, cloud_import.resolved_path(s.cloud), output_path=output,
-            options=options, python=fit.engine_python(context), ranks=ranks,
-            mpiexec=fit.engine_mpiexec(context),
-        )
+        return fit_settings.session(context, options, ranks, self._output_path(context))
 
     def _output_path(self, context) -> str | None:
-        s = context.scene.hpso
-        return bpy.path.abspath(s.output_path) if s.output_path else None
+        from ..blender import fit_settings
 
-    def _output_beside(self, context, tag: str) -> str | None:
-        """The settings' output path with ``_<tag>`` added to its name: a partial run
-        (one frame, a resume) never overwrites the sequence's kept output."""
-        path = _FitBase._output_path(self, context)
-        if path is None:
-            return None
-        p = Path(path)
-        return str(p.with_name(f"{p.stem}_{tag}{p.suffix or '.jsonl'}"))
+        return fit_settings.output_path(context)
 
     def _problem(self, context) -> str | None:
         from ..blender import fit
@@ -254,21 +188,14 @@ class HPSO_OT_fit_current_frame(_FitBase, bpy.types.Operator):
     bl_label = "Fit Current Frame"
 
     def _output_path(self, context) -> str | None:
-        return self._output_beside(context, f"frame{context.scene.frame_current}")
+        from ..blender import fit_settings
+
+        return fit_settings.output_path(context, f"frame{context.scene.frame_current}")
 
     def _fit_args(self, context):
-        from ..blender import keying
+        from ..blender import fit_settings
 
-        frame = context.scene.frame_current
-        init = None
-        arm = context.scene.hpso.armature
-        try:
-            params = keying.params_at_frame(arm, frame - 1)
-        except ValueError:
-            params = None  # nothing keyed yet: the engine bootstraps this frame
-        if params is not None:
-            init = _init_file(params, frame - 1)
-        return _settings_options(context, frames=(frame, frame + 1), init=init)
+        return fit_settings.frame_options(context, context.scene.frame_current)
 
 
 class HPSO_OT_resume_fit(_FitBase, bpy.types.Operator):
@@ -279,21 +206,22 @@ class HPSO_OT_resume_fit(_FitBase, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return ACTIVE["session"] is None and resume_from(context) is not None
+        from ..blender import fit_settings
+
+        return ACTIVE["session"] is None and fit_settings.resume_from(context) is not None
 
     def _output_path(self, context) -> str | None:
-        return self._output_beside(context, f"from{self.start}")
+        from ..blender import fit_settings
+
+        return fit_settings.output_path(context, f"from{self.start}")
 
     def _fit_args(self, context):
-        from ..blender import keying
+        from ..blender import fit_settings
 
-        self.start = resume_from(context)
+        self.start = fit_settings.resume_from(context)
         if self.start is None:
             raise ValueError("nothing to resume: no keyed frame with frames after it")
-        last = self.start - 1  # the last keyed frame: its pose warm-starts the engine
-        params = keying.params_at_frame(context.scene.hpso.armature, last)
-        return _settings_options(context, frames=(self.start, _sequence_end(context)),
-                                 init=_init_file(params, last))
+        return fit_settings.resume_options(context, self.start)
 
 
 class HPSO_OT_cancel_fit(bpy.types.Operator):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import bpy
 
-# H6's export/retarget operators: drawn only when registered.
+# The export panel's buttons: each drawn only when its operator is registered.
 EXPORT_OPERATORS = (
     ("HPSO_OT_export_bvh", "hpso.export_bvh", "Export BVH", "EXPORT"),
     ("HPSO_OT_export_fbx", "hpso.export_fbx", "Export FBX", "EXPORT"),
@@ -64,9 +64,8 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
     bl_parent_id = "HPSO_PT_main"
 
     def draw(self, context):
-        from ..blender import keying
+        from ..blender import fit_settings, keying
         from ..blender.armature import is_rig
-        from . import fit_ops as ops_fit
 
         layout = self.layout
         s = context.scene.hpso
@@ -97,7 +96,7 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
         else:
             row.operator("hpso.fit_sequence", icon="PLAY")
             row.operator("hpso.fit_current_frame", icon="KEYFRAME")
-            start = ops_fit.resume_from(context)
+            start = fit_settings.resume_from(context)
             if start is not None:  # a fit stopped short: carry on where its keys end
                 layout.operator("hpso.resume_fit", text=f"Resume from Frame {start}", icon="FF")
             layout.operator("hpso.key_jsonl", icon="FILE")

@@ -1,0 +1,202 @@
+"""What every command line shares: the one-line-error parser, the ``--frames`` and
+``--viewpoint`` grammars, ``--threads``, ``--parent-watch``, the output file, and ONE
+mapping of errors to exit codes (``run``): a usage error 2, an ``EngineError`` 1
+("error: ..."), an interrupt 130, anything else one "internal error: ..." line (a
+traceback only with HPSO_DEBUG set).
+"""
+
+from __future__ import annotations
+
+import _thread
+import argparse
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import IO
+
+from ..errors import EngineError, InputError
+from ..fitting.frames import FrameRange, parse_range
+
+PARENT_GONE = threading.Event()  # set by the --parent-watch thread
+PARENT_GONE_MESSAGE = ("stopped: the program that started the engine has gone (stdin "
+                       "closed; --parent-watch)")
+
+
+class UsageError(EngineError):
+    """A bad option value (exit code 2)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse whose errors are one ``UsageError`` line, not usage + message + exit."""
+
+    def error(self, message: str):
+        raise UsageError(f"{self.prog}: {message} (see --help)")
+
+
+def parse_args(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace | int:
+    """The options, or the exit status of ``--help``."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+
+
+# ---------------------------------------------------------------------------- options
+def parse_frames(text: str | None, prog: str) -> FrameRange | None:
+    """``--frames`` (engine.fitting.frames' grammar); None when not given."""
+    if text is None:
+        return None
+    try:
+        return parse_range(text)
+    except ValueError as exc:
+        raise UsageError(f"{prog}: --frames {exc}") from None
+
+
+def parse_viewpoint(text: str | None, prog: str) -> tuple[float, float, float] | None:
+    """``--viewpoint X,Y,Z`` (metres); None when not given."""
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or not all(map(math.isfinite, vals)):
+        raise UsageError(f"{prog}: --viewpoint {text!r}: expected three finite numbers X,Y,Z")
+    return vals  # type: ignore[return-value]
+
+
+def at_least(prog: str, name: str, value: int | float | None, lo: float = 1) -> None:
+    """UsageError unless ``value`` (when given) is finite and >= ``lo``."""
+    if value is not None and not (math.isfinite(value) and value >= lo):
+        raise UsageError(f"{prog}: {name} must be >= {lo:g}; got {value}")
+
+
+def check_scale(prog: str, scale: float) -> None:
+    if not (math.isfinite(scale) and scale > 0):
+        raise UsageError(f"{prog}: --scale must be > 0; got {scale}")
+
+
+def set_threads(n: int | None, prog: str, ranks: int = 1) -> None:
+    """numba threads for this process: ``--threads``, or with several MPI ranks the cores
+    shared out among the ranks on this host (so 2 ranks on 2 cores do not run 4 threads)."""
+    if n is None and ranks <= 1:
+        return
+    import numba
+
+    if n is None:
+        local = next((int(os.environ[v]) for v in ("MPI_LOCALNRANKS",
+                      "OMPI_COMM_WORLD_LOCAL_SIZE") if os.environ.get(v, "").isdigit()),
+                     ranks)
+        n = max(1, min(numba.config.NUMBA_NUM_THREADS, (os.cpu_count() or 1) // local))
+    top = numba.config.NUMBA_NUM_THREADS
+    if not 1 <= n <= top:
+        raise UsageError(f"{prog}: --threads must be 1..{top}; got {n}")
+    numba.set_num_threads(n)
+
+
+# ---------------------------------------------------------------------------- parent
+def watch_parent() -> None:
+    """``--parent-watch``: whoever started us holds our stdin open (a pipe it never writes
+    to); end of file means it has gone -- Blender quit or was killed -- so stop the way
+    Ctrl-C does (one line, an error record, every MPI rank ends) instead of running on as
+    an orphan.  Under mpiexec only rank 0 has the launcher's stdin."""
+
+    def watch() -> None:
+        try:
+            # os.read on the descriptor, not sys.stdin: a daemon thread blocked inside a
+            # buffered reader's lock aborts the interpreter at exit ("could not acquire
+            # lock ... at interpreter shutdown").  What arrives is ignored; only EOF counts.
+            while os.read(0, 65536):
+                pass
+        except OSError:
+            pass
+        PARENT_GONE.set()
+        _thread.interrupt_main()
+        time.sleep(10.0)  # still here: the main thread is stuck (a long kernel, a dead peer)
+        os._exit(130)
+
+    threading.Thread(target=watch, name="hpso-parent-watch", daemon=True).start()
+
+
+# ---------------------------------------------------------------------------- output
+class OutputFile:
+    """The output file: a failed write (disk full, quota, file-size limit) becomes one
+    ``InputError`` naming the file (one line, exit 1), and closing after it -- which retries
+    the flush -- is not a second error.  The lines written before it stay valid."""
+
+    def __init__(self, fh: IO[str], name: str):
+        self._fh, self.name = fh, str(name)
+
+    def _failed(self, exc: OSError) -> InputError:
+        return InputError(self.name, f"cannot write: {exc.strerror or exc}")
+
+    def write(self, text: str) -> int:
+        try:
+            return self._fh.write(text)
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def flush(self) -> None:
+        try:
+            self._fh.flush()
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def close(self) -> None:
+        try:
+            self._fh.close()
+        except OSError:
+            pass  # the write that failed has said so
+
+
+def open_output(path: str) -> IO[str]:
+    """``path`` for writing (``-``: standard output, which is never closed)."""
+    if path == "-":
+        return sys.stdout
+    try:
+        return OutputFile(open(path, "w", encoding="utf-8"), path)  # noqa: SIM115
+    except OSError as exc:
+        raise InputError(path, f"cannot write: {exc.strerror or exc}") from None
+
+
+def close_output(out: IO[str] | None) -> None:
+    if out is not None and out is not sys.stdout:
+        out.close()
+
+
+# ---------------------------------------------------------------------------- exit codes
+def say(message: str) -> None:
+    """One line on stderr (a stderr gone with its reader is not a second failure)."""
+    try:
+        print(" ".join(str(message).split()), file=sys.stderr, flush=True)
+    except OSError:
+        pass
+
+
+def run(body: Callable[[], int],
+        fail: Callable[[str, int], int] | None = None) -> int:
+    """``body()``'s exit status, every error mapped to one line and a status; ``fail``
+    (default: print the line) reports it and returns the status."""
+    def report(message: str, code: int) -> int:
+        if fail is not None:
+            return fail(message, code)
+        say(message)
+        return code
+
+    try:
+        return body()
+    except UsageError as exc:
+        return report(str(exc), 2)
+    except EngineError as exc:
+        return report(f"error: {exc}", 1)
+    except KeyboardInterrupt:
+        return report(PARENT_GONE_MESSAGE if PARENT_GONE.is_set() else "interrupted", 130)
+    except MemoryError:
+        return report("error: out of memory", 1)
+    except Exception as exc:  # never a traceback; HPSO_DEBUG=1 shows one
+        if os.environ.get("HPSO_DEBUG"):
+            raise
+        return report(f"internal error: {type(exc).__name__}: {exc}", 1)

@@ -1,0 +1,252 @@
+"""One frame's cloud prepared for the cost: downsampled float32 points and depth buffers.
+
+``prepare_frame`` validates and downsamples the cloud (seeded, deterministic) and builds,
+per sensor, a pinhole depth buffer looking at the centroid: pixels of twice the cloud's
+median point spacing, each holding the nearest point's depth, empty pixels filled from
+their 3x3 neighbours (``EMPTY`` where still empty).  The model->data term reads these.
+Sensors are ``viewpoints`` (C,3) when given, else one virtual sensor
+(:func:`virtual_viewpoint`), deterministic for a given cloud.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+EMPTY = np.float32(-1.0)  # an empty depth-buffer pixel (real depths are > 0)
+VIRTUAL_DISTANCE = 2.5  # metres from the centroid to the virtual sensor
+MAX_IMAGE = 256  # depth buffers are at most this many pixels a side
+
+
+@dataclass
+class FrameData:
+    """One frame, prepared once and used for every evaluation in that frame.
+
+    px, py, pz: the (downsampled) cloud, float32 C-contiguous (N,).
+    viewpoints: (C,3) float64 sensor positions as given, or None.
+    centroid, lo, hi: (3,) float64 mean and bounding box of the prepared cloud.
+    sensors: (C',3) float64 positions the model->data term uses (the viewpoints, or the one
+    virtual viewpoint).
+    cams: (C',16) float64 per view: origin(3), right u(3), down v(3), forward w(3), focal f
+    (pixels per unit of x/z), u0, v0 (pixel offsets), pixel size at the centroid (metres).
+    depth: (C',H,W) float32 depth (along w) of the nearest point per pixel, -1 where empty.
+    spacing: median nearest-neighbour distance of the prepared cloud (metres).
+    """
+
+    px: np.ndarray
+    py: np.ndarray
+    pz: np.ndarray
+    viewpoints: np.ndarray | None
+    centroid: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    sensors: np.ndarray = field(repr=False, default=None)
+    cams: np.ndarray = field(repr=False, default=None)
+    depth: np.ndarray = field(repr=False, default=None)
+    spacing: float = 0.0
+
+    @property
+    def n(self) -> int:
+        return int(self.px.shape[0])
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N,3) float32 copy of the prepared cloud."""
+        return np.stack([self.px, self.py, self.pz], axis=1)
+
+
+def _check_points(points: object, name: str = "points") -> np.ndarray:
+    if not isinstance(points, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array of shape (N, 3); got {type(points).__name__}")
+    if points.dtype not in (np.float32, np.float64):
+        raise ValueError(f"{name} must be float32 or float64; got {points.dtype}")
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3); got {points.shape}")
+    if points.shape[0] < 1:
+        raise ValueError(f"{name} is empty (0 points)")
+    if not np.isfinite(points).all():
+        bad = int((~np.isfinite(points)).any(axis=1).sum())
+        raise ValueError(f"{name} has {bad} point(s) with NaN or infinite coordinates")
+    return points
+
+
+def check_frame(frame: object) -> FrameData:
+    """``frame`` itself if it is a usable FrameData, else ValueError naming the problem."""
+    if not isinstance(frame, FrameData):
+        raise ValueError(f"frame must be a FrameData from prepare_frame(); got {type(frame).__name__}")
+    for name in ("px", "py", "pz"):
+        a = getattr(frame, name)
+        if not (isinstance(a, np.ndarray) and a.dtype == np.float32 and a.ndim == 1
+                and a.flags.c_contiguous and a.shape[0] == frame.px.shape[0] and a.shape[0] > 0):
+            raise ValueError(f"frame.{name} must be a non-empty C-contiguous float32 (N,) array")
+    return frame
+
+
+def _camera(origin: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Orthonormal pinhole axes (u right, v down, w forward) looking from origin at target."""
+    w = target - origin
+    norm = np.linalg.norm(w)
+    if norm < 1e-6:
+        raise ValueError(f"viewpoint {origin.tolist()} coincides with the cloud's centroid")
+    w = w / norm
+    up = np.array([0.0, 0.0, 1.0]) if abs(w[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(w, up)
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    return np.stack([u, v, w])
+
+
+def _depth_buffer(pts: np.ndarray, origin: np.ndarray, centroid: np.ndarray, spacing: float):
+    """One view's camera record (16,) and depth image (H,W) float32 (-1 = empty)."""
+    axes = _camera(origin, centroid)
+    rel = pts - origin
+    cam = rel @ axes.T  # (N,3): x right, y down, z forward
+    front = cam[:, 2] > 1e-3
+    cam = cam[front]
+    zc = float(np.linalg.norm(centroid - origin))
+    pixel = max(2.0 * spacing, 1e-3)  # 2x the NN spacing + one dilation bridges the gaps
+    f = zc / pixel
+    if cam.shape[0] == 0:
+        rec = np.zeros(16)
+        rec[:3], rec[3:12], rec[12], rec[15] = origin, axes.ravel(), f, pixel
+        return rec, np.full((1, 1), EMPTY, np.float32)
+    uv = cam[:, :2] / cam[:, 2:3]
+    lo = uv.min(axis=0)
+    span = uv.max(axis=0) - lo
+    # Cap the image size: coarser pixels for a huge or very sparse cloud.
+    f = min(f, (MAX_IMAGE - 5) / max(float(span.max()), 1e-9))
+    u0, v0 = f * lo[0] - 2.0, f * lo[1] - 2.0
+    w = int(np.floor(f * span[0])) + 5
+    h = int(np.floor(f * span[1])) + 5
+    cols = np.floor(f * uv[:, 0] - u0).astype(np.int64)
+    rows = np.floor(f * uv[:, 1] - v0).astype(np.int64)
+    buf = np.full((h, w), np.inf)
+    np.minimum.at(buf, (rows, cols), cam[:, 2])
+    # Bridge sparse sampling: an empty pixel takes the nearest depth among its 3x3
+    # neighbours (filled pixels keep their own value, so edges do not grow twice).
+    filled = ndimage.minimum_filter(buf, size=3, mode="constant", cval=np.inf)
+    buf = np.where(np.isinf(buf), filled, buf)
+    depth = np.where(np.isinf(buf), EMPTY, buf).astype(np.float32)
+    rec = np.zeros(16)
+    rec[:3] = origin
+    rec[3:12] = axes.ravel()
+    rec[12], rec[13], rec[14], rec[15] = f, u0, v0, zc / f
+    return rec, depth
+
+
+def virtual_viewpoint(
+    pts: np.ndarray, centroid: np.ndarray | None = None, *, neighbours: int = 192, probes: int = 150
+) -> np.ndarray:
+    """A sensor position for a cloud without one, (3,) float64; deterministic.
+
+    Axis: a single sensor sees surfaces roughly face-on, so the dominant direction of the
+    cloud's surface normals (principal eigenvector of sum n n^T over local-PCA normals of
+    12 neighbours) is the viewing axis e (sign fixed: largest component positive).  This
+    beats the least-variance axis of the points, which is wrong for a subject seen from
+    the side.  Side: the visible surface of a body is convex towards the sensor; the depth
+    along e around each of ~300 strided points, over about ``neighbours`` points' worth of
+    area in the plane across e, is fitted with a quadratic ``s = c + b.x + x^T A x`` and
+    the median of trace(A) votes: negative (bulging towards +e) puts the sensor at +e.
+    Too small a ``neighbours`` lets sensor noise flip the vote.  The sensor goes 2.5 m out
+    from the centroid.
+    ``probes``: how many points get a normal for the axis.  For a segmented person;
+    background walls (concave when seen from inside a room) mislead the side vote.
+    """
+    pts = np.asarray(pts, dtype=np.float64)
+    c = pts.mean(axis=0) if centroid is None else np.asarray(centroid, dtype=np.float64)
+    rel = pts - c
+    if pts.shape[0] < 24:  # too few points for normals: the canonical sensor in front (-Y)
+        return c + VIRTUAL_DISTANCE * np.array([0.0, -1.0, 0.0])
+    # Every point is a neighbour, but only ~``probes`` evenly strided ones get a normal.
+    probe = np.arange(0, pts.shape[0], max(1, pts.shape[0] // probes))
+    _, nb = cKDTree(pts).query(pts[probe], k=12)
+    local = pts[nb] - pts[nb].mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(local.transpose(0, 2, 1) @ local)
+    normals = vec[:, :, 0]
+    _, axes = np.linalg.eigh(normals.T @ normals)
+    e, across = axes[:, 2], axes[:, :2]
+    if e[np.argmax(np.abs(e))] < 0:
+        e = -e
+    # The fit's scale matters more than its sample count: fit on an evenly strided subset
+    # (<= 300 points) so ``neighbours`` of the full cloud's worth of area costs little.
+    sub = np.arange(0, pts.shape[0], max(1, pts.shape[0] // 300))
+    s = rel[sub] @ e
+    xy = rel[sub] @ across
+    k = int(min(max(8, neighbours * sub.shape[0] // pts.shape[0]), sub.shape[0]))
+    _, nb = cKDTree(xy).query(xy, k=k)
+    dx = xy[nb] - xy[:, None, :]  # (M,k,2)
+    ds = s[nb] - s[:, None]
+    x, y = dx[..., 0], dx[..., 1]
+    design = np.stack([x, y, x * x, x * y, y * y], axis=-1)  # (M,k,5)
+    ata = design.transpose(0, 2, 1) @ design
+    ridge = np.trace(ata, axis1=1, axis2=2)[:, None, None] * 1e-9 + 1e-18
+    atb = design.transpose(0, 2, 1) @ ds[..., None]
+    coef = np.linalg.solve(ata + ridge * np.eye(5), atb)[..., 0]
+    side = -1.0 if np.median(coef[:, 2] + coef[:, 4]) > 0 else 1.0
+    return c + side * VIRTUAL_DISTANCE * e
+
+
+def prepare_frame(
+    points: np.ndarray,
+    viewpoints: np.ndarray | None = None,
+    *,
+    max_points: int = 1500,
+    seed: int = 0,
+) -> FrameData:
+    """Validate and downsample one frame's cloud and build its depth buffers.
+
+    ``points`` (N,3) float32/float64, finite, metres.  At most ``max_points`` are kept: a
+    seeded uniform choice without replacement (kept in input order), so the evaluation cost
+    does not grow with the sensor's resolution and a given (cloud, seed) always gives the
+    same frame.  ``viewpoints`` (C,3) sensor positions, or None for the virtual viewpoint.
+    Raises ValueError with a one-line reason on bad input.
+    """
+    points = _check_points(points)
+    if isinstance(max_points, bool) or int(max_points) != max_points or max_points < 1:
+        raise ValueError(f"max_points must be a positive integer; got {max_points!r}")
+    if viewpoints is not None:
+        viewpoints = np.asarray(viewpoints)
+        if viewpoints.dtype.kind not in "fiu":
+            raise ValueError(f"viewpoints must be numeric; got {viewpoints.dtype}")
+        viewpoints = np.atleast_2d(viewpoints.astype(np.float64))
+        if viewpoints.ndim != 2 or viewpoints.shape[1] != 3 or viewpoints.shape[0] < 1:
+            raise ValueError(f"viewpoints must have shape (C, 3); got {viewpoints.shape}")
+        if not np.isfinite(viewpoints).all():
+            raise ValueError("viewpoints has NaN or infinite coordinates")
+    n = points.shape[0]
+    if n > max_points:
+        idx = np.sort(np.random.default_rng(seed).choice(n, size=int(max_points), replace=False))
+        points = points[idx]
+    pts = points.astype(np.float64)
+    centroid = pts.mean(axis=0)
+    if pts.shape[0] >= 2:
+        dist, _ = cKDTree(pts).query(pts, k=2)
+        spacing = float(np.median(dist[:, 1]))
+    else:
+        spacing = 0.0
+    spacing = max(spacing, 1e-3)
+    sensors = viewpoints if viewpoints is not None else virtual_viewpoint(pts, centroid)[None]
+    recs, bufs = zip(*(_depth_buffer(pts, o, centroid, spacing) for o in sensors))
+    h = max(b.shape[0] for b in bufs)
+    w = max(b.shape[1] for b in bufs)
+    depth = np.full((len(bufs), h, w), EMPTY, np.float32)
+    for i, b in enumerate(bufs):
+        depth[i, : b.shape[0], : b.shape[1]] = b
+    p32 = np.ascontiguousarray(points, dtype=np.float32)
+    return FrameData(
+        px=np.ascontiguousarray(p32[:, 0]),
+        py=np.ascontiguousarray(p32[:, 1]),
+        pz=np.ascontiguousarray(p32[:, 2]),
+        viewpoints=viewpoints,
+        centroid=centroid,
+        lo=pts.min(axis=0),
+        hi=pts.max(axis=0),
+        sensors=np.ascontiguousarray(sensors, dtype=np.float64),
+        cams=np.ascontiguousarray(np.stack(recs), dtype=np.float64),
+        depth=depth,
+        spacing=spacing,
+    )
+

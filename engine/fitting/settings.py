@@ -1,0 +1,156 @@
+"""The fit's settings and results: ``FitSettings`` (every knob, written into the output
+header), built from command-line style option values by ``from_options``; ``FrameFit`` and
+``FrameSkip``, what ``Tracker.fit`` returns for one frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .hierarchy import StopRule
+from .swarm import PSOParams
+
+
+class OptionError(ValueError):
+    """A bad option value; the message names the option (``--particles must be ...``)."""
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Every knob of the fit (written into the output header)."""
+
+    particles: int = 100
+    seed: int = 0
+    topology: str = "global"
+    flat: bool = False  # all 24 dofs at once, bootstrap and tracking (the comparison mode)
+    # hierarchical bootstrap, then one 24-dof phase per tracked frame (False: the paper's
+    # phases on every frame)
+    track_flat: bool = True
+    pso: PSOParams = field(default_factory=PSOParams)
+    bootstrap_stop: StopRule = field(
+        default_factory=lambda: StopRule(window=10, rel_slope=1e-3, min_iter=20, cap=80))
+    track_stop: StopRule = field(  # per phase of a hierarchical tracked frame
+        default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=4, cap=6))
+    # The one 24-dof phase of a flat tracked frame needs more room than a phase of five
+    # (with the hierarchical phases' caps the track lags a rising arm).
+    track_flat_stop: StopRule = field(
+        default_factory=lambda: StopRule(window=3, rel_slope=2e-4, min_iter=8, cap=16))
+    starts: int = 3
+    warm_fraction: float = 0.6
+    track_spread: float = 0.4
+    explore_scale: float = 3.0
+    # Off by default: on clouds from real mocap it lowers the cost but raises the joint
+    # error (bench/bench_fit.py).
+    local_search: int = 0
+    arm_refine: bool = True
+    phase_weights: bool = True  # bootstrap phases weigh only fitted limbs' model->data term
+    min_points: int = 30
+    max_points: int = 1500
+    lost_factor: float = 3.0
+    lost_floor: float = 0.1
+    lost_window: int = 10
+    root_margin: float = 0.35
+    yaw_window: float = 75.0
+    viewpoint: tuple[float, float, float] | None = None
+    cost: object = None  # engine.fitting.cost.CostSettings; None = its defaults
+
+    def __post_init__(self) -> None:
+        if self.particles < 2:
+            raise ValueError("need at least 2 particles")
+        if self.topology not in ("global", "ring"):
+            raise ValueError(f"topology must be 'global' or 'ring', not {self.topology!r}")
+        if self.starts < 1 or self.starts > 8:
+            raise ValueError("starts must be 1..8")
+        if not 0.0 <= self.warm_fraction <= 1.0:
+            raise ValueError("warm_fraction must be in [0, 1]")
+
+    def to_json(self) -> dict:
+        """Plain JSON-able settings (the cost's own settings included)."""
+        out = asdict(self)
+        out["cost"] = asdict(self.cost) if _is_dc(self.cost) else None
+        if self.viewpoint is not None:
+            out["viewpoint"] = list(self.viewpoint)
+        return out
+
+
+def _is_dc(obj: object) -> bool:
+    return hasattr(obj, "__dataclass_fields__")
+
+
+@dataclass
+class FrameFit:
+    """One fitted frame (what the ``frame`` record carries)."""
+
+    params: np.ndarray  # (24,)
+    joints: np.ndarray  # (10, 3)
+    cost: float
+    iterations: int
+    seconds: float
+    mode: str
+    phases: list[dict]
+    limb_cost: np.ndarray  # (9,)
+
+
+@dataclass
+class FrameSkip:
+    reason: str
+
+
+def _at_least(name: str, value, lo: float) -> None:
+    if value is not None and not (math.isfinite(value) and value >= lo):
+        raise OptionError(f"{name} must be >= {lo:g}; got {value}")
+
+
+def from_options(*, particles: int = 100, seed: int = 0, cost: str = "cylinder",
+                 flat: bool = False, track_hierarchical: bool = False,
+                 topology: str = "global", pso: str = "constriction",
+                 max_iter: int | None = None, starts: int = FitSettings.starts,
+                 local_search: int = FitSettings.local_search,
+                 max_points: int = FitSettings.max_points,
+                 model_weight: float | None = None, tau: float | None = None,
+                 viewpoint: tuple[float, float, float] | None = None,
+                 ) -> tuple[FitSettings, dict]:
+    """FitSettings for the fit command's option values (``OptionError`` on a bad one) and
+    the cost's keyword arguments: ``with_cost`` joins them once the inputs are checked
+    (engine.fitting.cost compiles its kernels on import)."""
+    _at_least("--particles", particles, 2)
+    _at_least("--starts", starts, 1)
+    _at_least("--max-points", max_points, 10)
+    _at_least("--local-search", local_search, 0)
+    _at_least("--max-iter", max_iter, 2)
+    if seed < 0:
+        raise OptionError(f"--seed must be >= 0; got {seed}")
+    if starts > 8:
+        raise OptionError(f"--starts must be at most 8; got {starts}")
+    cost_kw: dict = {"kind": cost}
+    if model_weight is not None:
+        _at_least("--model-weight", model_weight, 0)
+        cost_kw["model_weight"] = model_weight
+    if tau is not None:
+        if not (math.isfinite(tau) and tau > 0):
+            raise OptionError(f"--tau must be > 0; got {tau}")
+        cost_kw["tau"] = tau
+    base = FitSettings()
+    boot, track, track_flat = base.bootstrap_stop, base.track_stop, base.track_flat_stop
+    if max_iter is not None:
+        def capped(rule: StopRule) -> StopRule:
+            return StopRule(rule.window, rule.rel_slope, min(rule.min_iter, max_iter), max_iter)
+
+        boot, track, track_flat = capped(boot), capped(track), capped(track_flat)
+    return dataclasses.replace(
+        base, particles=particles, seed=seed, topology=topology, flat=flat,
+        track_flat=not track_hierarchical, pso=PSOParams(kind=pso),
+        bootstrap_stop=boot, track_stop=track, track_flat_stop=track_flat, starts=starts,
+        local_search=local_search, max_points=max_points, viewpoint=viewpoint,
+    ), cost_kw
+
+
+def with_cost(settings: FitSettings, cost_kw: dict) -> FitSettings:
+    """``settings`` with ``engine.fitting.cost.CostSettings(**cost_kw)``."""
+    from .cost import CostSettings  # imported late: it compiles the cost kernels
+
+    return dataclasses.replace(settings, cost=CostSettings(**cost_kw))

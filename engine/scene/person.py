@@ -1,0 +1,195 @@
+"""The person in a frame's foreground: connected clusters, the tracked one kept; legs cut.
+
+Clusters are 26-connected components of a voxel grid (``scipy.ndimage.label``: one C pass
+over a grid bounding only the foreground, faster here than k-d tree neighbour queries on
+tens of thousands of points).  With a previous centre the cluster whose centre is
+horizontally nearest to it (within ``max_jump``) is kept, so someone walking past is not.
+Without one, the person-sized cluster nearest the sensor's axis (+Y in the world): tall
+enough, its top at a seated or standing person's height above the floor (a wall or a door
+reaching out of view is taller), not too wide, not flat-faced furniture (``boxy``).  Without
+a floor, a cluster that is not person-sized is retried with the level surface at its base
+removed (``split_base``: a person merged with what they stand on).  Input and output
+points are world coordinates (Z up, floor at z = 0 when the floor is known).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .floor import ransac_plane
+
+_CONNECT = np.ones((3, 3, 3), bool)
+
+
+@dataclass
+class Cut:
+    """The kept person (``points`` float32 (N,3) world) or None with a ``reason``."""
+
+    points: np.ndarray | None
+    reason: str | None
+    kept: int  # points kept as the person
+    centre: np.ndarray | None  # (3,) mean of the kept points, the next frame's ``previous``
+    foreground: int = 0  # points left after removing the background
+
+
+@dataclass(frozen=True)
+class PersonSize:
+    """What a person-sized cluster is (metres, points).  ``min_top``..``max_top`` bound the
+    top of the cluster above the floor (a seated or a standing person), used when the floor
+    is known; a wall, a door or a shelf reaching out of view is taller."""
+
+    min_points: int = 150
+    min_height: float = 0.4  # vertical extent
+    max_width: float = 1.4  # horizontal extent (3rd..97th percentile; arms out fit)
+    max_height: float = 2.4
+    min_top: float = 1.0
+    max_top: float = 2.1
+
+
+def clusters(pts: np.ndarray, voxel: float = 0.05) -> tuple[np.ndarray, int]:
+    """(N,) int labels 1..n of the 26-connected voxel components of ``pts``, and n."""
+    if not len(pts):
+        return np.zeros(0, np.int64), 0
+    cell = np.floor(pts / voxel).astype(np.int32)
+    cell -= cell.min(axis=0)
+    shape = tuple(int(s) for s in cell.max(axis=0) + 1)
+    flat = np.ravel_multi_index((cell[:, 0], cell[:, 1], cell[:, 2]), shape)
+    grid = np.zeros(shape, bool)
+    grid.reshape(-1)[flat] = True
+    lab, n = ndimage.label(grid, structure=_CONNECT)
+    return lab.reshape(-1)[flat].astype(np.int64), int(n)
+
+
+def boxy(pts: np.ndarray, *, planes: int = 2, band: float = 0.015, share: float = 0.95,
+         seed: int = 0) -> bool:
+    """True when ``planes`` planes hold ``share`` of the points: flat-faced furniture
+    (a cabinet, a box), not a body, whose surfaces are curved."""
+    rng = np.random.default_rng(seed)
+    sub = pts[rng.integers(0, len(pts), min(len(pts), 1000))].astype(np.float64)
+    rest = sub
+    for _ in range(planes):
+        p = ransac_plane(rest, rng, threshold=band, hypotheses=200, score_points=500,
+                         towards=rest.mean(axis=0) + 10.0)
+        if p is None:
+            break
+        rest = rest[np.abs(p.distance(rest)) >= band]
+    return len(rest) <= (1 - share) * len(sub)
+
+
+def _sized(pts: np.ndarray, size: PersonSize, floor: bool = True) -> bool:
+    """Person-sized: enough points, tall but not too tall, not too wide, not boxy."""
+    if len(pts) < size.min_points:
+        return False
+    sub = pts[:: max(1, len(pts) // 1500)]  # percentiles of a strided sample are plenty
+    lo, hi = np.percentile(sub, [3, 97], axis=0)
+    tall = hi[2] - lo[2]
+    if not (size.min_height <= tall <= size.max_height
+            and max(hi[0] - lo[0], hi[1] - lo[1]) <= size.max_width):
+        return False
+    if floor and not size.min_top <= hi[2] <= size.max_top:
+        return False
+    return not boxy(pts)
+
+
+def split_base(pts: np.ndarray, *, low: float = 0.2, band: float = 0.06,
+               voxel: float = 0.05, seed: int = 0) -> list[np.ndarray]:
+    """Without a known floor: the parts of a cluster left when the level surface at its
+    bottom (what a person stands on) is removed; ``[]`` when there is none."""
+    z = pts[:, 2]
+    base = pts[z <= np.quantile(z, low)].astype(np.float64)
+    if len(base) < 50:
+        return []
+    rng = np.random.default_rng(seed)
+    plane = ransac_plane(base, rng, axis=np.array([0.0, 0.0, 1.0]), max_angle=30.0,
+                         threshold=0.02, hypotheses=200, towards=base.mean(axis=0) + [0, 0, 10])
+    if plane is None or plane.inliers < 0.3 * len(base):
+        return []
+    rest = pts[plane.distance(pts) > band]
+    lab, n = clusters(rest, voxel)
+    return [rest[lab == k] for k in range(1, n + 1)]
+
+
+def _acquire(pts: np.ndarray, lab: np.ndarray, n: int, vp: np.ndarray, size: PersonSize,
+             floor: bool) -> np.ndarray | None:
+    """The person-sized cluster nearest the sensor's axis (+Y), or None.  Clusters are
+    tried in order of their angle off the axis, so only the nearest few are measured;
+    without a floor, a cluster that is not person-sized is retried with its base removed."""
+    counts = np.bincount(lab, minlength=n + 1)
+    ok = np.flatnonzero(counts >= size.min_points)
+    ok = ok[ok > 0]
+    if not len(ok):
+        return None
+    cx = np.bincount(lab, pts[:, 0], minlength=n + 1)[ok] / counts[ok] - vp[0]
+    cy = np.bincount(lab, pts[:, 1], minlength=n + 1)[ok] / counts[ok] - vp[1]
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(n + 2))
+    for k in ok[np.argsort(np.abs(np.arctan2(cx, cy)))]:
+        sel = pts[order[bounds[k]:bounds[k + 1]]]
+        if _sized(sel, size, floor):
+            return sel
+        if not floor:  # maybe a person merged with what they stand on
+            parts = [q for q in split_base(sel) if _sized(q, size, floor)]
+            if parts:
+                c = [q.mean(axis=0) - vp for q in parts]
+                return parts[int(np.argmin([abs(np.arctan2(v[0], v[1])) for v in c]))]
+    return None
+
+
+def pick_person(pts: np.ndarray, previous: np.ndarray | None = None, *,
+                viewpoint: np.ndarray | None = None, voxel: float = 0.05,
+                max_jump: float = 0.5, size: PersonSize = PersonSize(),
+                floor: bool = True) -> Cut:
+    """Keep one cluster of foreground ``pts`` (world): the one holding ``previous`` (the
+    last frame's centre or fit root), else the person-sized one nearest the sensor's axis.
+    ``floor``: the world's z is height above a found floor (else the sensor's own axes)."""
+    n_fg = len(pts)
+    if n_fg < size.min_points:
+        return Cut(None, f"nobody in view ({n_fg} foreground points)", 0, None, n_fg)
+    lab, n = clusters(pts, voxel)
+    if previous is not None:
+        prev = np.asarray(previous, np.float64).reshape(3)
+        counts = np.bincount(lab, minlength=n + 1)[1:]
+        cx = np.bincount(lab, pts[:, 0], minlength=n + 1)[1:] / np.maximum(counts, 1)
+        cy = np.bincount(lab, pts[:, 1], minlength=n + 1)[1:] / np.maximum(counts, 1)
+        near = np.hypot(cx - prev[0], cy - prev[1])  # horizontal: a root or a centre will do
+        near = np.where(counts >= size.min_points, near, np.inf)
+        best = int(np.argmin(near))
+        if not near[best] <= max_jump:
+            return Cut(None, f"person lost: no cluster within {max_jump} m of the previous "
+                             f"position", 0, None, n_fg)
+        keep = pts[lab == best + 1]
+    else:
+        vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, np.float64)
+        keep = _acquire(pts, lab, n, vp, size, floor)
+        if keep is None:
+            return Cut(None, f"nobody in view: no person-sized cluster among {n} "
+                             f"({n_fg} foreground points)", 0, None, n_fg)
+    return Cut(np.ascontiguousarray(keep, np.float32), None, len(keep),
+               keep.mean(axis=0).astype(np.float64), n_fg)
+
+
+def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.55,
+              root: np.ndarray | None = None, above_root: float = 0.0,
+              radius: float = 0.28) -> np.ndarray:
+    """The person's points without the hips and legs: those below a cut height that lie
+    within ``radius`` (horizontally) of the legs' axis.  Arms hanging beside the hips lie
+    farther out and are kept.  The cut is ``above_root`` over the previous fit's ``root``
+    (3,) when given, and the axis passes through that root; else the cut is ``floor_z`` +
+    ``fraction`` of the person's height (the top is the 99.5th percentile of z, so one
+    stray point does not move it) and the axis through the median of the points below."""
+    if not len(pts):
+        return pts
+    if root is not None:
+        cut, axis = float(root[2]) + above_root, np.asarray(root[:2], np.float32)
+    else:
+        top = float(np.percentile(pts[:, 2], 99.5))
+        cut = floor_z + fraction * (top - floor_z)
+        low = pts[pts[:, 2] < cut]
+        if not len(low):
+            return np.ascontiguousarray(pts)
+        axis = np.median(low[:, :2], axis=0).astype(np.float32)
+    near = np.sum((pts[:, :2] - axis) ** 2, axis=1) < radius * radius
+    return np.ascontiguousarray(pts[~((pts[:, 2] < cut) & near)])

@@ -1,0 +1,102 @@
+"""The fit the scene's settings (``Scene.hpso``) and the add-on's preferences ask for.
+
+The fit operators hand the context to these functions unchanged: ``options`` reads the
+settings into the engine's ``FitOptions`` and the rank count, ``frame_options`` and
+``resume_options`` are those of Fit Current Frame and Resume Fit (warm-started from a keyed
+pose), ``session`` builds the ``FitSession`` that runs them.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import bpy
+
+from ..core.commands import FitOptions
+from . import cloud, fit, keying
+from .armature import is_rig
+
+
+def options(context, frames=None, init=None) -> tuple[FitOptions, int]:
+    """The engine options and rank count of the scene's settings (0 = the preference)."""
+    s = context.scene.hpso
+    prefs = fit.addon_prefs(context)
+    threads = s.threads or (prefs.default_threads if prefs else 0)
+    if frames is None and s.use_scene_range:
+        frames = (context.scene.frame_start, context.scene.frame_end + 1)  # B exclusive
+    opts = FitOptions(
+        particles=s.particles or None, seed=s.seed,
+        cost=None if s.cost == "DEFAULT" else s.cost, flat=s.method == "FLAT",
+        viewpoint=tuple(s.viewpoint) if s.use_viewpoint else None,
+        threads=threads or None, frames=frames, init=init,
+    )
+    ranks = s.ranks or (prefs.default_ranks if prefs else 1)
+    return opts, ranks
+
+
+def sequence_end(context) -> int:
+    """One past the last frame a fit covers (the scene range's or the sequence's end)."""
+    s = context.scene.hpso
+    if s.use_scene_range or s.cloud is None or "hpso_cloud_last" not in s.cloud:
+        return context.scene.frame_end + 1
+    return int(s.cloud["hpso_cloud_last"]) + 1
+
+
+def resume_from(context) -> int | None:
+    """The frame a resumed fit starts at -- the one after the last keyed frame -- or None
+    when nothing is keyed or no frame is left after it."""
+    s = context.scene.hpso
+    if s.cloud is None or not is_rig(s.armature):
+        return None
+    keyed = keying.keyed_costs(s.armature)
+    if not keyed:
+        return None
+    start = max(f for f, _ in keyed) + 1
+    return start if start < sequence_end(context) else None
+
+
+def _init_file(params, frame: int) -> str:
+    """A warm-start pose file (``--init``) for the engine, in a fresh temporary folder."""
+    return str(fit.write_init_pose(
+        Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, frame))
+
+
+def frame_options(context, frame: int) -> tuple[FitOptions, int]:
+    """Fit Current Frame: ``frame`` alone, warm-started from the pose keyed on the frame
+    before it when there is one (else the engine bootstraps the frame)."""
+    try:
+        params = keying.params_at_frame(context.scene.hpso.armature, frame - 1)
+    except ValueError:
+        params = None
+    init = None if params is None else _init_file(params, frame - 1)
+    return options(context, frames=(frame, frame + 1), init=init)
+
+
+def resume_options(context, start: int) -> tuple[FitOptions, int]:
+    """Resume Fit: from ``start`` to the end, warm-started from the last keyed frame."""
+    last = start - 1
+    params = keying.params_at_frame(context.scene.hpso.armature, last)
+    return options(context, frames=(start, sequence_end(context)), init=_init_file(params, last))
+
+
+def output_path(context, tag: str | None = None) -> str | None:
+    """The settings' output path (None = temporary); with ``tag``, ``_<tag>`` added to its
+    name, so a partial run (one frame, a resume) never overwrites the sequence's output."""
+    s = context.scene.hpso
+    if not s.output_path:
+        return None
+    path = bpy.path.abspath(s.output_path)
+    if tag is None:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}_{tag}{p.suffix or '.jsonl'}"))
+
+
+def session(context, opts: FitOptions, ranks: int, output: str | None) -> fit.FitSession:
+    """The engine run of the scene's cloud onto the scene's armature."""
+    s = context.scene.hpso
+    return fit.FitSession(
+        s.armature, cloud.resolved_path(s.cloud), output_path=output, options=opts,
+        python=fit.engine_python(context), ranks=ranks, mpiexec=fit.engine_mpiexec(context),
+    )
