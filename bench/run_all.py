@@ -25,6 +25,8 @@ BENCHES = [
     ("load", "bench_load.py", ["--fit"], ["--frames", "2000"]),
     ("big_frames", "bench_big_frames.py", [], ["--frames", "60"]),
     ("calibrate", "bench_calibrate.py", [], []),
+    ("depth_path", "bench_depth_path.py", [], ["--takes", "quick"]),
+    ("room", "bench_room.py", [], []),
 ]
 
 
