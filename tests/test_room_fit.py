@@ -136,3 +136,28 @@ def test_bad_scene_options_are_one_line(tmp_path, args, words):
                   "--output", tmp_path / "o.jsonl", *args)
     assert proc.returncode in (1, 2)
     assert len(proc.stderr.strip().splitlines()) == 1 and words in proc.stderr, proc.stderr
+
+
+def test_bad_depth_folders_are_one_line_each(tmp_path):
+    from PIL import Image
+
+    eight = _depth_folder(tmp_path / "eight", [_empty_room()] * 2)
+    for png in eight.glob("*.png"):  # overwrite the 16-bit frames with 8-bit ones
+        Image.fromarray((_empty_room() / 20).astype(np.uint8)).save(png)
+    bad_json = _depth_folder(tmp_path / "json", [_empty_room()])
+    (bad_json / "intrinsics.json").write_text('{"width": 160, "height": 120, "fx": 1')
+    wrong_size = _depth_folder(tmp_path / "size", [_empty_room()])
+    (wrong_size / "intrinsics.json").write_text(json.dumps(
+        {"width": 320, "height": 240, "fx": 285.7, "fy": 285.7, "cx": 160, "cy": 120,
+         "depth_scale": 0.001}))
+    zero = _depth_folder(tmp_path / "zero", [np.zeros((120, 160))] * 2)
+    for folder, words in ((eight, "8-bit"), (bad_json, "intrinsics.json"),
+                          (wrong_size, "320x240"), (zero, "every pixel is 0")):
+        out = tmp_path / f"{folder.name}.jsonl"
+        proc = engine("fit", folder, "--no-calibrate", "--output", out, "-q")
+        assert proc.returncode == 1, (folder.name, proc.stderr)
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+        said = lines[0] + "".join(r.get("reason", "") for r in records(out)) if out.exists() \
+            else lines[0]
+        assert words in said, (folder.name, said)

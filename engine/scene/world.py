@@ -110,13 +110,14 @@ def _spread(n: int, k: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(n, k))})
 
 
-def _sample_depths(seq, k: int) -> list[np.ndarray]:
+def _sample_depths(seq, k: int, errors: list | None = None) -> list[np.ndarray]:
     out = []
     for i in _spread(len(seq), k):
         try:
             out.append(seq.depth(i))
-        except InputError:
-            continue  # a bad frame is reported when the run reaches it
+        except InputError as exc:  # a bad frame is reported when the run reaches it
+            if errors is not None:
+                errors.append(exc)
     return out
 
 
@@ -139,18 +140,21 @@ def find_scene(seq, *, samples: int = SAMPLES, room=None, volume=None, seed: int
     rng = np.random.default_rng(seed)
     vol = check_volume(volume)
     depth_input = hasattr(seq, "depth")
+    errors: list[InputError] = []
     if depth_input:
-        depths = _sample_depths(seq, samples)
+        depths = _sample_depths(seq, samples, errors)
         clouds = [back_project(d, seq.rays) for d in depths]
     else:
         clouds = []
         for i in _spread(len(seq), samples):
             try:
                 clouds.append(np.asarray(seq.read(i).points, np.float32))
-            except InputError:
-                continue
+            except InputError as exc:
+                errors.append(exc)
     if not clouds:
-        raise InputError(seq.source, "no readable frame among those sampled to find the floor")
+        first = f" (the first: {errors[0]})" if errors else ""
+        raise InputError(seq.source, "no readable frame among those sampled to find the "
+                                     f"floor{first}")
     pool = np.concatenate([c[rng.integers(0, len(c), min(len(c), POOL_PER_FRAME))]
                            for c in clouds if len(c)])
     floor = find_floor(pool, seed=seed)
