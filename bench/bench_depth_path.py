@@ -67,7 +67,7 @@ def one(name: str, bvh: str, frames: str, desk: bool, where: Path) -> list:
     cut = out / "cut.jsonl"
     engine("fit", out / "cut" / "cloud.npz", "--subject", out / "subject.json", "--output",
            cut, "-q")
-    hand = score.run(cut, out / "truth_world.npz")
+    hand = score.run(cut, out / "truth_world.npz", None)
     return [name, len(take), f"{t_scene:.2f}", f"{t_cut * 1e3:.1f}", f"{t_fit * 1e3:.1f}",
             f"{1.0 / (t_cut + t_fit):.0f}", f"{summ['mean_mm']:.1f}", f"{summ['pck100']:.2f}",
             f"{hand['mean_mm']:.1f}"]

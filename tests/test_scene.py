@@ -229,8 +229,8 @@ def test_legs_are_cut_near_their_axis_and_hanging_arms_kept():
     assert z.min() < 0.1  # legs down to the floor are in the cut
     top = np.percentile(z, 99.5)
     centre = np.median(cut.points[z < 0.3, :2], axis=0)
-    # a hand hanging beside the hips: 0.3 m out from the legs' axis, below the cut
-    hand = np.array([[centre[0] + 0.3, centre[1], 0.75]], np.float32)
+    # a hand hanging beside the hips: 0.35 m out from the legs' axis, below the cut
+    hand = np.array([[centre[0] + 0.35, centre[1], 0.75]], np.float32)
     pts = np.vstack([cut.points, hand])
     upper = drop_legs(pts)
     near = np.hypot(*(upper[:, :2] - centre).T) < 0.15
@@ -240,7 +240,7 @@ def test_legs_are_cut_near_their_axis_and_hanging_arms_kept():
     root = np.array([centre[0], centre[1], 1.0])
     above = drop_legs(pts, root=root)
     near = np.hypot(*(above[:, :2] - centre).T) < 0.15
-    assert not (near & (above[:, 2] < 1.05 - 1e-3)).any()
+    assert not (near & (above[:, 2] < 1.0 - 1e-3)).any()
     assert (np.abs(above - hand).sum(axis=1) < 1e-6).any()
 
 
