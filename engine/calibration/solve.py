@@ -20,8 +20,8 @@ def solve(prob: JointProblem, x0: np.ndarray, max_iter: int) -> tuple[np.ndarray
     The problem is small in variables (19 + 24 K) and large in rows, so J^T J is cheap
     to form and solve.  The variables in ``prob.fixed`` are held still.
     """
-    # Ours rather than scipy.optimize.least_squares: measured, trf with the sparsity
-    # pattern was less accurate at the same time (docs/calibration.md).
+    # Ours, not scipy.optimize.least_squares (trf + jac_sparsity): at about the same time,
+    # its subjects fitted the real-capture benchmark worse (docs/calibration.md).
     lo, hi = prob.bounds()
     x = np.clip(x0, lo, hi)
     r = prob.residuals(x)
