@@ -203,6 +203,8 @@ def _add_report(sub) -> None:
     p.add_argument("--focus", metavar="NAME",
                    help="file (name or part of it) for Table 3, Figure 6 and the sweeps; "
                    "also the one given two-sensor runs by --quick (default: the first)")
+    p.add_argument("--skip-room", action="store_true",
+                   help="leave out the room scenes (depth camera in a room)")
     p.add_argument("--skip-extras", action="store_true",
                    help="only the accuracy table (no Table 3, Figure 6, sweeps)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per fit")

@@ -42,6 +42,7 @@ from ..fitting.settings import FitSettings
 from ..fitting.tracker import Tracker
 from . import score
 from .report_plots import figure6, line_plot
+from .report_room import room_rows
 from .score import load_truth
 from .synth import Faults
 from .takes import synth_bvh
@@ -71,6 +72,7 @@ class Runner:
         self.log: list[str] = []
         self.fitted = 0
         self.reused = 0
+        self.repo = REPO
 
     def _synth(self, bvh: Path, where: Path, faults, sensors: int) -> None:
         synth_bvh(bvh, where, frames=self.args.frames, stride=self.args.stride,
@@ -265,6 +267,10 @@ def main(args, settings_for: Callable[[int, int, bool, list[str]], FitSettings])
         except Exception as exc:   # the tracker API moved: say so in the report
             extras["figure6_error"] = f"{type(exc).__name__}: {exc}"
         extras["hier"] = hier
+    if not getattr(args, "skip_room", False):
+        print("room scenes", flush=True)
+        extras["room"] = room_rows(runner, files[:1] if args.quick else files, _md_table,
+                                   _worst_joint)
     write_report(args, out, files, results, extras, time.perf_counter() - t_start,
                  (runner.fitted, runner.reused))
     print(f"wrote {out / 'report.md'}")
@@ -306,7 +312,7 @@ def write_report(args, out: Path, files, results, extras, wall: float,
             lines.append(f"- {cond[0]}, {cond[1]} sensor(s): mean of file means "
                          f"{np.mean(sel):.1f} mm over {len(sel)} file(s)")
         lines.append("")
-    if extras:
+    if "table3" in extras:
         first = files[0].name
         t3 = extras["table3"]
         rows = []
@@ -380,6 +386,15 @@ def write_report(args, out: Path, files, results, extras, wall: float,
                        "noise level (x defaults)", "joint error (mm)",
                        "accuracy against noise level", out / "noise.png")
             lines += ["![accuracy against noise](noise.png)", ""]
+    lines += extras.get("room", [])
+    real = sorted(out.glob("real_*.png"))
+    if real:
+        lines += ["## Real depth frames", "",
+                  "The two ITOP frames and the three-person CMU Panoptic frame in "
+                  "`../shared/mocap/depth`, fitted as one-frame depth folders with default "
+                  "proportions (`scripts/real_frame_overlays.py`): the kept person tinted, the "
+                  "fit drawn over the depth image. No truth exists for these frames.", ""]
+        lines += [f"![{p.stem}]({p.name})" for p in real] + [""]
     lines += ["Per-run folders (clouds, truth, fit JSONL, per-frame CSV and error plots) are under "
               "`runs/`."]
     (out / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
