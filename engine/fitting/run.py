@@ -11,6 +11,7 @@ import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from typing import IO
 
 import numpy as np
@@ -131,26 +132,47 @@ def _fault(comm: SerialComm, index: int) -> None:
                                f"at frame index {index}")
 
 
+def _read(seq, i: int):
+    """("ok", notes, kept, points) or ("skip", reason, None, None) for position ``i``."""
+    try:
+        fr = seq.read(i)
+    except InputError as exc:
+        return ("skip", exc.problem, None, None)
+    return ("ok", fr.notes, fr.kept, fr.points)
+
+
+def _reads(seq, todo: list[int], rank: int) -> Iterator[tuple]:
+    """What rank 0 reads for each position in ``todo``, one frame read ahead on a thread
+    while the current one is fitted (decoding and cutting a depth frame cost about as
+    much as fitting it); the other ranks read nothing."""
+    if rank != 0:
+        yield from (None for _ in todo)
+        return
+    if not todo:
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="read-ahead") as pool:
+        ahead = pool.submit(_read, seq, todo[0])
+        for k in range(len(todo)):
+            got = ahead.result()  # an unexpected error in the reader is raised here
+            if k + 1 < len(todo):
+                ahead = pool.submit(_read, seq, todo[k + 1])
+            yield got
+
+
 def iter_records(seq, todo: list[int], tracker: Tracker,
                  comm: SerialComm) -> Iterator[dict | None]:
     """Fit the frames at positions ``todo`` in order; yields each ``frame``/``skip``
     record (on rank 0; ``None`` on the others, which only lend their particles)."""
-    for i in todo:
+    for i, got in zip(todo, _reads(seq, todo, comm.rank)):
         number = int(seq.frames[i])
-        msg = fr = None
-        if comm.rank == 0:
-            try:
-                fr = seq.read(i)
-                msg = ("ok", fr.notes, fr.kept)
-            except InputError as exc:
-                msg = ("skip", exc.problem)
+        msg = None if got is None else got[:3]
         msg = comm.bcast(msg)  # rank 0 reads; one decision for all
         _fault(comm, i)
         if msg[0] == "skip":
             tracker.skip()
             reason = msg[1]
         else:
-            pts = comm.bcast_array(fr.points if comm.rank == 0 else None)  # once per frame
+            pts = comm.bcast_array(got[3] if comm.rank == 0 else None)  # once per frame
             result = tracker.fit(pts, i)
             reason = getattr(result, "reason", None)
         if comm.rank != 0:
@@ -161,7 +183,7 @@ def iter_records(seq, todo: list[int], tracker: Tracker,
             yield {"type": "skip", "frame": number, "index": i, "reason": reason}
         else:
             if hasattr(seq, "observe_fit"):
-                seq.observe_fit(result.joints)  # the next cut keeps this fit's cluster
+                seq.observe_fit(result.joints)  # the next cuts keep this fit's cluster
             yield frame_record(result, number, i, msg[1], msg[2])
 
 
