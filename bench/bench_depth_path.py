@@ -1,13 +1,15 @@
 """Depth PNG to frame record: scene finding, the per-frame cut, the fit, and the room scores.
 
-    python bench/bench_depth_path.py [--frames 120] [--takes all|quick]
+    python bench/bench_depth_path.py [--takes all|quick] [--memory N]
 
 Renders room takes of the real mocap (``engine evaluate synth --room``, default noise; a
 standing take and a desk take per BVH), then for each: the seconds to find the scene, the
 milliseconds per frame to decode + back-project + cut (``PersonTake.read``), the fit's own
 seconds per tracked frame (records), the whole path's frames/s from both, and the mean
 joint error / PCK@100 of the room fit against the same take cut to the person by hand.
-Prints a markdown table; numbers are from this one run.
+Prints a markdown table; numbers are from this one run.  ``--memory N`` instead reads an
+N-frame depth folder (one rendered frame's PNG copied N times) through the whole cut path
+and prints the peak resident memory after 10 % and after all of it: bounded means equal.
 """
 
 from __future__ import annotations
@@ -73,13 +75,43 @@ def one(name: str, bvh: str, frames: str, desk: bool, where: Path) -> list:
             f"{hand['mean_mm']:.1f}"]
 
 
+def memory(n: int, where: Path) -> None:
+    import resource
+    import shutil
+
+    from engine.scene.take import open_take
+
+    src = where / "one"
+    engine("evaluate", "synth", SHARED / TAKES[0][1], "--room", "--out", src, "--frames", "0:1")
+    folder = where / "many"
+    folder.mkdir()
+    shutil.copy(src / "depth" / "intrinsics.json", folder)
+    png = next((src / "depth").glob("*.png"))
+    for i in range(n):
+        shutil.copy(png, folder / f"{i:06d}.png")
+    take, _ = open_take(str(folder))
+    t0 = time.perf_counter()
+    for i in range(n):
+        take.read(i)
+        if i + 1 == max(1, n // 10):
+            early = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    late = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"{n} frames read and cut in {time.perf_counter() - t0:.1f} s; peak RSS "
+          f"{early:.0f} MB after {max(1, n // 10)} frames, {late:.0f} MB after {n}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--takes", choices=("all", "quick"), default="all")
+    p.add_argument("--memory", type=int, metavar="N", help="the memory check on N frames")
     args = p.parse_args(argv)
     if not SHARED.is_dir():
         print(f"bench_depth_path: no mocap at {SHARED}", file=sys.stderr)
         return 1
+    if args.memory:
+        with tempfile.TemporaryDirectory() as tmp:
+            memory(args.memory, Path(tmp))
+        return 0
     takes = TAKES if args.takes == "all" else TAKES[:1]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

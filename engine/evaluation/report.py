@@ -269,7 +269,7 @@ def main(args, settings_for: Callable[[int, int, bool, list[str]], FitSettings])
         extras["hier"] = hier
     if not getattr(args, "skip_room", False):
         print("room scenes", flush=True)
-        extras["room"] = room_rows(runner, files[:1] if args.quick else files, _md_table,
+        extras["room"] = room_rows(runner, files, _md_table,
                                    _worst_joint)
     write_report(args, out, files, results, extras, time.perf_counter() - t_start,
                  (runner.fitted, runner.reused))
