@@ -1,4 +1,4 @@
-"""``python -m engine COMMAND ...``: fit, evaluate, calibrate, smooth.
+"""``python -m engine COMMAND ...``: fit, evaluate, calibrate, scene, smooth.
 
 Each command lives in its own module, imported only when asked for, so ``--help`` and
 errors are fast and a command's dependencies never load for another.
@@ -83,6 +83,7 @@ COMMANDS = {
     "fit": ("engine.cli.fit", "fit the model to a point-cloud sequence, writing JSON Lines"),
     "evaluate": ("engine.cli.evaluate", "synthesise clouds from BVH, score fits, write reports"),
     "calibrate": ("engine.cli.calibrate", "estimate limb lengths and radii from a recording"),
+    "scene": ("engine.cli.scene", "find a sensor take's floor and world, write them as JSON"),
     "smooth": ("engine.cli.smooth", "smooth a fitted JSON Lines run within the joint limits"),
 }
 

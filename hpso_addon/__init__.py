@@ -1,7 +1,8 @@
 """HPSO Mocap add-on: import point-cloud sequences, add the 24-dof rig, fit and key.
 
 In Blender: File > Import > Point Cloud Sequence (one object whose points follow the
-timeline), then in the 3D viewport's sidebar tab "Mocap": Add HPSO Armature, Calibrate
+timeline) or > Depth Sequence (a depth camera's take, in its floor-standing world, with a
+camera at the sensor; Add Capture Volume bounds the person search), then in the 3D viewport's sidebar tab "Mocap": Add HPSO Armature, Calibrate
 Subject, Fit Sequence (the engine runs as a separate process; keys stream in; Esc or Cancel
 keeps what is keyed), Fit Current Frame, Resume Fit, exports.
 
@@ -31,12 +32,15 @@ def _classes() -> tuple:
         panel,
         preferences,
         properties,
+        volume_ops,
     )
 
     return (
         preferences.HPSO_AddonPreferences,
         properties.HPSO_PG_settings,
         cloud_ops.HPSO_OT_import_cloud,
+        cloud_ops.HPSO_OT_import_depth,
+        volume_ops.HPSO_OT_add_volume,
         armature_ops.HPSO_OT_add_armature,
         calibrate_ops.HPSO_OT_calibrate_subject,
         fit_ops.HPSO_OT_fit_sequence,
@@ -65,6 +69,7 @@ def register() -> None:
         bpy.utils.register_class(cls)
     bpy.types.Scene.hpso = bpy.props.PointerProperty(type=properties.HPSO_PG_settings)
     bpy.types.TOPBAR_MT_file_import.append(cloud_ops.menu_import)
+    bpy.types.TOPBAR_MT_file_import.append(cloud_ops.menu_import_depth)
     bpy.types.VIEW3D_MT_armature_add.append(armature_ops.menu_add)
     cloud.register_handlers()
 
@@ -81,6 +86,7 @@ def unregister() -> None:
     calibrate.stop_active()
     cloud.unregister_handlers()
     bpy.types.VIEW3D_MT_armature_add.remove(armature_ops.menu_add)
+    bpy.types.TOPBAR_MT_file_import.remove(cloud_ops.menu_import_depth)
     bpy.types.TOPBAR_MT_file_import.remove(cloud_ops.menu_import)
     del bpy.types.Scene.hpso
     for cls in reversed(classes):

@@ -1,4 +1,4 @@
-"""Headless pipeline: import a cloud sequence, add the rig, fit, clean up, retarget, export.
+"""Headless pipeline: import a cloud or depth sequence, add the rig, fit, clean up, retarget, export.
 
 Inside Blender::
 
@@ -7,7 +7,10 @@ Inside Blender::
         [--fbx OUT.fbx] [--blend OUT.blend] [--retarget RIG.blend --map PRESET|MAP.json] \
         [--smooth S]
 
-or the same arguments with plain ``python scripts/fit_sequence.py INPUT ...`` where the
+INPUT is a cloud sequence or a depth folder (frames + ``intrinsics.json``): a depth take is
+imported in its floor-standing world with a camera at the sensor, and the engine cuts the
+person out of it (``--volume XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX`` bounds the search, world metres).
+Or the same arguments with plain ``python scripts/fit_sequence.py INPUT ...`` where the
 ``bpy`` module is installed (the engine then runs on this same Python).
 
 One progress line per fitted frame on stdout; on failure one line on stderr naming the
@@ -29,6 +32,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+from hpso_addon.core import commands  # noqa: E402 - no bpy: for the option checks
 
 PROG = "fit_sequence"
 
@@ -53,7 +58,11 @@ class _Parser(argparse.ArgumentParser):
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     ap = _Parser(prog=PROG, description=__doc__.split("\n\n")[0])
-    ap.add_argument("input", help="cloud sequence: .npz, a folder of frames, or one frame file")
+    ap.add_argument("input", help="cloud sequence (.npz, a folder of frames, one frame file) or "
+                    "a depth folder (depth frames + intrinsics.json)")
+    ap.add_argument("--volume", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+                    help="depth input: the capture volume (world metres) that bounds the "
+                    "person search")
     ap.add_argument("--subject", help="subject JSON (limb lengths and radii)")
     ap.add_argument("--particles", type=int, help="particles per swarm (engine default if unset)")
     ap.add_argument("--ranks", type=int, default=1, help="MPI ranks (mpiexec -n P)")
@@ -82,6 +91,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         ap.error(f"--particles must be positive, got {args.particles}")
     if args.ranks < 1:
         ap.error(f"--ranks must be at least 1, got {args.ranks}")
+    if args.volume is not None:
+        try:
+            args.volume = [float(v) for v in args.volume.split(",")]
+            commands.FitOptions(volume=args.volume).argv()
+        except ValueError:
+            ap.error(f"--volume must be XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX with each min < max, "
+                     f"got {args.volume!r}")
     return args
 
 
@@ -150,14 +166,20 @@ def run(args: argparse.Namespace) -> None:
     from engine.fitting import smooth
     from hpso_addon.blender import armature, cleanup, export, fit, retarget
     from hpso_addon.blender import cloud as cloud_import
+    from hpso_addon.blender import depth as depth_import
     from hpso_addon.core import cloud as cloud_io
 
     bone_map = retarget.load_map(args.map) if args.map else None
     subject = _load_subject(args.subject)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     context = bpy.context
+    is_depth = (Path(args.input) / "intrinsics.json").is_file()
     try:
-        cloud = cloud_import.load(context, args.input, report=None)
+        if is_depth:
+            cloud = depth_import.load(context, args.input, seed=args.seed or 0,
+                                      python=args.engine_python)
+        else:
+            cloud = cloud_import.load(context, args.input, report=None)
     except cloud_io.InputError as exc:
         raise Failure(str(exc)) from None
     total = int(cloud.get("hpso_cloud_count", 0)) or None
@@ -176,13 +198,14 @@ def run(args: argparse.Namespace) -> None:
         count[0] += 1
         print(f"frame {rec['frame']} ({count[0]}/{total or '?'}): cost {rec['cost']:.4g}, "
               f"{rec.get('iterations', 0)} it, {1000 * rec.get('seconds', 0.0):.0f} ms, "
-              f"{rec.get('mode', '')}", flush=True)
+              f"{rec.get('mode', '')}"
+              + (f", {rec['kept']} points kept" if "kept" in rec else ""), flush=True)
 
     try:
         frames = fit.run_fit(
             context, arm, args.input, output_path=jsonl, particles=args.particles,
             seed=args.seed, subject_path=args.subject, ranks=args.ranks, on_record=progress,
-            python=args.engine_python,
+            python=args.engine_python, volume=args.volume,
         )
     except fit.FitError as exc:
         raise Failure(str(exc)) from None

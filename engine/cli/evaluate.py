@@ -121,12 +121,22 @@ def _add_score(sub) -> None:
     p.add_argument("--out", help="output folder (omit to print only)")
 
 
+def _camera_truth(path: str) -> bool:
+    """A room take's truth (joints in the camera frame)?  Anything unreadable is left to
+    the scorer, which names the problem."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return "frame" in z.files and str(z["frame"]) == "camera"
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return False
+
+
 def _cmd_score(args) -> int:
     from ..evaluation import room
 
-    with np.load(args.truth, allow_pickle=False) as z:
-        camera = "frame" in z.files and str(z["frame"]) == "camera"
-    if camera:  # a room take: the fit's world mapped back by its header's world_from_input
+    if _camera_truth(args.truth):  # a room take: the fit's world mapped back by its header's world_from_input
         summ = room.score_in_camera(args.fit, args.truth, args.out)
     else:
         summ = score.run(args.fit, args.truth, args.out)

@@ -14,6 +14,7 @@ import subprocess
 import numpy as np
 
 from ..errors import InputError
+from ..io.bvh import load as load_bvh
 from . import room, score
 
 SCENES = (("standing", False), ("desk", True))
@@ -31,14 +32,17 @@ def _fit(runner, source, subject, out) -> str | None:
     return None
 
 
+def bvh_frames(path) -> int:
+    return load_bvh(path).n_frames
+
+
 def run_scene(runner, bvh, desk: bool) -> dict:
     args = runner.args
     where = runner.out / "runs" / bvh.stem / ("room-desk" if desk else "room-standing")
     a, _, b = (args.frames or "0:").partition(":")
-    lo = int(a or 0)
-    hi = int(b) if b else None
-    n = None if hi is None else np.arange(lo, hi)
-    info = room.synth_room(bvh, where, frames=n, stride=args.stride,
+    total = bvh_frames(bvh)
+    lo, hi = int(a or 0), min(int(b) if b else total, total)
+    info = room.synth_room(bvh, where, frames=np.arange(lo, hi), stride=args.stride,
                            opts=room.RoomOptions(desk=desk, seed=args.seed))
     res = {"file": bvh.name, "scene": "desk" if desk else "standing", "info": info}
     err = _fit(runner, where / "depth", where / "subject.json", where / "fit.jsonl")
@@ -52,7 +56,7 @@ def run_scene(runner, bvh, desk: bool) -> dict:
         res["room"] = room.score_in_camera(where / "fit.jsonl", where / "truth.npz",
                                            where / "score")
         res["cut"] = score.run(where / "cut.jsonl", where / "truth_world.npz", None)
-    except InputError as exc:
+    except (InputError, OSError) as exc:
         res["error"] = str(exc)
     return res
 
@@ -63,13 +67,13 @@ def room_rows(runner, files, md_table, worst_joint) -> list[str]:
         for name, desk in SCENES:
             r = run_scene(runner, bvh, desk)
             if "error" in r:
-                rows.append([r["file"], name, "-", "-", "-", "-", "-", f"failed: {r['error'][:80]}"])
+                rows.append([name, r["file"], "-", "-", "-", "-", "-", f"failed: {r['error'][:80]}"])
                 continue
             s, c = r["room"], r["cut"]
             room_err.append(s["mean_mm"])
             cut_err.append(c["mean_mm"])
             pck.append(s["pck100"])
-            rows.append([r["file"], name, s["frames_scored"], f"{s['mean_mm']:.1f}",
+            rows.append([name, r["file"], s["frames_scored"], f"{s['mean_mm']:.1f}",
                          f"{s['pck100']:.2f}", worst_joint(s), f"{c['mean_mm']:.1f}",
                          f"{s['mean_mm'] - c['mean_mm']:+.1f}"])
             print(f"  {r['file']:<44} room-{name:<9} {s['mean_mm']:7.1f} mm "
@@ -86,7 +90,7 @@ def room_rows(runner, files, md_table, worst_joint) -> list[str]:
         "the camera frame. 'cut by hand' fits the same take's upper-body pixels only (the "
         "renderer's labels) in the world frame.",
         "",
-        md_table(["file", "scene", "frames", "mean mm", "PCK@100", "worst joint (mean mm)",
+        md_table(["scene", "file", "frames", "mean mm", "PCK@100", "worst joint (mean mm)",
                    "cut by hand mm", "room - hand mm"], rows),
         "",
     ]

@@ -6,7 +6,7 @@ surface; an elliptic cross-section for limbs given semi-axes) or the paper's
 with foci a, b and equatorial radius r).  A forearm may carry a hand segment (see
 ``engine.fitting.cost.hand_geometry``).  Layout: limbs outside, points inside (three
 contiguous float32 arrays, so the inner loop vectorises); distances float32, sums float64.
-``kernel_data_to_model`` is the validating public wrapper; reference: ``tests/naive.py``
+``kernel_data_to_model`` is the validating public wrapper; reference: ``tests/support/naive.py``
 (``data_to_model``, ``limb_distances``).
 """
 

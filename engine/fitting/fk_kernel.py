@@ -3,7 +3,7 @@
 The same chain as ``engine.fitting.model.bone_frames``, written as scalar loops so it runs
 per particle inside the cost kernels' ``prange`` without allocating.  The model's table
 enters only as arrays (:data:`TABLES`), never as numba globals.  Reference:
-``tests/naive.py`` (``bone_frames``, ``segments``).
+``tests/support/naive.py`` (``bone_frames``, ``segments``).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ against each view's depth buffer (``engine.fitting.frame_data``).  A sample faci
 pays ``clip(z_buffer - z_sample, 0, tau)`` where its pixel holds data and ``tau`` where the
 pixel is empty or outside the image: a sample in free space in front of the data pays, one
 behind it (occluded, or inside the body) does not.  ``kernel_model_to_data`` is the
-validating public wrapper; reference: ``tests/naive.py`` (``model_to_data``).
+validating public wrapper; reference: ``tests/support/naive.py`` (``model_to_data``).
 """
 
 from __future__ import annotations

@@ -1,32 +1,18 @@
 """Temporal clean-up of a fitted sequence: smoothing of the 24 parameter curves.
 
-Numpy only (no scipy, no numba), on purpose: the Blender add-on runs this inside
-Blender's own Python, which bundles numpy and nothing else we need.  The Savitzky-Golay
-weights are the textbook least-squares ones; ``tests/test_smooth.py`` checks them against
-``scipy.signal.savgol_filter``.
+Numpy only (no scipy, no numba): the Blender add-on runs it inside Blender's own Python.
+One ``strength`` knob in [0, 1] (0 = off) for two filters: ``"savgol"`` (default, offline),
+a centred order-2 Savitzky-Golay filter whose window grows from 5 to 15 frames (its weights
+are checked against ``scipy.signal.savgol_filter`` in ``tests/test_smooth.py``), and
+``"one_euro"`` (causal), Casiez et al.'s One Euro filter, whose minimum cut-off the strength
+lowers.
 
-Two filters, one ``strength`` knob in [0, 1] (0 = off):
-
-* ``"savgol"`` (default, offline): a centred Savitzky-Golay filter of order 2 whose window
-  grows with the strength from 5 to 15 frames.  It keeps peaks (a wave's turn-around) far
-  better than a moving average of the same width.
-* ``"one_euro"`` (causal, for streams): Casiez et al.'s One Euro filter, a low-pass whose
-  cut-off rises with the signal's speed; the strength lowers its minimum cut-off.
-
-Both run on the parameter curves, never on joint positions, so the skeleton stays rigid.
-Angles are unwrapped before filtering (a yaw going 179 -> -179 is a 2 degree step, not a
-358 degree one) and wrapped back afterwards; every result is clipped to the joint limits
-(``engine.fitting.model.LO/HI``), so smoothing can never push a dof past its limit.
-
-Runs of consecutive frame numbers are filtered separately: a skipped frame (a gap) is not
-bridged, because what happened inside the gap is unknown.
-
-``error_curve`` gives a per-frame curve to spot bad frames: the fit's cost, how far the
-smoothing moved each frame's joints (a frame the smoother had to move a lot is an outlier
-against its neighbours), and a robust flag on both.
-
-CLI: ``python -m engine smooth IN.jsonl --output OUT.jsonl --strength S
-[--method savgol|one_euro] [--curve CURVE.csv]``.
+Both filter the parameter curves, never joint positions, so the skeleton stays rigid.
+Angles are unwrapped first and wrapped back after; every result is clipped to the joint
+limits (``engine.fitting.model.LO/HI``), so no dof is pushed past its limit.  Runs of
+consecutive frame numbers are filtered separately: a gap (skipped frames) is not bridged.
+``error_curve`` gives per frame the fit's cost, how far the smoothing moved its joints, and
+a robust outlier flag on both.  The command is ``python -m engine smooth`` (docs/blender.md).
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from pathlib import Path
 from ..core import client
 from ..core.commands import calibrate_command
 from ..core.engine_link import ENGINE_ROOT
-from . import cloud, fit
+from . import cloud, depth, fit
 from .armature import is_rig, read_subject, rebuild_rig
 
 ACTIVE: dict = {"proc": None}
@@ -33,7 +33,7 @@ def output_path(context) -> str:
 def command(context, output: str | Path) -> list[str]:
     """The command Calibrate Subject runs for the scene's imported sequence."""
     s = context.scene.hpso
-    return calibrate_command(fit.engine_python(context), cloud.resolved_path(s.cloud), output,
+    return calibrate_command(fit.engine_python(context), depth.fit_input(s.cloud), output,
                              viewpoint=tuple(s.viewpoint) if s.use_viewpoint else None,
                              seed=s.seed, threads=s.threads, parent_watch=True)
 

@@ -209,6 +209,7 @@ def run_fit(
     threads: int | None = None,
     frames: tuple[int, int] | None = None,
     init: str | os.PathLike | None = None,
+    volume: Sequence[float] | None = None,
     subject_path: str | os.PathLike | None = None,
     ranks: int = 1,
     python: str | None = None,
@@ -222,7 +223,7 @@ def run_fit(
     options = FitOptions(
         subject=str(subject_path) if subject_path else None, particles=particles, seed=seed,
         cost=cost, flat=flat, viewpoint=viewpoint, threads=threads, frames=frames,
-        init=str(init) if init else None,
+        init=str(init) if init else None, volume=volume,
     )
     session = FitSession(
         arm_obj, input_path, output_path=output_path, options=options,

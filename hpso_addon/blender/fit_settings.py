@@ -1,7 +1,8 @@
 """The fit the scene's settings (``Scene.hpso``) and the add-on's preferences ask for.
 
 The fit operators hand the context to these functions unchanged: ``options`` reads the
-settings into the engine's ``FitOptions`` and the rank count, ``frame_options`` and
+settings into the engine's ``FitOptions`` (with the capture volume's world box) and the rank
+count, ``frame_options`` and
 ``resume_options`` are those of Fit Current Frame and Resume Fit (warm-started from a keyed
 pose), ``session`` builds the ``FitSession`` that runs them.
 """
@@ -13,8 +14,9 @@ from pathlib import Path
 
 import bpy
 
+from ..core import sensor
 from ..core.commands import FitOptions
-from . import cloud, fit, keying
+from . import depth, fit, keying
 from .armature import is_rig
 
 
@@ -29,10 +31,18 @@ def options(context, frames=None, init=None) -> tuple[FitOptions, int]:
         particles=s.particles or None, seed=s.seed,
         cost=None if s.cost == "DEFAULT" else s.cost, flat=s.method == "FLAT",
         viewpoint=tuple(s.viewpoint) if s.use_viewpoint else None,
-        threads=threads or None, frames=frames, init=init,
+        threads=threads or None, frames=frames, init=init, volume=volume_bounds(context),
     )
     ranks = s.ranks or (prefs.default_ranks if prefs else 1)
     return opts, ranks
+
+
+def volume_bounds(context) -> tuple[float, ...] | None:
+    """The capture volume's world box (``--volume``), or None without one."""
+    box = context.scene.hpso.volume
+    if box is None or not context.scene.hpso.use_volume:
+        return None
+    return sensor.box_bounds([list(row) for row in box.matrix_world], box.empty_display_size)
 
 
 def sequence_end(context) -> int:
@@ -97,6 +107,6 @@ def session(context, opts: FitOptions, ranks: int, output: str | None) -> fit.Fi
     """The engine run of the scene's cloud onto the scene's armature."""
     s = context.scene.hpso
     return fit.FitSession(
-        s.armature, cloud.resolved_path(s.cloud), output_path=output, options=opts,
+        s.armature, depth.fit_input(s.cloud), output_path=output, options=opts,
         python=fit.engine_python(context), ranks=ranks, mpiexec=fit.engine_mpiexec(context),
     )

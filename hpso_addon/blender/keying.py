@@ -3,7 +3,8 @@
 Only the channels that carry a dof are keyed (24 F-curves: 21 rotation axes plus the
 root's location), so locked axes stay at zero and every F-curve maps to one dof.  The
 frame's cost is keyed too, as the ``hpso_cost`` custom property of the armature object,
-which gives the per-frame error curve in the Graph Editor and the panel.
+which gives the per-frame error curve in the Graph Editor and the panel.  A record of a
+sensor take carries ``kept`` (points kept as the person): the last one is ``KEPT_PROP``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from ..core import rig
 from .armature import subject_of
 
 COST_PROP = "hpso_cost"
+KEPT_PROP = "hpso_kept"  # [frame, points kept as the person] of the last keyed sensor frame
 _SPEC_CACHE: dict[str, list[rig.BoneSpec]] = {}
 
 
@@ -49,6 +51,8 @@ def key_record(arm_obj: bpy.types.Object, record: dict, frame: int | None = None
             pb.keyframe_insert("location", frame=frame, group=spec.name)
     arm_obj[COST_PROP] = float(record["cost"])
     arm_obj.keyframe_insert(f'["{COST_PROP}"]', frame=frame, group="HPSO fit")
+    if isinstance(record.get("kept"), int):
+        arm_obj[KEPT_PROP] = [frame, int(record["kept"])]
 
 
 def params_at_frame(arm_obj: bpy.types.Object, frame: int) -> list[float]:

@@ -67,6 +67,25 @@ def check_python(python: str, timeout: float = 60.0) -> str | None:
     )
 
 
+def run_to_end(argv: list[str], timeout: float | None = None) -> str | None:
+    """Run a short engine command (``argv``, no shell) to its end: None when it succeeded,
+    else its one-line message (the last line it wrote on stderr)."""
+    try:
+        result = subprocess.run(argv, cwd=ENGINE_ROOT, env=engine_env(), stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                timeout=timeout, check=False)
+    except FileNotFoundError:
+        return f"engine Python {argv[0]!r} not found; set it in the add-on's preferences"
+    except subprocess.TimeoutExpired:
+        return f"the engine did not finish within {timeout:.0f} s"
+    except OSError as exc:
+        return f"cannot start the engine: {exc}"
+    if result.returncode == 0:
+        return None
+    lines = [ln.strip() for ln in result.stderr.splitlines() if ln.strip()]
+    return lines[-1] if lines else f"the engine stopped with status {result.returncode}"
+
+
 class JsonlFollower:
     """Reads complete lines of a JSON Lines file as another process appends to it.
 

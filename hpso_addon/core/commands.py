@@ -1,4 +1,4 @@
-"""The engine's argument lists: ``python -m engine fit ...`` and ``... calibrate ...`` (no bpy).
+"""The engine's argument lists: ``python -m engine fit|calibrate|scene ...`` (no bpy).
 
 The one place the add-on (and ``scripts/fit_sequence.py``, through it) spells the engine's
 command line.  Lists of strings, never a shell string; numbers as ``repr(float)``, which
@@ -7,6 +7,7 @@ reads back as the same float.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -25,6 +26,14 @@ def _viewpoint(viewpoint: Sequence[float]) -> list[str]:
     return ["--viewpoint", numbers(viewpoint)]
 
 
+def _volume(volume: Sequence[float]) -> list[str]:
+    v = [float(x) for x in volume]
+    if len(v) != 6 or not all(math.isfinite(x) for x in v) or \
+            not all(a < b for a, b in zip(v[:3], v[3:])):
+        raise ValueError("volume must be XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX with each min < max")
+    return [f"--volume={numbers(v)}"]  # one word: XMIN is often negative, not an option
+
+
 @dataclass
 class FitOptions:
     """The engine's ``fit`` options (None = the engine's default)."""
@@ -38,6 +47,7 @@ class FitOptions:
     threads: int | None = None
     frames: tuple[int, int] | None = None
     init: str | None = None
+    volume: Sequence[float] | None = None  # capture box, world metres (sensor input only)
     parent_watch: bool = False  # the engine ends when our end of its stdin pipe closes
     extra: list[str] = field(default_factory=list)
 
@@ -66,6 +76,8 @@ class FitOptions:
             out += ["--frames", f"{int(a)}:{int(b)}"]
         if self.init:
             out += ["--init", str(self.init)]
+        if self.volume is not None:
+            out += _volume(self.volume)
         if self.parent_watch:
             out.append("--parent-watch")
         return out + list(self.extra)
@@ -109,4 +121,18 @@ def calibrate_command(python: str, input_path: str | os.PathLike,
         cmd += ["--threads", str(int(threads))]
     if parent_watch:
         cmd.append("--parent-watch")
+    return cmd
+
+
+def scene_command(python: str, input_path: str | os.PathLike, output_path: str | os.PathLike,
+                  *, cloud_path: str | os.PathLike | None = None, stride: int = 1,
+                  seed: int = 0) -> list[str]:
+    """The argument list that finds the world of a depth folder ``input_path`` (its
+    SCENE.json to ``output_path``; with ``cloud_path``, its clouds in that world as .npz)."""
+    if stride < 1:
+        raise ValueError(f"stride must be at least 1, got {stride}")
+    cmd = [str(python), "-m", "engine", "scene", str(input_path), "--output", str(output_path),
+           "--seed", str(int(seed))]
+    if cloud_path is not None:
+        cmd += ["--cloud", str(cloud_path), "--stride", str(int(stride))]
     return cmd

@@ -27,12 +27,22 @@ class HPSO_PT_main(_MocapPanel, bpy.types.Panel):
         layout = self.layout
         s = context.scene.hpso
         col = layout.column(align=True)
-        col.operator("hpso.import_cloud", text="Import Cloud Sequence", icon="IMPORT")
+        row = col.row(align=True)
+        row.operator("hpso.import_cloud", text="Import Cloud Sequence", icon="IMPORT")
+        row.operator("hpso.import_depth", text="Depth", icon="OUTLINER_OB_CAMERA")
         col.prop(s, "cloud")
         if s.cloud is not None:
             first, last = s.cloud.get("hpso_cloud_first"), s.cloud.get("hpso_cloud_last")
             col.label(text=f"{s.cloud.get('hpso_cloud_count', '?')} frames ({first}..{last}), "
                            f"{len(s.cloud.data.vertices)} points now")
+            if "hpso_depth_source" in s.cloud:
+                box = layout.box()
+                box.label(text="Depth take: the fit cuts out the person", icon="OUTLINER_OB_CAMERA")
+                row = box.row(align=True)
+                row.prop(s, "volume", text="")
+                row.operator("hpso.add_volume", text="", icon="ADD")
+                if s.volume is not None:
+                    box.prop(s, "use_volume")
 
 
 class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
@@ -104,6 +114,9 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
             layout.label(text=s.status)
 
         if is_rig(s.armature):
+            kept = s.armature.get(keying.KEPT_PROP)
+            if kept is not None:
+                layout.label(text=f"{int(kept[1])} points kept as the person (frame {int(kept[0])})")
             costs = keying.keyed_costs(s.armature)
             if costs:
                 box = layout.box()

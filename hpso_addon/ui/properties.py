@@ -18,6 +18,10 @@ def _is_cloud(_self, obj) -> bool:
     return obj.type == "MESH" and "hpso_cloud_path" in obj
 
 
+def _is_box(_self, obj) -> bool:
+    return obj.type == "EMPTY"
+
+
 def _is_rig(_self, obj) -> bool:
     return obj.type == "ARMATURE"
 
@@ -63,6 +67,11 @@ class HPSO_PG_settings(bpy.types.PropertyGroup):
                                 description="Tell the engine where the sensor is (else the file's)")
     viewpoint: FloatVectorProperty(name="Viewpoint", size=3, subtype="TRANSLATION",
                                    default=(0.0, -3.0, 1.0))
+    volume: PointerProperty(name="Capture Volume", type=bpy.types.Object, poll=_is_box,
+                            description="Empty (Cube) whose world box bounds the person search "
+                            "of a depth take (the engine's --volume)")
+    use_volume: BoolProperty(name="Limit to Capture Volume", default=True,
+                             description="Pass the capture volume's box to the engine")
     use_scene_range: BoolProperty(name="Scene Range Only", default=False,
                                   description="Fit only the scene's frame range")
     output_path: StringProperty(name="Output", subtype="FILE_PATH", default="",
