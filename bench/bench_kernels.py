@@ -3,9 +3,9 @@
     .venv/bin/python bench/bench_kernels.py [--particles 100] [--points 1000] [--repeat 200]
 
 Prints, for each cost kind, the data->model kernel's point-limb distances per second with
-1 and 2 numba threads, the numpy reference's (tests/naive.py), their ratio, and the time
+1 and 2 numba threads, the numpy reference's (tests/support/naive.py), their ratio, and the time
 of one whole ``engine.fitting.cost.evaluate`` call (FK + data->model + model->data) for the swarm.
-The cloud is the model's own visible surface from one sensor (rendered by tests/naive.py)
+The cloud is the model's own visible surface from one sensor (rendered by tests/support/naive.py)
 with 1 cm noise; the poses are random around it.  Best of ``--repeat`` timed calls (after a
 warm-up) so other processes on the machine disturb it less; the median is printed too.
 """
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from engine import skeleton as sk  # noqa: E402
 from engine.calibration import kernel as calib_kernel  # noqa: E402
 from engine.fitting import cost, fk_kernel, model
-from tests import naive  # noqa: E402
+from tests.support import naive  # noqa: E402
 
 
 def timed(fn, repeat):

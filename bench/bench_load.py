@@ -142,8 +142,7 @@ def run_child(*args: str) -> dict:
 
 
 def write_big_frames(work: Path, n: int) -> dict[str, Path]:
-    sys.path.insert(0, str(ROOT / "tests"))
-    from bad_inputs import write_pcd, write_ply, write_xyz  # the tests' writers
+    from tests.support.bad_inputs import write_pcd, write_ply, write_xyz  # the tests' writers
 
     rng = np.random.default_rng(7)
     pts = rng.uniform([-0.3, -0.2, 0.4], [0.3, 0.2, 1.8], (n, 3)).astype(np.float32)

@@ -3,7 +3,7 @@ kept, the signal named, Resume Fit from the last keyed frame), Cancel pressed tw
 Blender closed during a fit -- quit, or SIGKILLed alone or with an MPI run -- leaving no
 engine process behind.
 
-Blender (the bpy module) runs ``tests/blender_faults_driver.py`` in a subprocess, which
+Blender (the bpy module) runs ``tests/blender/blender_faults_driver.py`` in a subprocess, which
 measures and writes JSON; the assertions are here.
 """
 
@@ -28,7 +28,7 @@ from engine import wire  # noqa: E402
 pytestmark = pytest.mark.blender
 ROOT = Path(__file__).resolve().parents[1]
 WAVE = ROOT / "sample_scenes" / "wave"
-DRIVER = ROOT / "tests" / "blender_faults_driver.py"
+DRIVER = ROOT / "tests" / "blender" / "blender_faults_driver.py"
 MPIEXEC = Path(sys.executable).with_name("mpiexec")
 
 

@@ -464,7 +464,7 @@ def test_cancel_under_mpiexec_leaves_no_rank_behind(tmp_path):
         pytest.skip(f"no mpiexec beside {sys.executable} (the mpich wheel installs it)")
     cloud = ROOT / "sample_scenes" / "wave" / "cloud.npz"
     if not cloud.exists():
-        import addon_scenes
+        from tests.support import addon_scenes
 
         cloud = tmp_path / "seq.npz"
         addon_scenes.make_sequence(cloud, n_frames=40, n_points=600)
@@ -513,3 +513,71 @@ def test_without_plyfile_npz_still_reads_and_ply_says_how_to_fix(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True).stdout.strip()
     assert "f_1.ply" in out and "plyfile==1.1.3" in out and "\n" not in out
+
+
+# -- sensor takes: --volume, the scene command, the camera ------------------------------------
+def test_fit_volume_is_one_word_and_checked():
+    opts = commands.FitOptions(volume=(-1.5, 1, 0, 1.5, 5, 2.25), parent_watch=True)
+    cmd = commands.engine_command("/py", "depth", "o.jsonl", opts)
+    assert cmd[7:] == ["--volume=-1.5,1.0,0.0,1.5,5.0,2.25", "--parent-watch"]
+    for bad in [(0, 0, 0, 1, 1), (0, 0, 0, 1, 1, 0), (0, 0, float("nan"), 1, 1, 1)]:
+        with pytest.raises(ValueError):
+            commands.FitOptions(volume=bad).argv()
+
+
+def test_scene_command():
+    assert commands.scene_command("/py", "d", "s.json") == [
+        "/py", "-m", "engine", "scene", "d", "--output", "s.json", "--seed", "0"]
+    cmd = commands.scene_command("/py", "d", "s.json", cloud_path="w.npz", stride=3, seed=2)
+    assert cmd[-6:] == ["--seed", "2", "--cloud", "w.npz", "--stride", "3"]
+    with pytest.raises(ValueError):
+        commands.scene_command("/py", "d", "s.json", stride=0)
+
+
+def test_sensor_camera_box_and_scene_file(tmp_path):
+    from hpso_addon.core import sensor
+
+    tilt = np.radians(20.0)  # a camera 1.5 m up, looking along +y, pitched down
+    w = np.eye(4)
+    w[:3, :3] = [[1, 0, 0], [0, -np.sin(tilt), np.cos(tilt)], [0, -np.cos(tilt), -np.sin(tilt)]]
+    w[2, 3] = 1.5
+    cam = sensor.camera_matrix(w)
+    np.testing.assert_allclose(-cam[:3, 2], w[:3, 2])  # Blender looks down -Z, OpenCV along +z
+    np.testing.assert_allclose(cam[:3, 1], -w[:3, 1])  # Blender +Y up, OpenCV y down
+    assert cam[:3, :3] @ [0, 0, -1] == pytest.approx([0, np.cos(tilt), -np.sin(tilt)])
+    lens = sensor.camera_lens({"width": 320, "height": 240, "fx": 280, "fy": 280,
+                               "cx": 150, "cy": 130})
+    assert lens["lens"] == pytest.approx(280 * 36 / 320)
+    assert (lens["shift_x"], lens["shift_y"]) == pytest.approx((10 / 320, 10 / 320))
+    m = np.eye(4)
+    m[:3, 3], m[0, 0], m[2, 2] = (1, 2, 1), 0.5, 1.0
+    assert sensor.box_bounds(m, 1.0) == pytest.approx((0.5, 1, 0, 1.5, 3, 2))
+    loc, scale = sensor.default_box(w, distance=2.0)
+    assert loc == pytest.approx((0, 2.0, 1.1)) and scale == (1.0, 1.0, 1.1)
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps({"world_from_input": w.tolist(), "frames": 3}))
+    assert sensor.read_scene(path)["world_from_input"].shape == (4, 4)
+    path.write_text('{"world_from_input": [[1, 0], [0, 1]]}')
+    with pytest.raises(sensor.InputError, match="4x4"):
+        sensor.read_scene(path)
+
+
+def test_scene_command_on_a_rendered_room(tmp_path):
+    """The engine's scene command, run by client.run_to_end; its error is one line."""
+    bvh = Path("/work/shared/mocap/bandai_namco/dataset-1_bye_normal_001.bvh")
+    if not bvh.is_file():
+        pytest.skip(f"{bvh} is absent: the room take is rendered from it")
+    subprocess.run([sys.executable, "-m", "engine", "evaluate", "synth", str(bvh), "--room",
+                    "--frames", "0:3", "--out", str(tmp_path / "t")], cwd=ROOT, check=True,
+                   capture_output=True, timeout=300)
+    cmd = commands.scene_command(sys.executable, tmp_path / "t" / "depth", tmp_path / "s.json",
+                                 cloud_path=tmp_path / "w.npz", stride=2)
+    assert client.run_to_end(cmd, timeout=120) is None
+    scene = json.loads((tmp_path / "s.json").read_text())
+    assert scene["scene"]["floor_found"] and scene["frames"] == 3
+    seq = cloud_io.open_sequence(tmp_path / "w.npz")
+    assert len(seq) == 3 and seq.viewpoints[0] == pytest.approx(scene["sensor_position"])
+    assert abs(np.percentile(seq.read(0)[:, 2], 2)) < 0.03  # the floor at z = 0
+    bad = commands.scene_command(sys.executable, tmp_path / "t" / "cloud.npz", tmp_path / "x.json")
+    message = client.run_to_end(bad, timeout=120)
+    assert message.startswith("error: ") and "--sensor-frame" in message

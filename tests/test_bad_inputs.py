@@ -13,7 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bad_inputs import (
+
+from engine import io as eio
+from engine.errors import InputError
+from tests.support.bad_inputs import (
     CASES,
     Trap,
     person,
@@ -22,9 +25,6 @@ from bad_inputs import (
     write_ply,
     write_xyz,
 )
-
-from engine import io as eio
-from engine.errors import InputError
 
 GOOD = {".ply": write_ply, ".pcd": write_pcd, ".xyz": write_xyz, ".npy": write_npy}
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import naive_bvh
 import numpy as np
 import pytest
 
@@ -10,6 +9,7 @@ from engine import skeleton as sk
 from engine.errors import InputError
 from engine.evaluation import roles
 from engine.io import bvh
+from tests.support import naive_bvh
 
 # Three joints, channels in three different orders, an End Site; values chosen so the
 # world positions can be worked out by hand (see test_three_joint_positions).

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from engine.calibration import kernel as calib_kernel
-from tests import naive
+from tests.support import naive
 
 
 def _case(seed: int, k: int = 3, n: int = 200, s: int = 11):

@@ -16,8 +16,8 @@ from engine import io
 from engine import skeleton as sk
 from engine.calibration import calibrate as cal
 from engine.fitting import model
-from tests.synthetic import VIEW, sample_surface
-from tests.synthetic import test_pose as make_pose
+from tests.support.synthetic import VIEW, sample_surface
+from tests.support.synthetic import test_pose as make_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 # A subject well away from the defaults (and from any uniform scaling of them).

@@ -13,7 +13,7 @@ import pytest
 from engine import skeleton as sk
 from engine import wire
 from engine.fitting import model
-from tests.synthetic import VIEW, sample_surface, wave_sequence
+from tests.support.synthetic import VIEW, sample_surface, wave_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 S = model.Subject()

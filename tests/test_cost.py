@@ -1,4 +1,4 @@
-"""The cost kernels against their numpy references (tests/naive.py), and the cost's
+"""The cost kernels against their numpy references (tests/support/naive.py), and the cost's
 behaviour on clouds rendered from the model itself."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from engine import skeleton as sk
 from engine.fitting import cost, fk_kernel, model
-from tests import naive
+from tests.support import naive
 
 S = model.Subject()
 KINDS = ("cylinder", "endpoints")

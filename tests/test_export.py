@@ -1,6 +1,6 @@
 """BVH and FBX export: read back independently, the joints match the engine's FK.
 
-BVH: parsed by ``tests/naive_bvh.py`` (no code shared with Blender's exporter), Y-up file
+BVH: parsed by ``tests/support/naive_bvh.py`` (no code shared with Blender's exporter), Y-up file
 axes turned back to Blender's (BVH (x, y, z) -> Blender (x, -z, y)), units undone; every
 joint of every frame within 1 mm of ``engine.fitting.model.forward_kinematics`` of the keyed
 params.  FBX: re-imported with Blender's importer into a factory-empty scene; bone heads
@@ -18,12 +18,12 @@ import pytest
 
 bpy = pytest.importorskip("bpy", reason="export tests need the bpy module")
 
-import blender_rigs as rigs  # noqa: E402
-import naive_bvh  # noqa: E402
 from mathutils import Matrix  # noqa: E402
 
 from engine import skeleton as sk  # noqa: E402
 from engine.fitting import model  # noqa: E402
+from tests.blender import blender_rigs as rigs  # noqa: E402
+from tests.support import naive_bvh  # noqa: E402
 
 pytestmark = pytest.mark.blender
 

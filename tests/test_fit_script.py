@@ -12,11 +12,10 @@ import pytest
 
 bpy = pytest.importorskip("bpy", reason="the headless pipeline needs the bpy module")
 
-import blender_rigs as rigs  # noqa: E402
-import naive_bvh  # noqa: E402
-
 from engine import skeleton as sk  # noqa: E402
 from engine import wire  # noqa: E402
+from tests.blender import blender_rigs as rigs  # noqa: E402
+from tests.support import naive_bvh  # noqa: E402
 
 pytestmark = pytest.mark.blender
 
@@ -172,3 +171,24 @@ def test_pipeline_smoothing_on_a_real_fit(pipeline):
           f"{1e3 * j_s:.2f} mm/f^2")
     assert j_s < j_raw
     assert e_s <= e_raw + 0.003
+
+
+def test_depth_folder_with_a_capture_volume(tmp_path):
+    bvh = Path("/work/shared/mocap/bandai_namco/dataset-1_bye_normal_001.bvh")
+    if not bvh.is_file():
+        pytest.skip(f"{bvh} is absent: the room take is rendered from it")
+    take = tmp_path / "take"
+    subprocess.run([sys.executable, "-m", "engine", "evaluate", "synth", str(bvh), "--room",
+                    "--frames", "0:4", "--out", str(take)], cwd=ROOT, check=True,
+                   capture_output=True, timeout=300)
+    proc = _run(take / "depth", "--subject", take / "subject.json", "--particles", "40",
+                "--volume=-1.5,1,0,1.5,5,2.2", "--jsonl", tmp_path / "t.jsonl",
+                "--blend", tmp_path / "t.blend")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.count("points kept") == 4
+    header, frames = wire.load(str(tmp_path / "t.jsonl"))
+    scene = json.loads((take / "depth_scene.json").read_text())
+    assert header["world_from_input"] == scene["world_from_input"]  # one world, both ways
+    assert len(frames) == 4 and all(f["kept"] > 0 for f in frames)
+    bad = _run(take / "depth", "--volume=0,0,0,1,1")
+    assert bad.returncode == 2 and "--volume" in _one_line(bad.stderr)

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bad_inputs import person, write_npy, write_pcd, write_ply, write_xyz
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from engine import io as eio
 from engine.errors import InputError
+from tests.support.bad_inputs import person, write_npy, write_pcd, write_ply, write_xyz
 
 # HPSO_FUZZ_EXAMPLES=5000 HPSO_FUZZ_RANDOM=1 runs a longer, fresh fuzz locally.
 EXAMPLES = int(os.environ.get("HPSO_FUZZ_EXAMPLES", "200"))

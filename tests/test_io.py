@@ -8,12 +8,12 @@ import tracemalloc
 import numpy as np
 import plyfile
 import pytest
-from bad_inputs import lzf_compress, person, write_pcd, write_ply, write_xyz
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from engine import io as eio
 from engine.errors import InputError
+from tests.support.bad_inputs import lzf_compress, person, write_pcd, write_ply, write_xyz
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -15,7 +15,7 @@ import pytest
 
 from engine import wire
 from engine.fitting import model
-from tests.synthetic import VIEW, sample_surface, wave_sequence
+from tests.support.synthetic import VIEW, sample_surface, wave_sequence
 
 pytestmark = pytest.mark.mpi
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,10 +19,9 @@ import pytest
 
 bpy = pytest.importorskip("bpy", reason="retarget tests need the bpy module")
 
-import blender_rigs as rigs  # noqa: E402
-
 from engine import skeleton as sk  # noqa: E402
 from engine.fitting import model  # noqa: E402
+from tests.blender import blender_rigs as rigs  # noqa: E402
 
 pytestmark = pytest.mark.blender
 

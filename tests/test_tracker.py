@@ -16,7 +16,7 @@ import pytest
 from engine import skeleton as sk
 from engine.fitting import cost, model, tracker
 from engine.fitting.tracker import FitSettings, FrameFit, FrameSkip, Tracker
-from tests.synthetic import VIEW, sample_surface, wave_sequence
+from tests.support.synthetic import VIEW, sample_surface, wave_sequence
 
 S = model.Subject()
 POSES = wave_sequence(12)

@@ -3,7 +3,7 @@
 Every residual evaluation of the joint fit measures each point of each chosen frame
 against every segment (K frames x N points x 11 segments), and the finite-difference
 Jacobian evaluates it many times.  ``data_distances`` validates and calls the private
-kernel; ``tests/naive.py::calib_data_distances`` is its plain-numpy reference.
+kernel; ``tests/support/naive.py::calib_data_distances`` is its plain-numpy reference.
 
 float64, not the fitter's float32: the residuals are differenced over steps of 0.1 % of
 a length (~0.1 mm), where float32's 0.06 um rounding on a 1 m coordinate would cost the

@@ -150,7 +150,7 @@ class JointProblem:
         those surfaces were explained by stretching the neighbour.  A soft minimum over limbs
         (temperature ``softmin`` metres): the hard minimum's kinks where the nearest limb
         changes would defeat the Gauss-Newton model.  The numba kernel is
-        ``engine.calibration.kernel``; its numpy reference ``tests/naive.py``.
+        ``engine.calibration.kernel``; its numpy reference ``tests/support/naive.py``.
         """
         return data_distances(self.px, self.py, self.pz, rot[:, :, :, 1], head, lengths,
                                radii, self.round_lo, self.round_hi, self.s.softmin)

@@ -5,7 +5,7 @@ at a temporary folder, so the zip is installed exactly as a user installs it (th
 set before ``bpy`` is imported, hence the separate process).  This script measures; the test
 asserts.
 
-    python tests/blender_driver.py --zip dist/hpso_mocap-0.1.0.zip --cloud SEQ.npz \
+    python tests/blender/blender_driver.py --zip dist/hpso_mocap-0.1.0.zip --cloud SEQ.npz \
         [--subject S.json] --work DIR --out RESULT.json [--particles N]
 """
 
@@ -243,7 +243,7 @@ def main() -> None:
          subject_prop=json.loads(arm["hpso_subject"]))
 
     # -- random in-limit poses: Blender's evaluated rig against the engine's FK -------------
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     from engine.fitting import model  # numpy only; the engine's FK is the reference
 
     subj = model.Subject.from_mapping(pkg.armature.subject_of(arm))

@@ -3,9 +3,9 @@ asserts.  The add-on is registered straight from the repository (its engine is t
 repository's, with a warm numba cache), not installed from the zip: the install path is
 ``blender_driver.py``'s business.
 
-    python tests/blender_faults_driver.py --mode kill --cloud SEQ.npz --subject S.json \
+    python tests/blender/blender_faults_driver.py --mode kill --cloud SEQ.npz --subject S.json \
         --work DIR --out RESULT.json
-    python tests/blender_faults_driver.py --mode hold --ranks 2 ...   # then kill it
+    python tests/blender/blender_faults_driver.py --mode hold --ranks 2 ...   # then kill it
 
 ``kill``: the engine SIGKILLed mid-fit (keys kept, the message, Resume Fit), Cancel pressed
 twice, then Blender quits with a fit running (``--work/engine_tree.json`` lists the
@@ -27,16 +27,14 @@ from pathlib import Path
 import bpy
 import psutil
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
-import blender_driver  # noqa: E402  (its panel recorder)
 
 import hpso_addon  # noqa: E402
 from engine import wire  # noqa: E402
 from hpso_addon.blender import armature, fit_settings, keying  # noqa: E402
 from hpso_addon.ui import fit_ops as ops_fit  # noqa: E402
+from tests.blender import blender_driver  # noqa: E402  (its panel recorder)
 
 RESULT: dict = {"steps": []}
 DEADLINE = time.monotonic() + 240

@@ -1,6 +1,6 @@
 """Small point-cloud sequences for the add-on's tests (model surface at a known motion).
 
-Made on the fly from ``tests/synthetic.py`` so the add-on tests do not depend on the sample
+Made on the fly from ``tests/support/synthetic.py`` so the add-on tests do not depend on the sample
 scenes being generated first.
 """
 
@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import synthetic
 
 from engine import io
 from engine.fitting import model
+from tests.support import synthetic
 
 
 def make_sequence(path: str | Path, n_frames: int = 8, n_points: int = 600, *, first: int = 1,
