@@ -132,31 +132,43 @@ def _fault(comm: SerialComm, index: int) -> None:
                                f"at frame index {index}")
 
 
-def _read(seq, i: int):
-    """("ok", notes, kept, points) or ("skip", reason, None, None) for position ``i``."""
+def _load(seq, i: int):
+    """Position ``i``'s stateless part of a read: ``seq.load`` where the sequence splits
+    its reads (a scene take: decode ahead, cut after the last fit), else the whole read."""
     try:
-        fr = seq.read(i)
+        return ("ok", seq.load(i) if hasattr(seq, "load") else seq.read(i))
+    except InputError as exc:
+        return ("skip", exc.problem)
+
+
+def _finish(seq, i: int, got: tuple) -> tuple:
+    """("ok", notes, kept, points) or ("skip", reason, None, None)."""
+    if got[0] == "skip":
+        return ("skip", got[1], None, None)
+    try:
+        fr = seq.finish(i, got[1]) if hasattr(seq, "load") else got[1]
     except InputError as exc:
         return ("skip", exc.problem, None, None)
     return ("ok", fr.notes, fr.kept, fr.points)
 
 
-def _reads(seq, todo: list[int], rank: int) -> Iterator[tuple]:
-    """What rank 0 reads for each position in ``todo``, one frame read ahead on a thread
-    while the current one is fitted (decoding and cutting a depth frame cost about as
-    much as fitting it); the other ranks read nothing."""
+def _reads(seq, todo: list[int], rank: int) -> Iterator[tuple | None]:
+    """What rank 0 reads for each position in ``todo``, the next frame loaded on a thread
+    while the current one is fitted (decoding a depth frame costs about a third of a
+    tracked frame's fit); the other ranks read nothing.  Each frame is finished (cut)
+    only when it is its turn, after the previous frame's fit."""
     if rank != 0:
         yield from (None for _ in todo)
         return
     if not todo:
         return
     with ThreadPoolExecutor(1, thread_name_prefix="read-ahead") as pool:
-        ahead = pool.submit(_read, seq, todo[0])
-        for k in range(len(todo)):
+        ahead = pool.submit(_load, seq, todo[0])
+        for k, i in enumerate(todo):
             got = ahead.result()  # an unexpected error in the reader is raised here
             if k + 1 < len(todo):
-                ahead = pool.submit(_read, seq, todo[k + 1])
-            yield got
+                ahead = pool.submit(_load, seq, todo[k + 1])
+            yield _finish(seq, i, got)
 
 
 def iter_records(seq, todo: list[int], tracker: Tracker,
@@ -183,7 +195,7 @@ def iter_records(seq, todo: list[int], tracker: Tracker,
             yield {"type": "skip", "frame": number, "index": i, "reason": reason}
         else:
             if hasattr(seq, "observe_fit"):
-                seq.observe_fit(result.joints)  # the next cuts keep this fit's cluster
+                seq.observe_fit(result.joints)  # the next cut keeps this fit's cluster
             yield frame_record(result, number, i, msg[1], msg[2])
 
 

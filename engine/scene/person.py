@@ -172,14 +172,18 @@ def pick_person(pts: np.ndarray, previous: np.ndarray | None = None, *,
 
 
 def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.55,
-              root: np.ndarray | None = None, above_root: float = 0.0,
-              radius: float = 0.28) -> np.ndarray:
-    """The person's points without the hips and legs: those below a cut height that lie
-    within ``radius`` (horizontally) of the legs' axis.  Arms hanging beside the hips lie
-    farther out and are kept.  The cut is ``above_root`` over the previous fit's ``root``
-    (3,) when given, and the axis passes through that root; else the cut is ``floor_z`` +
-    ``fraction`` of the person's height (the top is the 99.5th percentile of z, so one
-    stray point does not move it) and the axis through the median of the points below."""
+              root: np.ndarray | None = None, lateral: np.ndarray | None = None,
+              above_root: float = 0.0, half_width: float = 0.28, shins: float = 0.6
+              ) -> np.ndarray:
+    """The person's points without the hips and legs.  Below a cut height, a point goes
+    when it lies within ``half_width`` of the legs' axis along the body's left-right
+    direction ``lateral`` (a striding leg reaches far forward or back, a hand hanging beside
+    the hips lies farther out sideways), and every point below ``shins`` of the cut goes
+    (knees and feet: hands do not reach so low).  The cut is ``above_root`` over the
+    previous fit's ``root`` (3,) and the axis passes through it; without a fit the cut is
+    ``floor_z`` + ``fraction`` of the person's height (the top is the 99.5th percentile of
+    z, so one stray point does not move it), the axis through the median of the points
+    below it, and ``lateral`` the world X (a person facing the sensor)."""
     if not len(pts):
         return pts
     if root is not None:
@@ -191,5 +195,9 @@ def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.55,
         if not len(low):
             return np.ascontiguousarray(pts)
         axis = np.median(low[:, :2], axis=0).astype(np.float32)
-    near = np.sum((pts[:, :2] - axis) ** 2, axis=1) < radius * radius
-    return np.ascontiguousarray(pts[~((pts[:, 2] < cut) & near)])
+    side = np.array([1.0, 0.0] if lateral is None else lateral[:2], np.float32)
+    side /= max(float(np.linalg.norm(side)), 1e-6)
+    near = np.abs((pts[:, :2] - axis) @ side) < half_width
+    z = pts[:, 2]
+    legs = (z < cut) & (near | (z < floor_z + shins * (cut - floor_z)))
+    return np.ascontiguousarray(pts[~legs])

@@ -23,6 +23,7 @@ from .person import drop_legs
 from .world import Scene
 
 ROOT = sk.JOINTS.index("root")
+L_SHOULDER, R_SHOULDER = sk.JOINTS.index("l_shoulder"), sk.JOINTS.index("r_shoulder")
 IDENTITY = np.eye(4)
 
 
@@ -40,6 +41,7 @@ class PersonTake:
         self.legs = legs
         self._previous: np.ndarray | None = None  # the person's centre, world
         self._root: np.ndarray | None = None  # the last fit's root (3,), world
+        self._lateral: np.ndarray | None = None  # its right-to-left shoulder direction
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -59,30 +61,28 @@ class PersonTake:
         j = np.asarray(joints, np.float64)
         self._previous = j.mean(axis=0)
         self._root = j[ROOT].copy()
+        self._lateral = j[L_SHOULDER] - j[R_SHOULDER]
 
     def lost(self) -> None:
         """The fit of the last frame was not kept: search the person afresh."""
-        self._previous, self._root = None, None
+        self._previous, self._root, self._lateral = None, None, None
 
-    def _cut(self, index: int):
+    def load(self, index: int) -> dict:
+        """Frame ``index``'s raw data (its depth image, or its sensor-frame points): the
+        part of a read that keeps no state, so a reader thread may run it ahead."""
         if hasattr(self.seq, "depth"):
-            data = {"depth": self.seq.depth(index)}
-        else:
-            data = {"points": self.seq.read(index).points}
+            return {"depth": self.seq.depth(index)}
+        return {"points": self.seq.read(index).points}
+
+    def finish(self, index: int, data: dict) -> Frame:
+        """Frame ``index`` cut from ``load``'s ``data`` with what the last fit left."""
+        index = int(index) % len(self.frames)
+        number = int(self.frames[index])
+        src = self.source_of(index)
         cut = self.scene.cut(previous=self._previous, **data)
         if cut.points is None and self._previous is not None:
             self.lost()  # the person moved out of reach of the last fit: acquire again
             cut = self.scene.cut(previous=None, **data)
-        return cut
-
-    def read(self, index: int) -> Frame:
-        n = len(self.frames)
-        if not -n <= index < n:
-            raise IndexError(f"frame index {index} outside 0..{n - 1}")
-        index = int(index) % n
-        number = int(self.frames[index])
-        src = self.source_of(index)
-        cut = self._cut(index)
         if cut.points is None:
             self.lost()
             raise InputError(src, cut.reason or "nobody in view", frame=number)
@@ -90,9 +90,15 @@ class PersonTake:
             self._previous = cut.centre
         pts = cut.points
         if self.legs == "cut":
-            pts = drop_legs(pts, root=self._root)
+            pts = drop_legs(pts, root=self._root, lateral=self._lateral)
         points, notes = validate_points(pts, src, number, 1.0)
         return Frame(index=index, number=number, points=points, notes=notes, kept=int(cut.kept))
+
+    def read(self, index: int) -> Frame:
+        n = len(self.frames)
+        if not -n <= index < n:
+            raise IndexError(f"frame index {index} outside 0..{n - 1}")
+        return self.finish(index, self.load(int(index) % n))
 
     def __iter__(self) -> Iterator[Frame | InputError]:
         for i in range(len(self)):
