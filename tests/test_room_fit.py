@@ -161,3 +161,16 @@ def test_bad_depth_folders_are_one_line_each(tmp_path):
         said = lines[0] + "".join(r.get("reason", "") for r in records(out)) if out.exists() \
             else lines[0]
         assert words in said, (folder.name, said)
+
+
+@needs_bvh
+def test_calibrate_reads_a_depth_folder(take, tmp_path):
+    out = tmp_path / "subject.json"
+    engine("calibrate", take / "depth", "--output", out, "--quiet", "--count", "3",
+           "--candidates", "4", check=True)
+    lengths = json.loads(out.read_text())["lengths"]
+    truth = json.loads((take / "subject.json").read_text())["lengths"]
+    trunk = lengths["clavicle"] + lengths["neck_top"] + lengths["head"]
+    column = sum(truth[n] for n in ("clavicle", "neck_top", "head"))
+    # measured on this take: +23 % (the first-frame leg cut leaves the pelvis in)
+    assert abs(trunk - column) < 0.3 * column

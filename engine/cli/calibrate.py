@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=d.rounds,
                    help=f"pose re-fit + joint fit rounds (default {d.rounds})")
     p.add_argument("--scale", type=float, default=1.0, help="coordinate scale (0.001 for mm)")
+    p.add_argument("--sensor-frame", action="store_true",
+                   help="the clouds are in the camera's frame with the room in them, as for "
+                   "'fit --sensor-frame' (implied for a depth folder)")
     p.add_argument("--threads", type=int, help="numba threads (default: all)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress, only the table")
     p.add_argument("--parent-watch", action="store_true",
@@ -97,9 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         vp = parse_viewpoint(args.viewpoint, PROG)
         set_threads(args.threads, PROG)
         check_scale(PROG, args.scale)
-        from .. import io  # the readers: once the options are known to be good
+        from ..scene.take import open_take  # the readers: once the options are known good
 
-        seq = io.open_sequence(args.input, scale=args.scale)
+        seq, _ = open_take(args.input, sensor_frame=args.sensor_frame, scale=args.scale,
+                           seed=args.seed)
 
         def say(line: str) -> None:
             if not args.quiet:
