@@ -40,7 +40,7 @@ def test_engine_command_every_option_and_mpi():
     assert cmd[3:9] == ["/py", "-m", "engine", "fit", "a b/in.npz", "--output"]
     tail = cmd[10:]
     assert tail == ["--subject", "s.json", "--particles", "40", "--seed", "7", "--cost",
-                    "endpoints", "--flat", "--viewpoint", "0.0,-2.5,1.25", "--threads", "2",
+                    "endpoints", "--flat", "--viewpoint=0.0,-2.5,1.25", "--threads", "2",
                     "--frames", "3:9", "--init", "p.json"]
     assert all(isinstance(a, str) for a in cmd)  # an argument list, never a shell string
 
@@ -56,7 +56,7 @@ def test_calibrate_command_and_one_number_format():
     cmd = commands.calibrate_command("/py", "in.npz", "out.json", viewpoint=(0, -2, 0.5),
                                      seed=3, threads=1, parent_watch=True)
     assert cmd == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
-                   "--seed", "3", "--viewpoint", "0.0,-2.0,0.5", "--threads", "1",
+                   "--seed", "3", "--viewpoint=0.0,-2.0,0.5", "--threads", "1",
                    "--parent-watch"]
     with pytest.raises(ValueError):
         commands.calibrate_command("/py", "i", "o", viewpoint=(1.0, 2.0))
@@ -64,9 +64,17 @@ def test_calibrate_command_and_one_number_format():
     view = (0.1 + 0.2, -1 / 3, 1e-17)
     fit = commands.engine_command("/py", "i", "o", commands.FitOptions(viewpoint=view))
     cal = commands.calibrate_command("/py", "i", "o", viewpoint=view)
-    text = fit[fit.index("--viewpoint") + 1]
-    assert text == cal[cal.index("--viewpoint") + 1]
-    assert tuple(float(v) for v in text.split(",")) == view
+    text = next(a for a in fit if a.startswith("--viewpoint="))
+    assert text == next(a for a in cal if a.startswith("--viewpoint="))
+    assert tuple(float(v) for v in text.partition("=")[2].split(",")) == view
+
+
+def test_a_negative_viewpoint_reaches_the_engine_as_a_value():
+    from engine.cli import fit as fit_cli
+
+    cmd = commands.engine_command("/py", "i", "o", commands.FitOptions(viewpoint=(-1.5, -2, 1)))
+    args = fit_cli.build_parser().parse_args(cmd[4:])
+    assert args.viewpoint == "-1.5,-2.0,1.0"
 
 
 def test_engine_pins_come_from_requirements_txt(tmp_path):

@@ -113,7 +113,7 @@ def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
     assert "rebuilt, keys kept" in r["summary"]
     assert "Import a point-cloud sequence first" in r["refused"]
     assert r["cmd"] == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
-                        "--seed", "3", "--viewpoint", "0.0,-2.0,0.5", "--threads", "1"]
+                        "--seed", "3", "--viewpoint=0.0,-2.0,0.5", "--threads", "1"]
     # The operator's own command watches its parent: --parent-watch, on the imported file.
     op = r["op_cmd"]
     assert op[1:4] == ["-m", "engine", "calibrate"] and op[-1] == "--parent-watch", op

@@ -23,7 +23,7 @@ def numbers(values: Sequence[float]) -> str:
 def _viewpoint(viewpoint: Sequence[float]) -> list[str]:
     if len(viewpoint) != 3:
         raise ValueError("viewpoint must be three numbers x, y, z")
-    return ["--viewpoint", numbers(viewpoint)]
+    return [f"--viewpoint={numbers(viewpoint)}"]  # one word: a negative x is not an option
 
 
 def _volume(volume: Sequence[float]) -> list[str]:
