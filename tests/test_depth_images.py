@@ -92,6 +92,12 @@ def test_truncated_png_and_wrong_depth_scale(tmp_path):
     with pytest.raises(InputError) as exc:
         open_depth_folder(far).read(0)
     assert "depth_scale" in _one_line_error(exc, "depth_00001.png")
+    half = np.full((6, 8), 10.0, np.float32)
+    half.reshape(-1)[:24] = 100.0  # median (10 + 100) / 2 = 55 m: too far
+    with pytest.raises(InputError):
+        open_depth_folder(_folder(tmp_path / "h", {1: half}, ext=".npy")).depth(0)
+    half.reshape(-1)[23] = 10.0  # median 10 m
+    assert open_depth_folder(_folder(tmp_path / "k", {1: half}, ext=".npy")).depth(0).max() == 100
 
 
 @pytest.mark.parametrize("text, expect", [

@@ -16,6 +16,8 @@ from engine.io.depth_images import Intrinsics, back_project
 from engine.scene import Floor, Scene, drop_legs, find_floor, find_scene, sensor_axes
 from engine.scene.background import take_background
 from engine.scene.floor import transform
+from engine.scene.kernels import cluster_sums, foreground_points, voxel_labels
+from tests.support import naive_scene
 
 INTR = Intrinsics(320, 240, 285.7, 285.7, 160.0, 120.0, 0.001, 30.0)
 RAYS = INTR.rays()
@@ -291,3 +293,40 @@ def test_real_itop_frame_keeps_the_person_not_the_slab(name, floor):
     inside = (v >= 55) & (v <= 240) & (u >= 120) & (u <= 270)
     assert inside.mean() > 0.85  # an arm held out may leave the box
     assert (u < 70).mean() < 0.01  # the slab at the left edge is not kept
+
+
+# ----------------------------------------------------------------------------- kernels
+def test_voxel_labels_match_ndimage_label_exactly():
+    rng = np.random.default_rng(3)
+    for trial in range(6):
+        blobs = [rng.normal(rng.uniform(-2, 2, 3), rng.uniform(0.02, 0.4), (400, 3))
+                 for _ in range(rng.integers(1, 8))]
+        pts = np.concatenate(blobs).astype(np.float32)
+        lab, n = voxel_labels(pts, 0.05)
+        ref, m = naive_scene.voxel_labels(pts, 0.05)
+        assert n == m and np.array_equal(lab, ref), trial
+        for got, want in zip(cluster_sums(lab, pts, n), naive_scene.cluster_sums(lab, pts, n)):
+            assert np.array_equal(got, want), trial
+    one = np.zeros((1, 3), np.float32)
+    assert voxel_labels(one, 0.05)[1] == 1
+
+
+@pytest.mark.parametrize("room", [False, True])
+def test_foreground_kernel_matches_its_numpy_reference(room):
+    rng = np.random.default_rng(4)
+    depth = rng.uniform(0.3, 6.0, (INTR.height, INTR.width)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0
+    limit = np.where(rng.random(depth.shape) < 0.5, 4.0, np.inf).astype(np.float32) \
+        if room else None
+    m = camera_pose()
+    wrays = (RAYS.reshape(-1, 3) @ m[:3, :3].T.astype(np.float32))
+    t = m[:3, 3].astype(np.float32)
+    normals = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+    dots = np.stack([wrays @ nrm.astype(np.float32) for nrm in normals]) if room else \
+        np.empty((0, len(wrays)), np.float32)
+    offs = np.array([4.5, 2.0], np.float32)[:len(dots)]
+    for band, volume in [(0.05, None), (None, None), (0.05, np.array([-1, 0.5, 0.1, 1, 4, 1.8]))]:
+        args = (depth, limit, wrays, t, band, dots, offs, 0.05, volume)
+        got, ref = foreground_points(*args), naive_scene.foreground_points(*args)
+        assert got.dtype == np.float32 and len(got) > 100
+        assert np.array_equal(got, ref)

@@ -213,10 +213,12 @@ class DepthSequence:
             depth = read_depth_image(self._paths[index], self.intrinsics)
         except InputError as exc:
             raise InputError(exc.source, exc.problem, frame=number) from None
-        valid = depth[depth > 0]
-        if not len(valid):
+        valid = np.count_nonzero(depth > 0)
+        if not valid:
             raise InputError(src, "no depth in the frame (every pixel is 0)", frame=number)
-        med = float(np.median(valid))
+        if 2 * np.count_nonzero(depth > MAX_DEPTH) < valid:
+            return depth  # fewer than half beyond: the median is within reach
+        med = float(np.median(depth[depth > 0]))
         if med > MAX_DEPTH:
             raise InputError(src, f"median depth {med:.0f} m: is depth_scale right in "
                                   f"{INTRINSICS}? (0.001 for millimetres)", frame=number)

@@ -40,13 +40,14 @@ class Background:
         self._limit = None if self.far is None else np.where(
             self.far > 0, self.far - tolerance(self.far), np.inf).astype(np.float32)
 
-    def pixel_mask(self, depth: np.ndarray) -> np.ndarray | None:
-        """(H, W) bool, True where ``depth`` is at or behind the background; None if none."""
+    def depth_limit(self, depth: np.ndarray) -> np.ndarray | None:
+        """(H, W) float32: a pixel of ``depth`` at or beyond it is background (inf where
+        nothing is known); None if no pixel is known."""
         if self._limit is None:
             return None
         if depth.shape != self._limit.shape:
             raise ValueError(f"depth image {depth.shape} vs background {self._limit.shape}")
-        return depth >= self._limit
+        return self._limit
 
     def point_mask(self, world_pts: np.ndarray, tol: float = 0.05) -> np.ndarray:
         """(N,) bool, True for world points on or behind a wall."""

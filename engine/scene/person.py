@@ -1,8 +1,7 @@
 """The person in a frame's foreground: connected clusters, the tracked one kept; legs cut.
 
-Clusters are 26-connected components of a voxel grid (``scipy.ndimage.label``: one C pass
-over a grid bounding only the foreground, faster here than k-d tree neighbour queries on
-tens of thousands of points).  With a previous centre the cluster whose centre is
+Clusters are 26-connected components of a voxel grid (``kernels.voxel_labels``: a
+union-find over the occupied voxels only, labelled as ``scipy.ndimage.label`` would).  With a previous centre the cluster whose centre is
 horizontally nearest to it (within ``max_jump``) is kept, so someone walking past is not.
 Without one, the person-sized cluster nearest the sensor's axis (+Y in the world): tall
 enough, its top at a seated or standing person's height above the floor (a wall or a door
@@ -17,11 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from .floor import ransac_plane
-
-_CONNECT = np.ones((3, 3, 3), bool)
+from .kernels import cluster_sums, voxel_labels
 
 
 @dataclass
@@ -53,14 +50,7 @@ def clusters(pts: np.ndarray, voxel: float = 0.05) -> tuple[np.ndarray, int]:
     """(N,) int labels 1..n of the 26-connected voxel components of ``pts``, and n."""
     if not len(pts):
         return np.zeros(0, np.int64), 0
-    cell = np.floor(pts / voxel).astype(np.int32)
-    cell -= cell.min(axis=0)
-    shape = tuple(int(s) for s in cell.max(axis=0) + 1)
-    flat = np.ravel_multi_index((cell[:, 0], cell[:, 1], cell[:, 2]), shape)
-    grid = np.zeros(shape, bool)
-    grid.reshape(-1)[flat] = True
-    lab, n = ndimage.label(grid, structure=_CONNECT)
-    return lab.reshape(-1)[flat].astype(np.int64), int(n)
+    return voxel_labels(pts, voxel)
 
 
 def boxy(pts: np.ndarray, *, planes: int = 2, band: float = 0.015, share: float = 0.95,
@@ -151,9 +141,10 @@ def pick_person(pts: np.ndarray, previous: np.ndarray | None = None, *,
     lab, n = clusters(pts, voxel)
     if previous is not None:
         prev = np.asarray(previous, np.float64).reshape(3)
-        counts = np.bincount(lab, minlength=n + 1)[1:]
-        cx = np.bincount(lab, pts[:, 0], minlength=n + 1)[1:] / np.maximum(counts, 1)
-        cy = np.bincount(lab, pts[:, 1], minlength=n + 1)[1:] / np.maximum(counts, 1)
+        counts, sx, sy = cluster_sums(lab, pts, n)
+        counts = counts[1:]
+        cx = sx[1:] / np.maximum(counts, 1)
+        cy = sy[1:] / np.maximum(counts, 1)
         near = np.hypot(cx - prev[0], cy - prev[1])  # horizontal: a root or a centre will do
         near = np.where(counts >= size.min_points, near, np.inf)
         best = int(np.argmin(near))

@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..io.depth_images import back_project
 from .background import Background, farthest_depth, find_walls, median_depth, take_background
 from .floor import Floor, find_floor, transform
+from .kernels import foreground_points
 from .person import Cut, PersonSize, pick_person
 
 SAMPLES = 30
@@ -62,9 +63,12 @@ class Scene:
             m = self.world_from_input
             self._wrays = (self.rays.reshape(-1, 3) @ m[:3, :3].T.astype(np.float32))
             self._t = m[:3, 3].astype(np.float32)
-            self._wall_dot = [(self._wrays @ w.normal.astype(np.float32),
-                               np.float32(w.normal @ self._t + w.offset))
-                              for w in self.background.walls]
+            walls = self.background.walls
+            self._wall_dots = np.empty((len(walls), len(self._wrays)), np.float32)
+            for k, w in enumerate(walls):
+                self._wall_dots[k] = self._wrays @ w.normal.astype(np.float32)
+            self._wall_offs = np.array([w.normal @ self._t + w.offset for w in walls],
+                                       np.float32)
 
     def foreground(self, *, depth: np.ndarray | None = None, points: np.ndarray | None = None
                    ) -> np.ndarray:
@@ -78,18 +82,9 @@ class Scene:
             return self._in_volume(world[keep])
         if self._wrays is None:
             raise ValueError("this scene was found from clouds, not depth images")
-        z = depth.reshape(-1)
-        ok = z > 0
-        drop = self.background.pixel_mask(depth)
-        if drop is not None:
-            ok &= ~drop.reshape(-1)
-        if self.floor.found:
-            ok &= z * self._wrays[:, 2] + self._t[2] > self.floor_band
-        for dot, off in self._wall_dot:
-            ok &= z * dot + off >= WALL_BAND
-        idx = np.flatnonzero(ok)
-        world = self._wrays[idx] * z[idx, None] + self._t
-        return self._in_volume(world)
+        return foreground_points(depth, self.background.depth_limit(depth), self._wrays,
+                                 self._t, self.floor_band if self.floor.found else None,
+                                 self._wall_dots, self._wall_offs, WALL_BAND, self.volume)
 
     def _in_volume(self, world: np.ndarray) -> np.ndarray:
         if self.volume is None:
