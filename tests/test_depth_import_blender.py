@@ -54,7 +54,8 @@ def test_cloud_stands_on_the_floor_in_the_z_up_world(imported, take):
     obj = imported
     assert obj[depth.DEPTH_PROP] == str((take / "depth").resolve())
     assert (bpy.context.scene.frame_start, bpy.context.scene.frame_end) == (0, 5)
-    pts = np.array([v.co[:] for v in obj.data.vertices])
+    (room,) = depth.removed_objects(bpy.context.scene)
+    pts = np.array([v.co[:] for v in room.data.vertices])
     assert len(pts) > 10000
     # the room's floor is the lowest large surface: at z = 0, nothing far below it
     assert abs(np.percentile(pts[:, 2], 2)) < 0.03
@@ -80,6 +81,84 @@ def test_camera_at_the_sensor_looking_along_its_axis(imported, take):
     assert cams[0].data.lens == pytest.approx(intr["fx"] * 36.0 / intr["width"], rel=1e-5)
     # no sensor cone left from the .npz: the camera is the sensor
     assert not [o for o in bpy.context.scene.objects if "hpso_sensor" in o]
+
+
+def _points(obj) -> np.ndarray:
+    return np.array([v.co[:] for v in obj.data.vertices]).reshape(-1, 3)
+
+
+def test_person_and_removed_points_are_two_objects(imported, take):
+    from hpso_addon.blender import depth
+
+    person = imported
+    (removed,) = depth.removed_objects(bpy.context.scene)
+    assert removed.parent == person and removed[depth.DEPTH_PROP] == person[depth.DEPTH_PROP]
+    kept, rest = _points(person), _points(removed)
+    assert 100 < len(kept) < len(rest)
+    # the person stands in the room, above the hips (the legs are cut); none of it removed
+    assert kept[:, 2].min() > 0.4 and kept[:, 2].max() < 2.2
+    gap = np.min(np.linalg.norm(rest[:, None, :] - kept[None, ::7, :], axis=2))
+    assert gap > 1e-4
+    frame = bpy.context.scene.frame_current
+    full = _scene_file(take)["person_points"][frame - _scene_file(take)["first"]]
+    assert depth.kept_points(person, frame) == full
+    assert len(kept) < full  # the objects show every stride-th pixel; the fit gets them all
+
+
+def test_show_removed_toggle_hides_the_removed_points(imported):
+    from hpso_addon.blender import depth
+    from hpso_addon.ui import panel
+
+    s, scene = bpy.context.scene.hpso, bpy.context.scene
+    (removed,) = depth.removed_objects(scene)
+    assert s.show_removed and not removed.hide_viewport
+    s.show_removed = False
+    assert removed.hide_viewport and removed.hide_render
+    assert not imported.hide_viewport
+    scene.frame_set(3)  # hidden: not updated
+    assert removed[cloud_shown()] != 3 and imported[cloud_shown()] == 3
+    s.show_removed = True
+    assert not removed.hide_viewport and removed[cloud_shown()] == 3
+    assert len(removed.data.vertices) > len(imported.data.vertices)
+    scene.frame_set(0)
+    drawn = _draw(panel.HPSO_PT_main, bpy.context)
+    assert ("prop", "show_removed") in drawn
+    assert ("label", f"{depth.kept_points(imported, 0)} points kept as the person "
+                     "(frame 0)") in drawn
+
+
+def cloud_shown() -> str:
+    from hpso_addon.blender import cloud
+
+    return cloud.SHOWN_PROP
+
+
+class _Layout:
+    """Records what a panel's ``draw`` puts in its layout."""
+
+    def __init__(self, log: list):
+        self.log = log
+
+    def _child(self, *args, **kwargs):
+        return _Layout(self.log)
+
+    row = column = box = _child
+
+    def operator(self, idname, **kwargs):
+        self.log.append(("operator", idname))
+
+    def prop(self, data, name, **kwargs):
+        assert name in data.bl_rna.properties, name
+        self.log.append(("prop", name))
+
+    def label(self, **kwargs):
+        self.log.append(("label", kwargs.get("text", "")))
+
+
+def _draw(cls, context) -> list:
+    log: list = []
+    cls.draw(type("FakePanel", (), {"layout": _Layout(log)})(), context)
+    return log
 
 
 def test_capture_volume_box_becomes_the_fits_volume(imported):

@@ -10,6 +10,11 @@ tables, notes), "intrinsics" (width, height, fx, fy, cx, cy; null for clouds), "
 frame's points, whole room, in that world as a packed ``.npz`` (streamed; an unreadable
 frame is empty), every ``--stride``-th pixel each way (every stride**2-th point of a cloud),
 for viewers that cannot decode depth images (Blender's Python has no Pillow).
+``--person PERSON.npz`` and ``--removed REMOVED.npz`` split those same points in two: the
+person as the fit's cut keeps it (``PersonTake``, following the kept cluster as no fit
+steers it) and the rest (room, legs, other people); SCENE.json then also holds "person",
+"removed" and "person_points" (each frame's count of the person's points at full
+resolution, what a fit sees).
 """
 
 from __future__ import annotations
@@ -35,6 +40,10 @@ def build_parser() -> Parser:
     p.add_argument("input", metavar="INPUT", help="depth folder, or clouds with --sensor-frame")
     p.add_argument("--output", "-o", required=True, metavar="SCENE.json")
     p.add_argument("--cloud", metavar="WORLD.npz", help="also write the clouds in the world")
+    p.add_argument("--person", metavar="PERSON.npz",
+                   help="also write the points kept as the person (same stride)")
+    p.add_argument("--removed", metavar="REMOVED.npz",
+                   help="also write the points the person cut removes (same stride)")
     p.add_argument("--stride", type=int, default=1, help="keep every N-th pixel each way")
     p.add_argument("--sensor-frame", action="store_true",
                    help="the clouds are in the camera's frame (implied for a depth folder)")
@@ -45,24 +54,77 @@ def build_parser() -> Parser:
     return p
 
 
-def world_clouds(take, stride: int, unreadable: list[int]):
+SAME_POINT = 1e-4  # metres: a shown point this close to a kept point is that point
+
+
+def world_clouds(take, stride: int, unreadable: list[int], person: list | None = None):
     """Each frame's points in the world (float32 (N, 3)); an unreadable frame is empty and
-    its number goes to ``unreadable``."""
+    its number goes to ``unreadable``.  With a ``person`` list, each frame also appends
+    ``(mask, count)`` to it before its points are yielded: which of those points the
+    person cut keeps (packed bits) and how many points it keeps at full resolution."""
     seq, scene = take.seq, take.scene
     rays = seq.rays[::stride, ::stride] if hasattr(seq, "depth") else None
     for i in range(len(seq)):
         try:
+            data = take.load(i) if person is not None else None
             if rays is not None:
-                pts = back_project(seq.depth(i)[::stride, ::stride], rays)
+                depth = data["depth"] if data is not None else seq.depth(i)
+                pts = back_project(depth[::stride, ::stride], rays)
             else:
-                pts = np.asarray(seq.read(i).points, np.float32)[::stride * stride]
+                raw = data["points"] if data is not None else seq.read(i).points
+                pts = np.asarray(raw, np.float32)[::stride * stride]
         except InputError:
             unreadable.append(int(seq.frames[i]))
-            pts = np.zeros((0, 3), np.float32)
-        yield scene.to_world(pts).astype(np.float32)
+            data, pts = None, np.zeros((0, 3), np.float32)
+        world = scene.to_world(pts).astype(np.float32)
+        if person is not None:
+            person.append(_person_mask(take, i, data, world))
+        yield world
 
 
-def describe(take, facts: dict, args, unreadable: list[int]) -> dict:
+def _person_mask(take, index: int, data: dict | None, world: np.ndarray):
+    """(packed mask of ``world``'s points kept as the person, full-resolution count)."""
+    from scipy.spatial import cKDTree  # scipy: loaded only when the person is asked for
+
+    keep = np.zeros(len(world), bool)
+    if data is None:
+        return np.packbits(keep), 0
+    try:
+        kept = take.finish(index, data).points
+    except InputError:  # nobody in view: every point is removed
+        return np.packbits(keep), 0
+    if len(world):
+        dist, _ = cKDTree(kept).query(world, distance_upper_bound=SAME_POINT)
+        keep = np.isfinite(dist)
+    return np.packbits(keep), len(kept)
+
+
+def _split(rooms, person: list, want: str):
+    """``rooms``' points that the cut keeps (``want`` = "person") or removes."""
+    for i, room in enumerate(rooms):
+        keep = np.unpackbits(person[i][0], count=len(room)).astype(bool)
+        yield room[keep] if want == "person" else room[~keep]
+
+
+def write_clouds(take, args, unreadable: list[int]) -> list[int] | None:
+    """Write the requested ``--cloud``/``--person``/``--removed`` files; the person's
+    per-frame full-resolution counts when the person was asked for."""
+    wanted = [(kind, path) for kind, path in (("cloud", args.cloud), ("person", args.person),
+                                              ("removed", args.removed)) if path is not None]
+    person = [] if args.person is not None or args.removed is not None else None
+    extras = {"frames": take.seq.frames, "fps": take.seq.fps,
+              "viewpoints": np.asarray(take.scene.viewpoint).reshape(1, 3)}
+    for n, (kind, path) in enumerate(wanted):
+        if n == 0:  # the first pass finds the person (a cut per frame) and the unreadable
+            rooms = world_clouds(take, args.stride, unreadable, person)
+        else:
+            rooms = world_clouds(take, args.stride, [])
+        save_npz(path, rooms if kind == "cloud" else _split(rooms, person, kind), **extras)
+    return None if person is None else [int(count) for _, count in person]
+
+
+def describe(take, facts: dict, args, unreadable: list[int], counts: list[int] | None
+             ) -> dict:
     seq = take.seq
     intr = getattr(seq, "intrinsics", None)
     return {
@@ -76,6 +138,9 @@ def describe(take, facts: dict, args, unreadable: list[int]) -> dict:
         "fps": None if seq.fps is None else float(seq.fps),
         "cloud": None if args.cloud is None else str(Path(args.cloud).resolve()),
         "stride": args.stride, "unreadable": unreadable,
+        **{key: None if path is None else str(Path(path).resolve())
+           for key, path in (("person", args.person), ("removed", args.removed))},
+        "person_points": counts,
     }
 
 
@@ -99,11 +164,8 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(args.input, "the take has no frames")
         unreadable: list[int] = []
         try:
-            if args.cloud is not None:
-                save_npz(args.cloud, world_clouds(take, args.stride, unreadable),
-                         frames=take.seq.frames, fps=take.seq.fps,
-                         viewpoints=np.asarray(take.scene.viewpoint).reshape(1, 3))
-            out = describe(take, facts, args, unreadable)
+            counts = write_clouds(take, args, unreadable)
+            out = describe(take, facts, args, unreadable, counts)
             Path(args.output).write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
         except OSError as exc:
             raise EngineError(f"{exc.filename or args.output}: cannot write "

@@ -3,7 +3,8 @@
 The mesh holds only the current frame's points (the path is on the object,
 ``hpso_cloud_path``); a persistent ``frame_change_pre`` handler swaps in the frame the scene
 moves to, read lazily through a small LRU cache (``cloud_io.FrameCache``), and ``load_post``
-refreshes every cloud of a reopened file.  A Geometry Nodes "Mesh to Points" modifier draws
+refreshes every cloud of a reopened file; a cloud hidden both in the viewport and in
+renders is not updated (``show_frame`` brings it to the frame when it is shown).  A Geometry Nodes "Mesh to Points" modifier draws
 the vertices as points.  ``register_handlers`` / ``unregister_handlers`` install them.
 """
 
@@ -69,6 +70,8 @@ def cloud_objects(scene: bpy.types.Scene) -> list[bpy.types.Object]:
 @persistent
 def on_frame_change(scene: bpy.types.Scene, depsgraph=None) -> None:
     for obj in cloud_objects(scene):
+        if obj.hide_viewport and obj.hide_render:
+            continue
         try:
             show_frame(obj, scene.frame_current)
         except cloud_io.InputError as exc:

@@ -60,8 +60,8 @@ def menu_import(self, context):
 
 class HPSO_OT_import_depth(bpy.types.Operator):
     """Import a depth-camera take (a folder of 16-bit PNG or .npy depth frames with
-    intrinsics.json) as one cloud object in its Z-up world, standing on the floor, with a
-    camera at the sensor"""
+    intrinsics.json) in its Z-up world, standing on the floor: the points kept as the person
+    and the removed ones as two cloud objects, with a camera at the sensor"""
 
     bl_idname = "hpso.import_depth"
     bl_label = "Import Depth Sequence"

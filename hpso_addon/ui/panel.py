@@ -24,6 +24,8 @@ class HPSO_PT_main(_MocapPanel, bpy.types.Panel):
     bl_idname = "HPSO_PT_main"
 
     def draw(self, context):
+        from ..blender import depth
+
         layout = self.layout
         s = context.scene.hpso
         col = layout.column(align=True)
@@ -38,6 +40,15 @@ class HPSO_PT_main(_MocapPanel, bpy.types.Panel):
             if "hpso_depth_source" in s.cloud:
                 box = layout.box()
                 box.label(text="Depth take: the fit cuts out the person", icon="OUTLINER_OB_CAMERA")
+                frame = context.scene.frame_current
+                kept = depth.kept_points(s.cloud, frame)
+                if kept is not None:
+                    box.label(text=f"{kept} points kept as the person (frame {frame})")
+                removed = depth.removed_objects(context.scene)
+                row = box.row()
+                row.prop(s, "show_removed")
+                if s.show_removed and removed:
+                    row.label(text=f"{sum(len(o.data.vertices) for o in removed)} points")
                 row = box.row(align=True)
                 row.prop(s, "volume", text="")
                 row.operator("hpso.add_volume", text="", icon="ADD")

@@ -33,6 +33,12 @@ def _limits_update(self, context):
         set_limits_enabled(self.armature, self.enforce_limits)
 
 
+def _removed_update(self, context):
+    from ..blender.depth import show_removed
+
+    show_removed(context.scene, self.show_removed)
+
+
 class HPSO_PG_settings(bpy.types.PropertyGroup):
     cloud: PointerProperty(name="Cloud", type=bpy.types.Object, poll=_is_cloud,
                            description="Imported point-cloud sequence to fit")
@@ -72,6 +78,9 @@ class HPSO_PG_settings(bpy.types.PropertyGroup):
                             "of a depth take (the engine's --volume)")
     use_volume: BoolProperty(name="Limit to Capture Volume", default=True,
                              description="Pass the capture volume's box to the engine")
+    show_removed: BoolProperty(name="Show Removed Points", default=True, update=_removed_update,
+                                description="Show the points of a depth take that the person "
+                                "cut removes (room, legs, other people) beside the person's")
     use_scene_range: BoolProperty(name="Scene Range Only", default=False,
                                   description="Fit only the scene's frame range")
     output_path: StringProperty(name="Output", subtype="FILE_PATH", default="",
