@@ -20,13 +20,12 @@ from .common import (
     Parser,
     UsageError,
     check_scale,
-    parse_args,
+    command,
     parse_frames,
     parse_viewpoint,
     set_threads,
     watch_parent,
 )
-from .common import run as run_command
 
 PROG = "python -m engine calibrate"
 
@@ -86,33 +85,30 @@ def write_subject(result: CalibrationResult, output: str) -> None:
         raise InputError(output, f"cannot write: {exc.strerror or exc}") from None
 
 
+def _calibrate(args) -> int:
+    """Calibrate the subject for the parsed options."""
+    s = settings_from(args)
+    if args.parent_watch:
+        watch_parent()
+    frames = parse_frames(args.frames, PROG)
+    vp = parse_viewpoint(args.viewpoint, PROG)
+    set_threads(args.threads, PROG)
+    check_scale(PROG, args.scale)
+    from ..scene.take import open_take  # the readers: once the options are known good
+
+    seq, _ = open_take(args.input, sensor_frame=args.sensor_frame, scale=args.scale,
+                       seed=args.seed)
+
+    def say(line: str) -> None:
+        if not args.quiet:
+            print(line, file=sys.stderr, flush=True)
+
+    result = calibrate(seq, frames=frames, viewpoints=None if vp is None else [vp],
+                       settings=s, report=say)
+    print(result.table(), file=sys.stderr, flush=True)
+    write_subject(result, args.output)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-
-    def body() -> int:
-        args = parse_args(build_parser(), argv)
-        if isinstance(args, int):
-            return args
-        s = settings_from(args)
-        if args.parent_watch:
-            watch_parent()
-        frames = parse_frames(args.frames, PROG)
-        vp = parse_viewpoint(args.viewpoint, PROG)
-        set_threads(args.threads, PROG)
-        check_scale(PROG, args.scale)
-        from ..scene.take import open_take  # the readers: once the options are known good
-
-        seq, _ = open_take(args.input, sensor_frame=args.sensor_frame, scale=args.scale,
-                           seed=args.seed)
-
-        def say(line: str) -> None:
-            if not args.quiet:
-                print(line, file=sys.stderr, flush=True)
-
-        result = calibrate(seq, frames=frames, viewpoints=None if vp is None else [vp],
-                           settings=s, report=say)
-        print(result.table(), file=sys.stderr, flush=True)
-        write_subject(result, args.output)
-        return 0
-
-    return run_command(body)
+    return command(argv, build_parser, _calibrate)

@@ -176,6 +176,20 @@ def say(message: str) -> None:
         pass
 
 
+def command(argv: list[str] | None, build_parser: Callable[[], argparse.ArgumentParser],
+            fit: Callable[[argparse.Namespace], int],
+            fail: Callable[[str, int], int] | None = None) -> int:
+    """A command's ``main``: ``argv`` (default ``sys.argv[1:]``) parsed by
+    ``build_parser()``, then ``fit(args)``'s exit status through ``run``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+
+    def body() -> int:
+        args = parse_args(build_parser(), argv)
+        return args if isinstance(args, int) else fit(args)
+
+    return run(body, fail)
+
+
 def run(body: Callable[[], int],
         fail: Callable[[str, int], int] | None = None) -> int:
     """``body()``'s exit status, every error mapped to one line and a status; ``fail``

@@ -20,8 +20,7 @@ from ..evaluation import report, score
 from ..evaluation.synth import Faults
 from ..evaluation.takes import CLEARANCE, synth_bvh
 from . import fit as fit_cli
-from .common import Parser, parse_args, parse_frames
-from .common import run as run_command
+from .common import Parser, command, parse_frames
 
 PROG = "python -m engine evaluate"
 
@@ -249,17 +248,14 @@ def build_parser() -> Parser:
     return ap
 
 
+def _evaluate(args) -> int:
+    """Run the chosen subcommand."""
+    return {"synth": _cmd_synth, "score": _cmd_score, "report": _cmd_report,
+            "depth": _cmd_depth}[args.cmd](args)
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-
-    def body() -> int:
-        args = parse_args(build_parser(), argv)
-        if isinstance(args, int):
-            return args
-        return {"synth": _cmd_synth, "score": _cmd_score, "report": _cmd_report,
-                "depth": _cmd_depth}[args.cmd](args)
-
-    return run_command(body)
+    return command(argv, build_parser, _evaluate)
 
 
 if __name__ == "__main__":

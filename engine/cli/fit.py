@@ -36,15 +36,14 @@ from .common import (
     at_least,
     check_scale,
     close_output,
+    command,
     open_output,
-    parse_args,
     parse_frames,
     parse_viewpoint,
     say,
     set_threads,
     watch_parent,
 )
-from .common import run as run_command
 
 PROG = "python -m engine fit"
 
@@ -305,23 +304,19 @@ def parse_volume(text: str | None) -> list[float] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
     # numba's OpenMP threads spin while they wait by default, which slows a machine
     # shared with Blender or other ranks.  Must be set before OpenMP starts.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     comm: list[SerialComm] = [SerialComm()]
     out_holder: list = [None, time.perf_counter()]
 
-    def body() -> int:
-        args = parse_args(build_parser(), argv)
-        if isinstance(args, int):
-            return args
+    def start(args: argparse.Namespace) -> int:
         comm[0] = get_comm()
         return fit(args, comm[0], out_holder)
 
     try:
-        return run_command(body, lambda message, code: _fail(comm[0], message, out_holder,
-                                                             code))
+        return command(argv, build_parser, start,
+                       lambda message, code: _fail(comm[0], message, out_holder, code))
     finally:
         close_output(out_holder[0])
 

@@ -20,7 +20,6 @@ resolution, what a fit sees).
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +27,7 @@ import numpy as np
 from ..errors import EngineError, InputError
 from ..io import save_npz
 from ..io.depth_images import back_project, is_depth_folder
-from .common import Parser, at_least, check_scale, parse_args
-from .common import run as run_command
+from .common import Parser, at_least, check_scale, command
 
 PROG = "python -m engine scene"
 
@@ -144,36 +142,33 @@ def describe(take, facts: dict, args, unreadable: list[int], counts: list[int] |
     }
 
 
+def _scene(args) -> int:
+    """Find the scene and write its file (and clouds)."""
+    at_least(PROG, "--stride", args.stride)
+    check_scale(PROG, args.scale)
+    from ..scene.take import open_take  # scipy: loaded once the options are good
+
+    if not (args.sensor_frame or is_depth_folder(args.input)):
+        raise InputError(args.input, "not a depth folder (no intrinsics.json beside the "
+                                     "frames); camera-frame clouds need --sensor-frame")
+    take, facts = open_take(args.input, sensor_frame=args.sensor_frame,
+                            background=args.background, scale=args.scale, seed=args.seed)
+    if not len(take.seq):
+        raise InputError(args.input, "the take has no frames")
+    unreadable: list[int] = []
+    try:
+        counts = write_clouds(take, args, unreadable)
+        out = describe(take, facts, args, unreadable, counts)
+        Path(args.output).write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise EngineError(f"{exc.filename or args.output}: cannot write "
+                          f"({exc.strerror or exc})") from None
+    floor = "floor found" if out["scene"].get("floor_found") else "no floor found"
+    print(f"scene: {out['frames']} frames, {floor}, sensor at "
+          + ",".join(f"{v:.3f}" for v in out["sensor_position"])
+          + (f"; {len(unreadable)} frames unreadable" if unreadable else ""))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-
-    def body() -> int:
-        args = parse_args(build_parser(), argv)
-        if isinstance(args, int):
-            return args
-        at_least(PROG, "--stride", args.stride)
-        check_scale(PROG, args.scale)
-        from ..scene.take import open_take  # scipy: loaded once the options are good
-
-        if not (args.sensor_frame or is_depth_folder(args.input)):
-            raise InputError(args.input, "not a depth folder (no intrinsics.json beside the "
-                                         "frames); camera-frame clouds need --sensor-frame")
-        take, facts = open_take(args.input, sensor_frame=args.sensor_frame,
-                                background=args.background, scale=args.scale, seed=args.seed)
-        if not len(take.seq):
-            raise InputError(args.input, "the take has no frames")
-        unreadable: list[int] = []
-        try:
-            counts = write_clouds(take, args, unreadable)
-            out = describe(take, facts, args, unreadable, counts)
-            Path(args.output).write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
-        except OSError as exc:
-            raise EngineError(f"{exc.filename or args.output}: cannot write "
-                              f"({exc.strerror or exc})") from None
-        floor = "floor found" if out["scene"].get("floor_found") else "no floor found"
-        print(f"scene: {out['frames']} frames, {floor}, sensor at "
-              + ",".join(f"{v:.3f}" for v in out["sensor_position"])
-              + (f"; {len(unreadable)} frames unreadable" if unreadable else ""))
-        return 0
-
-    return run_command(body)
+    return command(argv, build_parser, _scene)

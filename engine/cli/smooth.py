@@ -5,12 +5,9 @@ The filters are ``engine.fitting.smooth``; this module is their command line onl
 
 from __future__ import annotations
 
-import sys
-
 from ..errors import EngineError
 from ..fitting.smooth import METHODS, _check_strength, error_curve, smooth_file, write_curve
-from .common import Parser, UsageError, parse_args
-from .common import run as run_command
+from .common import Parser, UsageError, command
 
 PROG = "python -m engine smooth"
 
@@ -26,30 +23,27 @@ def build_parser() -> Parser:
     return ap
 
 
+def _smooth(args) -> int:
+    """Smooth the run for the parsed options."""
+    try:
+        _check_strength(args.strength)
+    except ValueError as exc:
+        raise UsageError(f"{PROG}: --{exc}") from None
+    try:
+        frames = smooth_file(args.input, args.output, args.strength, method=args.method)
+        curve = error_curve(frames)
+        if args.curve:
+            write_curve(args.curve, curve)
+    except (ValueError, OSError) as exc:
+        raise EngineError(str(exc)) from None
+    bad = curve["frame"][curve["bad"]].tolist()
+    print(
+        f"smoothed {len(frames)} frames (strength {args.strength}, {args.method}); "
+        f"max shift {1000.0 * curve['shift'].max():.1f} mm; "
+        f"flagged frames: {bad if bad else 'none'}"
+    )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-
-    def body() -> int:
-        args = parse_args(build_parser(), argv)
-        if isinstance(args, int):
-            return args
-        try:
-            _check_strength(args.strength)
-        except ValueError as exc:
-            raise UsageError(f"{PROG}: --{exc}") from None
-        try:
-            frames = smooth_file(args.input, args.output, args.strength, method=args.method)
-            curve = error_curve(frames)
-            if args.curve:
-                write_curve(args.curve, curve)
-        except (ValueError, OSError) as exc:
-            raise EngineError(str(exc)) from None
-        bad = curve["frame"][curve["bad"]].tolist()
-        print(
-            f"smoothed {len(frames)} frames (strength {args.strength}, {args.method}); "
-            f"max shift {1000.0 * curve['shift'].max():.1f} mm; "
-            f"flagged frames: {bad if bad else 'none'}"
-        )
-        return 0
-
-    return run_command(body)
+    return command(argv, build_parser, _smooth)
