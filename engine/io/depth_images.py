@@ -19,14 +19,14 @@ import json
 import math
 import os
 import re
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from ..errors import InputError
+from .sequence import Frame, Frames
 
 INTRINSICS = "intrinsics.json"
 DEPTH_EXTS = (".png", ".npy")
@@ -154,17 +154,7 @@ def back_project(depth: np.ndarray, rays: np.ndarray, mask: np.ndarray | None = 
     return rays[ok] * depth[ok][:, None]
 
 
-@dataclass
-class DepthFrame:
-    """One frame, shaped like ``engine.io.Frame``: float32 (N,3) camera-frame points."""
-
-    index: int
-    number: int
-    points: np.ndarray
-    notes: list[str] = field(default_factory=list)
-
-
-class DepthSequence:
+class DepthSequence(Frames):
     """A depth folder read lazily; mirrors ``engine.io.Sequence`` (``frames``, ``fps``,
     ``viewpoints``, ``read(i)``, iteration yielding frames or ``InputError`` instances) and
     adds ``depth(i)``, the raw (H, W) metres image of frame ``i``, and ``rays``."""
@@ -181,9 +171,6 @@ class DepthSequence:
         self.rays = intrinsics.rays()
         self._paths = paths
 
-    def __len__(self) -> int:
-        return len(self.frames)
-
     def __repr__(self) -> str:
         i = self.intrinsics
         return f"DepthSequence({self.source!r}, {len(self)} frames, {i.width}x{i.height})"
@@ -191,22 +178,10 @@ class DepthSequence:
     def source_of(self, index: int) -> str:
         return str(self._paths[index])
 
-    def index_of(self, number: int) -> int:
-        i = int(np.searchsorted(self.frames, number))
-        if i < len(self.frames) and self.frames[i] == number:
-            return i
-        raise KeyError(f"{self.source}: no frame number {number}")
-
-    def _position(self, index: int) -> int:
-        n = len(self.frames)
-        if not -n <= index < n:
-            raise IndexError(f"frame index {index} outside 0..{n - 1}")
-        return int(index) % n
-
     def depth(self, index: int) -> np.ndarray:
         """(H, W) float32 metres of frame ``index``, 0 = no return; ``InputError`` if the
         file is unreadable, the wrong kind or size, all zero, or implausibly far."""
-        index = self._position(index)
+        index = self.position(index)
         number = int(self.frames[index])
         src = self.source_of(index)
         try:
@@ -224,18 +199,11 @@ class DepthSequence:
                                   f"{INTRINSICS}? (0.001 for millimetres)", frame=number)
         return depth
 
-    def read(self, index: int) -> DepthFrame:
+    def read(self, index: int) -> Frame:
         """Frame ``index`` back-projected: every pixel with a return, camera frame."""
-        index = self._position(index)
+        index = self.position(index)
         pts = back_project(self.depth(index), self.rays)
-        return DepthFrame(index=index, number=int(self.frames[index]), points=pts)
-
-    def __iter__(self) -> Iterator[DepthFrame | InputError]:
-        for i in range(len(self)):
-            try:
-                yield self.read(i)
-            except InputError as exc:
-                yield exc
+        return Frame(index=index, number=int(self.frames[index]), points=pts)
 
 
 def _frame_number(name: str) -> int | None:

@@ -30,7 +30,45 @@ class Frame:
     kept: int | None = None  # points kept as the person when a scene cut the frame
 
 
-class Sequence:
+class Frames:
+    """What every frame sequence shares (``Sequence``, a depth folder, a scene take): it
+    has ``source``, ``frames`` (int64 (F,) frame numbers) and ``read(i)``; this gives its
+    length, positions and iteration."""
+
+    source: str
+    frames: np.ndarray
+
+    def read(self, index: int) -> Frame:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def position(self, index: int) -> int:
+        """``index`` (0-based; negative counts from the end) as a plain int position;
+        ``IndexError`` outside the sequence."""
+        n = len(self.frames)
+        if not -n <= index < n:
+            raise IndexError(f"frame index {index} outside 0..{n - 1}")
+        return int(index) % n
+
+    def index_of(self, number: int) -> int:
+        """Position of frame number ``number``; ``KeyError`` if the sequence lacks it."""
+        i = int(np.searchsorted(self.frames, number))
+        if i < len(self.frames) and self.frames[i] == number:
+            return i
+        raise KeyError(f"{self.source}: no frame number {number}")
+
+    def __iter__(self) -> Iterator[Frame | InputError]:
+        """A ``Frame`` per good frame, the ``InputError`` instance (not raised) per bad one."""
+        for i in range(len(self)):
+            try:
+                yield self.read(i)
+            except InputError as exc:
+                yield exc
+
+
+class Sequence(Frames):
     """Frames of one input, read lazily; ``read(i)`` validates frame ``i``.
 
     ``frames`` are the frame numbers (int64 (F,)), ``fps`` a float or None, ``viewpoints``
@@ -67,22 +105,12 @@ class Sequence:
         self._sources = sources
         self._checked: Frame | None = None  # the frame open_sequence validated, until read
 
-    def __len__(self) -> int:
-        return len(self.frames)
-
     def __repr__(self) -> str:
         return f"Sequence({self.source!r}, {len(self)} frames, kind={self.kind!r})"
 
     def source_of(self, index: int) -> str:
         """The file frame ``index`` comes from (the npz itself, or that frame's file)."""
         return self._sources[index] if self._sources is not None else self.source
-
-    def index_of(self, number: int) -> int:
-        """Position of frame number ``number``; ``KeyError`` if the sequence lacks it."""
-        i = int(np.searchsorted(self.frames, number))
-        if i < len(self.frames) and self.frames[i] == number:
-            return i
-        raise KeyError(f"{self.source}: no frame number {number}")
 
     def read(self, index: int) -> Frame:
         """Frame ``index`` (0-based; negative counts from the end), validated and scaled.
@@ -91,10 +119,7 @@ class Sequence:
         malformed frame, one with no points, one whose points are all non-finite, and
         ``UnitError`` for implausible coordinates.  ``IndexError`` outside the sequence.
         """
-        n = len(self.frames)
-        if not -n <= index < n:
-            raise IndexError(f"frame index {index} outside 0..{n - 1}")
-        index = int(index) % n  # a plain int even when given a numpy integer
+        index = self.position(index)
         if self._checked is not None and self._checked.index == index:
             frame, self._checked = self._checked, None  # read once at open: not twice
             return frame
@@ -108,13 +133,6 @@ class Sequence:
             raise
         points, notes = validate_points(raw, src, number, self.scale)
         return Frame(index=index, number=number, points=points, notes=notes)
-
-    def __iter__(self) -> Iterator[Frame | InputError]:
-        for i in range(len(self)):
-            try:
-                yield self.read(i)
-            except InputError as exc:
-                yield exc
 
 
 def check_first_frame(seq: Sequence) -> None:

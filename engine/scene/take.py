@@ -11,14 +11,12 @@ kept cluster, or, at the start or once lost, the one nearest the sensor's axis.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 
 from .. import skeleton as sk
 from ..errors import InputError
 from ..io.checks import validate_points
-from ..io.sequence import Frame
+from ..io.sequence import Frame, Frames
 from .person import drop_legs
 from .world import Scene
 
@@ -27,7 +25,7 @@ L_SHOULDER, R_SHOULDER = sk.JOINTS.index("l_shoulder"), sk.JOINTS.index("r_shoul
 IDENTITY = np.eye(4)
 
 
-class PersonTake:
+class PersonTake(Frames):
     """``seq`` as the fitter sees it once ``scene`` has cut each frame to the person."""
 
     def __init__(self, seq, scene: Scene, *, legs: str = "cut"):
@@ -43,17 +41,11 @@ class PersonTake:
         self._root: np.ndarray | None = None  # the last fit's root (3,), world
         self._lateral: np.ndarray | None = None  # its right-to-left shoulder direction
 
-    def __len__(self) -> int:
-        return len(self.frames)
-
     def __repr__(self) -> str:
         return f"PersonTake({self.seq!r})"
 
     def source_of(self, index: int) -> str:
         return self.seq.source_of(index)
-
-    def index_of(self, number: int) -> int:
-        return self.seq.index_of(number)
 
     def observe_fit(self, joints: np.ndarray) -> None:
         """The fitted joints (J,3) of the frame just read: the next cut keeps the cluster
@@ -95,17 +87,8 @@ class PersonTake:
         return Frame(index=index, number=number, points=points, notes=notes, kept=int(cut.kept))
 
     def read(self, index: int) -> Frame:
-        n = len(self.frames)
-        if not -n <= index < n:
-            raise IndexError(f"frame index {index} outside 0..{n - 1}")
-        return self.finish(index, self.load(int(index) % n))
-
-    def __iter__(self) -> Iterator[Frame | InputError]:
-        for i in range(len(self)):
-            try:
-                yield self.read(i)
-            except InputError as exc:
-                yield exc
+        index = self.position(index)
+        return self.finish(index, self.load(index))
 
 
 def open_take(path: str, *, sensor_frame: bool = False, background: str | None = None,
