@@ -80,15 +80,10 @@ def _add_synth(sub) -> None:
 def _cmd_room(args, frames) -> int:
     from ..evaluation import room
     from ..evaluation.room_scene import Noise
-    from ..io import bvh
 
     opts = room.RoomOptions(desk=args.desk, seed=args.seed,
                             noise=Noise() if args.noise else Noise.clean())
-    sel = None
-    if frames is not None:
-        lo, hi = frames
-        sel = np.arange(lo or 0, hi if hi is not None else bvh.load(args.bvh).n_frames)
-    info = room.synth_room(args.bvh, args.out, frames=sel, stride=args.stride,
+    info = room.synth_room(args.bvh, args.out, frames=frames, stride=args.stride,
                            units=args.units, opts=opts)
     print(f"{args.out}: {info['frames']} frames, {info['points_mean']:.0f} points/frame, "
           f"camera {info['camera_height']:.2f} m up, pitched {info['pitch']:.1f} deg, "
@@ -135,7 +130,8 @@ def _camera_truth(path: str) -> bool:
 def _cmd_score(args) -> int:
     from ..evaluation import room
 
-    if _camera_truth(args.truth):  # a room take: the fit's world mapped back by its header's world_from_input
+    # a room take's truth is in the camera frame: the fit is mapped back by world_from_input
+    if _camera_truth(args.truth):
         summ = room.score_in_camera(args.fit, args.truth, args.out)
     else:
         summ = score.run(args.fit, args.truth, args.out)

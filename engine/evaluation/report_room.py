@@ -14,7 +14,6 @@ import subprocess
 import numpy as np
 
 from ..errors import InputError
-from ..io.bvh import load as load_bvh
 from . import room, score
 
 SCENES = (("standing", False), ("desk", True))
@@ -32,17 +31,10 @@ def _fit(runner, source, subject, out) -> str | None:
     return None
 
 
-def bvh_frames(path) -> int:
-    return load_bvh(path).n_frames
-
-
 def run_scene(runner, bvh, desk: bool) -> dict:
     args = runner.args
     where = runner.out / "runs" / bvh.stem / ("room-desk" if desk else "room-standing")
-    a, _, b = (args.frames or "0:").partition(":")
-    total = bvh_frames(bvh)
-    lo, hi = int(a or 0), min(int(b) if b else total, total)
-    info = room.synth_room(bvh, where, frames=np.arange(lo, hi), stride=args.stride,
+    info = room.synth_room(bvh, where, frames=args.frames, stride=args.stride,
                            opts=room.RoomOptions(desk=desk, seed=args.seed))
     res = {"file": bvh.name, "scene": "desk" if desk else "standing", "info": info}
     err = _fit(runner, where / "depth", where / "subject.json", where / "fit.jsonl")

@@ -30,6 +30,7 @@ import numpy as np
 from .. import io
 from .. import skeleton as sk
 from ..errors import InputError
+from ..fitting.frames import clamp
 from ..io import bvh
 from . import body, roles, score
 from .body import Dimensions
@@ -172,12 +173,14 @@ def _save_truth(path: Path, joints: np.ndarray, posed: Posed, transform: np.ndar
 
 def prepare(bvh_path: str | Path, frames=None, stride: int = 1,
             units: str | None = None) -> tuple:
-    """(motion, roles, posed with the floor at z = 0, toes) of ``frames`` (BVH numbers)."""
+    """(motion, roles, posed with the floor at z = 0, toes) of ``frames``: BVH frame numbers
+    as an array, or the ``--frames`` grammar as text or parsed (clamped to the file)."""
     if stride < 1:
         raise InputError("--stride", f"{stride} must be at least 1")
     motion = bvh.load(bvh_path)
     rmap = roles.map_roles(motion, units)
-    sel = np.arange(motion.n_frames) if frames is None else np.asarray(frames, dtype=np.int64)
+    sel = (clamp(frames, motion.n_frames) if frames is None or isinstance(frames, (str, tuple))
+           else np.asarray(frames, dtype=np.int64))
     posed = roles.pose(motion, rmap, sel[::stride])
     toes = _toes(motion, rmap, posed.frames, posed)
     if toes:

@@ -16,7 +16,7 @@ import numpy as np
 from .. import io
 from .. import skeleton as sk
 from ..errors import InputError
-from ..fitting.frames import FrameRange, clamp, parse_range
+from ..fitting.frames import FrameRange, clamp
 from ..io import bvh
 from . import body, roles, synth
 
@@ -33,11 +33,6 @@ def synth_bvh(bvh_path: str | Path, out: str | Path, *, frames: str | FrameRange
     rmap = roles.map_roles(motion, units)
     if stride < 1:
         raise InputError("--stride", f"{stride} must be at least 1")
-    if isinstance(frames, str):
-        try:
-            frames = parse_range(frames)
-        except ValueError as exc:
-            raise InputError("--frames", str(exc)) from None
     sel = clamp(frames, motion.n_frames)[::stride]
     posed = roles.pose(motion, rmap, sel)
     dims = body.dimensions(posed.joints)

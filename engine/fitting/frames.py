@@ -45,8 +45,14 @@ def select(seq, frames: FrameRange | None, source: str) -> list[int]:
     return idx
 
 
-def clamp(frames: FrameRange | None, n: int, source: str = "--frames") -> np.ndarray:
-    """The numbers 0..n-1 inside the range (a BVH file's frames are numbered so)."""
+def clamp(frames: str | FrameRange | None, n: int, source: str = "--frames") -> np.ndarray:
+    """The numbers 0..n-1 inside the range, given as text or parsed (a BVH file's frames
+    are numbered so); ``InputError`` for bad text or a range that selects none."""
+    if isinstance(frames, str):
+        try:
+            frames = parse_range(frames)
+        except ValueError as exc:
+            raise InputError(source, str(exc)) from None
     a, b = (None, None) if frames is None else frames
     lo, hi = max(0 if a is None else a, 0), min(n if b is None else b, n)
     if lo >= hi:
