@@ -72,12 +72,34 @@ class Runner:
         self.log: list[str] = []
         self.fitted = 0
         self.reused = 0
-        self.repo = REPO
 
     def _synth(self, bvh: Path, where: Path, faults, sensors: int) -> None:
         synth_bvh(bvh, where, frames=self.args.frames, stride=self.args.stride,
                   sensors=sensors, faults=faults, seed=self.args.seed,
                   points=self.args.points)
+
+    def fit(self, source: Path, subject: Path, out: Path, particles: int,
+            flat: bool = False) -> str | None:
+        """Run the fit command on ``source`` into ``out`` with the report's settings; None,
+        or the line that says why it failed."""
+        argv = self.cmd + [str(source), "--output", str(out), "--subject", str(subject),
+                           "--particles", str(particles), "--seed", str(self.args.seed),
+                           "--quiet"]
+        if flat:
+            argv.append("--flat")
+        if self.args.threads:
+            argv += ["--threads", str(self.args.threads)]
+        argv += self.args.fit_arg
+        try:
+            proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True,
+                                  timeout=self.args.timeout)
+        except subprocess.TimeoutExpired:
+            return f"fit timed out after {self.args.timeout:.0f} s"
+        self.fitted += 1
+        if proc.returncode != 0:
+            lines = (proc.stderr or proc.stdout or "").strip().splitlines()
+            return lines[-1] if lines else f"fit exited {proc.returncode}"
+        return None
 
     def run(self, bvh: Path, tag: str, faults, sensors: int, particles: int,
             flat: bool = False) -> dict:
@@ -100,28 +122,13 @@ class Runner:
                   "flat": flat, "faults": "clean" if faults.depth == 0 and faults.dropout == 0
                   else "noisy", "dir": str(where.relative_to(self.out))}
         if old.get("fit") != fit_key or not fit_path.exists():
-            argv = self.cmd + [str(where / "cloud.npz"), "--output", str(fit_path),
-                               "--subject", str(where / "subject.json"),
-                               "--particles", str(particles), "--seed", str(self.args.seed),
-                               "--quiet"]
-            if flat:
-                argv.append("--flat")
-            if self.args.threads:
-                argv += ["--threads", str(self.args.threads)]
-            argv += self.args.fit_arg
             t0 = time.perf_counter()
-            try:
-                proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True,
-                                      timeout=self.args.timeout)
-            except subprocess.TimeoutExpired:
-                result["error"] = f"fit timed out after {self.args.timeout:.0f} s"
+            error = self.fit(where / "cloud.npz", where / "subject.json", fit_path, particles,
+                             flat)
+            if error is not None:
+                result["error"] = error
                 return result
             wall = time.perf_counter() - t0
-            self.fitted += 1
-            if proc.returncode != 0:
-                lines = (proc.stderr or proc.stdout or "").strip().splitlines()
-                result["error"] = lines[-1] if lines else f"fit exited {proc.returncode}"
-                return result
             stamp.write_text(json.dumps({"synth": synth_key, "fit": fit_key, "wall": wall}))
         else:
             wall = old.get("wall")

@@ -9,8 +9,6 @@ OUT/runs/<bvh>/room-standing|room-desk and are redone every time (no cache).
 
 from __future__ import annotations
 
-import subprocess
-
 import numpy as np
 
 from ..errors import InputError
@@ -19,28 +17,17 @@ from . import room, score
 SCENES = (("standing", False), ("desk", True))
 
 
-def _fit(runner, source, subject, out) -> str | None:
-    argv = runner.cmd + [str(source), "--output", str(out), "--subject", str(subject),
-                         "--particles", str(runner.args.particles), "--seed",
-                         str(runner.args.seed), "--quiet", *runner.args.fit_arg]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=runner.args.timeout,
-                          cwd=runner.repo)
-    if proc.returncode != 0:
-        lines = (proc.stderr or "").strip().splitlines()
-        return lines[-1] if lines else f"fit exited {proc.returncode}"
-    return None
-
-
 def run_scene(runner, bvh, desk: bool) -> dict:
     args = runner.args
     where = runner.out / "runs" / bvh.stem / ("room-desk" if desk else "room-standing")
     info = room.synth_room(bvh, where, frames=args.frames, stride=args.stride,
                            opts=room.RoomOptions(desk=desk, seed=args.seed))
     res = {"file": bvh.name, "scene": "desk" if desk else "standing", "info": info}
-    err = _fit(runner, where / "depth", where / "subject.json", where / "fit.jsonl")
+    p = args.particles
+    err = runner.fit(where / "depth", where / "subject.json", where / "fit.jsonl", p)
     if err is None:
-        err = _fit(runner, where / "cut" / "cloud.npz", where / "subject.json",
-                   where / "cut.jsonl")
+        err = runner.fit(where / "cut" / "cloud.npz", where / "subject.json",
+                         where / "cut.jsonl", p)
     if err is not None:
         res["error"] = err
         return res
