@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from engine import skeleton as sk
-from engine.fitting import cost, fk_kernel, model
+from engine.fitting import cost, fk_kernel, frame_data, model
 from tests.support import naive
 
 S = model.Subject()
@@ -289,6 +289,37 @@ def test_depth_buffer_holds_every_point():
     row = (cam[12] * (rel @ cam[6:9]) / z - cam[14]).astype(int)
     zb = frame.depth[0][row, col]
     assert (zb > 0).all() and (zb <= z + 1e-4).all()
+
+
+@pytest.mark.parametrize("case", ["body", "plane", "line", "duplicates", "clusters"])
+def test_nn_distances_kernel_matches_numpy(case):
+    rng = np.random.default_rng(11)
+    if case == "body":
+        pts = naive.render_model_cloud(random_pose(rng), S, VIEW, 900, rng).astype(np.float64)
+    elif case == "plane":
+        pts = np.c_[rng.uniform(-1, 1, (700, 2)), np.zeros(700)]
+    elif case == "line":
+        pts = np.c_[rng.uniform(0, 3, 300), np.zeros((300, 2))]
+    elif case == "duplicates":
+        pts = rng.normal(size=(200, 3))
+        pts = np.vstack([pts, pts[:50]])
+    else:  # two far clusters: the sweep must cross the gap between them
+        pts = np.vstack([rng.normal(0, 0.01, (100, 3)), rng.normal(5, 0.01, (3, 3))])
+    out = np.empty(pts.shape[0])
+    frame_data._nn_distances(np.ascontiguousarray(pts), out)
+    want = naive.nn_distances(pts)
+    np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-15)
+    assert frame_data.spacing_of(pts) == pytest.approx(np.median(want), rel=1e-12)
+
+
+def test_splat_kernel_matches_numpy():
+    rng = np.random.default_rng(12)
+    for h, w, n in [(7, 9, 20), (40, 30, 500), (1, 1, 3), (5, 5, 0)]:
+        rows = rng.integers(0, h, n)
+        cols = rng.integers(0, w, n)
+        z = rng.uniform(0.5, 3.0, n)
+        got = frame_data._splat(rows, cols, z, h, w)
+        np.testing.assert_array_equal(got, naive.splat(rows, cols, z, h, w))
 
 
 # ----------------------------------------------------------------- validation

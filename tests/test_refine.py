@@ -45,6 +45,32 @@ def _err_mm(x, truth):
 # ----------------------------------------------------------------- the residual kernel
 @pytest.mark.parametrize("settings", [
     cost.CostSettings(),
+    cost.CostSettings(kind="endpoints", tau=0.06),
+    cost.CostSettings(trunk_aspect=0.7, hands=False),
+])
+def test_held_point_jacobian_matches_numpy(settings):
+    """Each point held to its nearest limb: only moved limbs' points change, and the
+    differences match the numpy reference's (float32 distances against float64)."""
+    rng = np.random.default_rng(5)
+    truth, frame = _rough_frame(rng, views=1)
+    x = truth + rng.normal(0, 1, model.N_DOF) * np.where(refine.FD_STEP < 0.01, 0.01, 3.0)
+    idx = np.array([0, 4, sk.dof_index("l_shoulder_rz"), sk.dof_index("r_elbow_rx")])
+    h = refine.FD_STEP[idx]
+    r, jac = residuals.Problem(S, frame, settings).point_jacobian(x, idx, h)
+    r_ref, jac_ref = naive.held_point_jacobian(x, idx, h, S, frame, settings)
+    n = frame.n
+    np.testing.assert_allclose(r, r_ref, rtol=0, atol=2e-6 / n)
+    # a 1 mm step moves a distance by at most 1 mm: |entries| <= ~1/N; float32 distances
+    # differ from float64 by ~1e-7 m, i.e. 1e-4 of a step
+    np.testing.assert_allclose(jac, jac_ref, rtol=0, atol=2e-3 / n)
+    assert np.abs(jac_ref).max() > 0.3 / n
+    # an elbow step moves only the forearm (and hand): every other point's entry is 0
+    fore = naive.nearest_limb(x, S, frame, settings)[0] == sk.LIMBS.index("r_wrist")
+    assert (jac[~fore, 3] == 0).all() and np.abs(jac[fore, 3]).max() > 0
+
+
+@pytest.mark.parametrize("settings", [
+    cost.CostSettings(),
     cost.CostSettings(kind="endpoints", tau=0.06, model_weight=2.0, samples_per_limb=9),
     cost.CostSettings(trunk_aspect=0.7, hands=False, limb_weights=cost.phase_limb_weights(4)),
     cost.CostSettings(model_weight=0.0),

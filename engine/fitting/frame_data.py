@@ -4,6 +4,9 @@
 per sensor, a pinhole depth buffer looking at the centroid: pixels of twice the cloud's
 median point spacing, each holding the nearest point's depth, empty pixels filled from
 their 3x3 neighbours (``EMPTY`` where still empty).  The model->data term reads these.
+Kernels (exact: no fastmath): ``_nn_distances`` (every point's nearest other point, by a
+sweep) and ``_splat`` (the buffer's min-scatter and fill); references in
+``tests/support/naive.py`` (``nn_distances``, ``splat``).
 Sensors are ``viewpoints`` (C,3) when given, else one virtual sensor
 (:func:`virtual_viewpoint`), deterministic for a given cloud.
 """
@@ -13,8 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import ndimage
+from numba import njit
 from scipy.spatial import cKDTree
+
+from .jit import EXACT
 
 EMPTY = np.float32(-1.0)  # an empty depth-buffer pixel (real depths are > 0)
 VIRTUAL_DISTANCE = 2.5  # metres from the centroid to the virtual sensor
@@ -33,7 +38,7 @@ class FrameData:
     cams: (C',16) float64 per view: origin(3), right u(3), down v(3), forward w(3), focal f
     (pixels per unit of x/z), u0, v0 (pixel offsets), pixel size at the centroid (metres).
     depth: (C',H,W) float32 depth (along w) of the nearest point per pixel, -1 where empty.
-    spacing: median nearest-neighbour distance of the prepared cloud (metres).
+    spacing: median nearest-neighbour distance of the prepared cloud (metres; ``spacing_of``).
     """
 
     px: np.ndarray
@@ -85,6 +90,80 @@ def check_frame(frame: object) -> FrameData:
     return frame
 
 
+@njit(**EXACT)
+def _nn_distances(pts, out):
+    """out[i] = distance from point i to its nearest other point (0 for a duplicate);
+    pts (N,3) float64.  A sweep along the axis of largest extent: from each point in
+    sorted order, outwards both ways until the gap along that axis alone exceeds the best
+    distance found."""
+    n = pts.shape[0]
+    ax = 0
+    big = -1.0
+    for c in range(3):
+        e = pts[:, c].max() - pts[:, c].min()
+        if e > big:
+            big = e
+            ax = c
+    o1 = (ax + 1) % 3
+    o2 = (ax + 2) % 3
+    order = np.argsort(pts[:, ax])
+    s = np.empty((n, 3))
+    for m in range(n):
+        s[m, 0] = pts[order[m], ax]
+        s[m, 1] = pts[order[m], o1]
+        s[m, 2] = pts[order[m], o2]
+    for m in range(n):
+        best = np.inf
+        j = m + 1
+        while j < n:
+            dx = s[j, 0] - s[m, 0]
+            if dx * dx >= best:
+                break
+            dy = s[j, 1] - s[m, 1]
+            dz = s[j, 2] - s[m, 2]
+            best = min(best, dx * dx + dy * dy + dz * dz)
+            j += 1
+        j = m - 1
+        while j >= 0:
+            dx = s[m, 0] - s[j, 0]
+            if dx * dx >= best:
+                break
+            dy = s[j, 1] - s[m, 1]
+            dz = s[j, 2] - s[m, 2]
+            best = min(best, dx * dx + dy * dy + dz * dz)
+            j -= 1
+        out[order[m]] = np.sqrt(best)
+
+
+def spacing_of(pts: np.ndarray) -> float:
+    """Median nearest-neighbour distance of ``pts`` (N,3) (0 for fewer than 2 points)."""
+    if pts.shape[0] < 2:
+        return 0.0
+    d = np.empty(pts.shape[0])
+    _nn_distances(np.ascontiguousarray(pts, dtype=np.float64), d)
+    return float(np.median(d))
+
+
+@njit(**EXACT)
+def _splat(rows, cols, z, h, w):
+    """Depth image (h, w) float32: each pixel the least z landing in it; an empty pixel
+    takes the least among its 3x3 neighbours' own values; ``EMPTY`` where still empty."""
+    buf = np.full((h, w), np.inf)
+    for i in range(rows.shape[0]):
+        if z[i] < buf[rows[i], cols[i]]:
+            buf[rows[i], cols[i]] = z[i]
+    depth = np.empty((h, w), np.float32)
+    for r in range(h):
+        for c in range(w):
+            v = buf[r, c]
+            if v == np.inf:
+                for rr in range(max(r - 1, 0), min(r + 2, h)):
+                    for cc in range(max(c - 1, 0), min(c + 2, w)):
+                        v = min(v, buf[rr, cc])
+            depth[r, c] = EMPTY if v == np.inf else np.float32(v)
+    return depth
+
+
 def _camera(origin: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Orthonormal pinhole axes (u right, v down, w forward) looking from origin at target."""
     w = target - origin
@@ -123,13 +202,9 @@ def _depth_buffer(pts: np.ndarray, origin: np.ndarray, centroid: np.ndarray, spa
     h = int(np.floor(f * span[1])) + 5
     cols = np.floor(f * uv[:, 0] - u0).astype(np.int64)
     rows = np.floor(f * uv[:, 1] - v0).astype(np.int64)
-    buf = np.full((h, w), np.inf)
-    np.minimum.at(buf, (rows, cols), cam[:, 2])
     # Bridge sparse sampling: an empty pixel takes the nearest depth among its 3x3
     # neighbours (filled pixels keep their own value, so edges do not grow twice).
-    filled = ndimage.minimum_filter(buf, size=3, mode="constant", cval=np.inf)
-    buf = np.where(np.isinf(buf), filled, buf)
-    depth = np.where(np.isinf(buf), EMPTY, buf).astype(np.float32)
+    depth = _splat(rows, cols, np.ascontiguousarray(cam[:, 2]), h, w)
     rec = np.zeros(16)
     rec[:3] = origin
     rec[3:12] = axes.ravel()
@@ -222,12 +297,7 @@ def prepare_frame(
         points = points[idx]
     pts = points.astype(np.float64)
     centroid = pts.mean(axis=0)
-    if pts.shape[0] >= 2:
-        dist, _ = cKDTree(pts).query(pts, k=2)
-        spacing = float(np.median(dist[:, 1]))
-    else:
-        spacing = 0.0
-    spacing = max(spacing, 1e-3)
+    spacing = max(spacing_of(pts), 1e-3)
     sensors = viewpoints if viewpoints is not None else virtual_viewpoint(pts, centroid)[None]
     recs, bufs = zip(*(_depth_buffer(pts, o, centroid, spacing) for o in sensors))
     h = max(b.shape[0] for b in bufs)

@@ -2,11 +2,10 @@
 
 ``refine(x, f, lo, hi, active, subject, frame, settings, iterations)`` lowers the cost of the
 pose ``x`` (24,) over the ``active`` dofs, within the bounds [lo, hi]; it never raises it.
-Per iteration: the residuals of ``engine.fitting.residuals`` (the points' truncated distances
-to their nearest limb, the limbs' model->data penalties) and their forward-difference
-Jacobian over the active dofs (1 + K poses in one parallel kernel call); iteratively
-reweighted least squares (weights 1 / max(r, eps)) so the squares match the cost's L1-like
-mean; a few damped Gauss-Newton steps (Marquardt scaling), clipped into the bounds and scored
+Per iteration: the points' residuals of ``engine.fitting.residuals`` (truncated distances
+to their nearest limb) and their forward-difference Jacobian over the active dofs, each point
+held to that limb, so a step re-scores only the moved limbs' own points (1 + K poses in one
+parallel kernel call); least squares on them (``WEIGHTING``); a few damped Gauss-Newton steps (Marquardt scaling), clipped into the bounds and scored
 by the real cost (``engine.fitting.cost.evaluate``, one batched call); the best is kept only
 if it lowers the cost.  Deterministic (no randomness), so every MPI rank refining the same
 pose gets the same result.  ``method="scipy"`` runs ``scipy.optimize.least_squares``
@@ -49,24 +48,25 @@ class Refined:
 
 
 def _weights(r: np.ndarray, n_points: int, n_limbs: int) -> np.ndarray:
+    """Row weights of the step's least squares: r (M,) is N point rows, then (with
+    M2D_IN_STEP) the L limbs' model->data rows."""
     if WEIGHTING == "plain":
-        w = np.ones(r.shape[0])
-    else:
-        eps = np.empty(r.shape[0])
-        eps[:n_points] = EPS / n_points
-        eps[n_points:] = EPS / n_limbs
-        w = 1.0 / np.maximum(r, eps)
-    if not M2D_IN_STEP:
-        w[n_points:] = 0.0
-    return w
+        return np.ones(r.shape[0])
+    eps = np.full(r.shape[0], EPS / n_limbs)
+    eps[:n_points] = EPS / n_points
+    return 1.0 / np.maximum(r, eps)
 
 
-def _jacobian(x: np.ndarray, idx: np.ndarray, hi: np.ndarray,
-              problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+def _jacobian(x: np.ndarray, idx: np.ndarray, hi: np.ndarray, problem: Problem,
+              points_only: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(residuals at x (M,), Jacobian (M, K)) by forward differences (backward at an upper
-    bound)."""
+    bound).  ``points_only`` (default: not M2D_IN_STEP): the rows are the N points', each
+    held to its nearest limb (``Problem.point_jacobian``); else all N + L rows of the
+    residual kernel, the min over limbs taken at every step."""
     h = FD_STEP[idx].copy()
     h[x[idx] + h > hi[idx]] *= -1.0
+    if (not M2D_IN_STEP) if points_only is None else points_only:
+        return problem.point_jacobian(x, idx, h)
     poses = np.tile(x, (idx.size + 1, 1))
     poses[1 + np.arange(idx.size), idx] += h
     res = problem.residuals(poses)
@@ -152,7 +152,7 @@ def _scipy(x, f, lo, hi, idx, problem: Problem, score, iterations):
         return problem.residuals(full(z)[None])[0] * n_points
 
     def jac(z):
-        _, j = _jacobian(full(z), idx, hi, problem)
+        _, j = _jacobian(full(z), idx, hi, problem, points_only=False)
         evals[0] += idx.size + 1
         return j * n_points
 

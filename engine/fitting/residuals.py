@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import cost
-from .data_term import d2m_one
+from .data_term import BIG, _ell_distances, _limb_distances, d2m_one
 from .fk_kernel import pose_one
 from .frame_data import FrameData
 from .jit import JIT
@@ -63,6 +63,96 @@ def _residual_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, t
                 out[p, n + li] = 0.0
 
 
+@njit(**JIT)
+def _assigned_one(li, a, b, r32, ell32, rot32, hlen, hrad, kind, tau32, inv_n, px, py, pz,
+                  out):
+    """out[i] = min(D(point i, limb li incl. its hand), tau) / N for the given points."""
+    m = px.shape[0]
+    best = np.empty(m, np.float32)
+    for i in range(m):
+        best[i] = BIG
+    noarg = np.empty(0, np.int64)
+    dx = b[li, 0] - a[li, 0]
+    dy = b[li, 1] - a[li, 1]
+    dz = b[li, 2] - a[li, 2]
+    ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+    if kind == 0 and ell32[li, 0] > 0.0:
+        _ell_distances(a[li, 0], a[li, 1], a[li, 2], rot32[li], ln, ell32[li, 0],
+                       ell32[li, 1], ell32[li, 2], px, py, pz, best, noarg, li)
+    else:
+        _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2],
+                        r32[li], kind, px, py, pz, best, noarg, li)
+    if hlen[li] > 0.0:
+        k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
+        _limb_distances(b[li, 0], b[li, 1], b[li, 2], b[li, 0] + k * dx, b[li, 1] + k * dy,
+                        b[li, 2] + k * dz, hrad[li], kind, px, py, pz, best, noarg, li)
+    for i in range(m):
+        out[i] = min(best[i], tau32) * inv_n
+
+
+@njit(parallel=True, **JIT)
+def _assigned_jacobian(params, h, arg, lengths, radii, rest_rel, parent, axis_dof, order,
+                       trans_dof, px, py, pz, kind, tau, hlen, hrad, ell, r0, jac):
+    """Forward differences of the point residuals with each point held to limb arg[i]:
+    r0[i] = min(D(point i, limb arg[i] incl. its hand), tau) / N at params[0], and
+    jac[i, k] = (that at params[1 + k] - r0[i]) / h[k]; a limb whose segment does not move
+    in step k gets 0 without being scored."""
+    nl = lengths.shape[0]
+    n = px.shape[0]
+    tau32 = np.float32(tau)
+    r32 = radii.astype(np.float32)
+    ell32 = ell.astype(np.float32)
+    inv_n = 1.0 / n
+    # the points grouped by limb (a counting sort): limb li's are perm[starts[li]:...]
+    starts = np.zeros(nl + 1, np.int64)
+    for i in range(n):
+        starts[arg[i] + 1] += 1
+    for li in range(nl):
+        starts[li + 1] += starts[li]
+    fill = starts[:nl].copy()
+    perm = np.empty(n, np.int64)
+    for i in range(n):
+        perm[fill[arg[i]]] = i
+        fill[arg[i]] += 1
+    gx = np.empty(n, np.float32)
+    gy = np.empty(n, np.float32)
+    gz = np.empty(n, np.float32)
+    for j in range(n):
+        gx[j] = px[perm[j]]
+        gy[j] = py[perm[j]]
+        gz[j] = pz[perm[j]]
+    _, _, a0, b0, rot0 = pose_one(params[0], lengths, rest_rel, parent, axis_dof, order,
+                                  trans_dof)
+    base = np.empty(n)
+    for li in range(nl):
+        s, e = starts[li], starts[li + 1]
+        _assigned_one(li, a0, b0, r32, ell32, rot0, hlen, hrad, kind, tau32, inv_n,
+                      gx[s:e], gy[s:e], gz[s:e], base[s:e])
+    for j in range(n):
+        r0[perm[j]] = base[j]
+    for k in prange(params.shape[0] - 1):
+        _, _, a, b, rot32 = pose_one(params[1 + k], lengths, rest_rel, parent, axis_dof,
+                                     order, trans_dof)
+        res = np.empty(n)
+        inv_h = 1.0 / h[k]
+        for li in range(nl):
+            s, e = starts[li], starts[li + 1]
+            if e == s:
+                continue
+            same = True
+            for c in range(3):
+                if a[li, c] != a0[li, c] or b[li, c] != b0[li, c]:
+                    same = False
+            if same:
+                for j in range(s, e):
+                    jac[perm[j], k] = 0.0
+                continue
+            _assigned_one(li, a, b, r32, ell32, rot32, hlen, hrad, kind, tau32, inv_n,
+                          gx[s:e], gy[s:e], gz[s:e], res[s:e])
+            for j in range(s, e):
+                jac[perm[j], k] = (res[j] - base[j]) * inv_h
+
+
 class Problem:
     """One (subject, frame, cost settings): the kernels' arguments checked and built once,
     for the many small calls of a refinement (the checks cost more than a 4-pose call)."""
@@ -80,6 +170,28 @@ class Problem:
         out = np.empty(params.shape[0])
         cost._evaluate_batch(params, *self._args, out)
         return out
+
+    def point_jacobian(self, x: np.ndarray, idx: np.ndarray,
+                       h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The point residuals at ``x`` (N,) and their forward-difference Jacobian (N, K)
+        over dofs ``idx`` with steps ``h``, each point held to its nearest limb at ``x``
+        (the derivative of the min where no tie breaks): one full evaluation for the
+        correspondences, then per step only the moved limbs' own points."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        n = self.n_points
+        a = self._args
+        out0 = np.empty((1, n + self.n_limbs))
+        arg = np.empty((1, n), np.int64)
+        _residual_batch(x[None], *a, out0, arg)
+        poses = np.tile(x, (idx.size + 1, 1))
+        poses[1 + np.arange(idx.size), idx] += h
+        r0 = np.empty(n)
+        jac = np.empty((n, idx.size))
+        # a: lengths, radii, 5 tables, px, py, pz, kind, tau, m2d_w, st, sc, ss, cams,
+        # depth, hlen, hrad, ell
+        _assigned_jacobian(poses, np.ascontiguousarray(h, np.float64), arg[0], *a[:12],
+                           a[18], a[19], a[20], r0, jac)
+        return r0, jac
 
     def residuals(self, params: np.ndarray) -> np.ndarray:
         """``residuals`` of (P, 24) poses, (P, N + L)."""

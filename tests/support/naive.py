@@ -386,3 +386,35 @@ def damped_steps(a, g, lams):
     """-(A + lam diag(A))^-1 g per lam, diag(A) floored at 1e-9 of its largest entry."""
     d = np.maximum(np.diag(a), 1e-9 * max(np.diag(a).max(), 1e-30))
     return np.stack([np.linalg.solve(a + lam * np.diag(d), -g) for lam in lams])
+
+
+# ------------------------------------------------------------------ frame preparation (engine.fitting.frame_data)
+def nn_distances(pts):
+    """Every point's distance to its nearest other point (N,), all pairs."""
+    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1)
+
+
+def splat(rows, cols, z, h, w):
+    """Depth image (h, w) float32: least z per pixel, an empty pixel the least of its 3x3
+    neighbours' own values, -1 where still empty."""
+    from scipy import ndimage
+
+    buf = np.full((h, w), np.inf)
+    np.minimum.at(buf, (rows, cols), z)
+    filled = ndimage.minimum_filter(buf, size=3, mode="constant", cval=np.inf)
+    buf = np.where(np.isinf(buf), filled, buf)
+    return np.where(np.isinf(buf), -1.0, buf).astype(np.float32)
+
+
+def held_point_jacobian(x, idx, h, subject, frame, settings):
+    """Point residuals at x (N,) and their forward differences (N, K) over dofs idx with
+    steps h, each point held to its nearest limb at x (hands counting as their forearm)."""
+    subject = surface_subject(subject)
+    poses = np.tile(np.asarray(x, np.float64), (len(idx) + 1, 1))
+    poses[1 + np.arange(len(idx)), idx] += h
+    d = _geometry(poses, subject, frame, settings)[3]  # (K+1, N, L)
+    arg = d[0].argmin(axis=1)
+    held = np.minimum(d[:, np.arange(d.shape[1]), arg], settings.tau) / d.shape[1]
+    return held[0], ((held[1:] - held[0]) / np.asarray(h)[:, None]).T
