@@ -15,7 +15,7 @@ One JSON object per line, each with a ``"type"``:
     input), ``joints`` (joint -> [x, y, z] metres), ``params`` (24 floats, metres and
     degrees), ``cost`` (float, the fit's cost per point), ``iterations`` (int),
     ``seconds`` (float, that frame's fitting time), ``mode`` ("bootstrap" | "track" |
-    "recover"), optional ``phases`` (list of {"phase", "iterations", "cost"}),
+    "recover" | "refine": the refined prediction kept without the swarm), optional ``phases`` (list of {"phase", "iterations", "cost"}),
     optional ``limb_cost`` (limb -> float).
 ``skip`` (a bad frame inside a good sequence; the track carries over)
     ``frame``, ``index``, ``reason`` (str).

@@ -51,6 +51,8 @@ def test_fk_kernel_matches_model():
     a, b = fk_kernel.segments(params, S.lengths)
     a_ref, b_ref = model.segments(params, S)
     np.testing.assert_allclose(b, b_ref, atol=1e-12)
+    np.testing.assert_allclose(fk_kernel.forward_kinematics(params, S.lengths),
+                               model.forward_kinematics(params, S), atol=1e-12)
     # both against the independent reference (4x4 transforms, scipy's Euler angles)
     rot_naive, head_naive = naive.bone_frames(params, S.lengths)
     np.testing.assert_allclose(rot_ref, rot_naive, atol=1e-12)

@@ -43,6 +43,18 @@ def _err_mm(x, truth):
 
 
 # ----------------------------------------------------------------- the residual kernel
+def test_problem_moved_to_another_frame_scores_as_one_built_there():
+    rng = np.random.default_rng(8)
+    _, f1 = _frame(3, 800)
+    truth, f2 = _rough_frame(rng, views=1)
+    cs = cost.CostSettings(trunk_aspect=0.8)
+    x = truth + rng.normal(0, 2, (5, model.N_DOF)) * 0.01
+    moved = residuals.Problem(S, f1, cs).on(f2)
+    np.testing.assert_array_equal(moved.evaluate(x), cost.evaluate(x, S, f2, cs))
+    np.testing.assert_array_equal(moved.evaluate_limbs(x), cost.evaluate_limbs(x, S, f2, cs))
+    assert moved.n_points == f2.n != f1.n
+
+
 @pytest.mark.parametrize("settings", [
     cost.CostSettings(),
     cost.CostSettings(kind="endpoints", tau=0.06),

@@ -67,8 +67,9 @@ sets numba's threads per process.
 
 Records (engine.wire): a header (dofs, limits, joints, limbs, the lengths and radii
 used, every setting), one frame per fitted frame, flushed as it is done (mode
-bootstrap | track | recover; phases lists what ran: phase 1-5 the paper's phases, 0 the
-flat phase, -1 a re-exploration of one dof group (recover/refine names it), "local" the
+bootstrap | track | recover | refine, the last the refined prediction with no swarm;
+phases lists what ran: phase 1-5 the paper's phases, 0 the flat phase (or the refined
+prediction), -1 a re-exploration of one dof group (recover/refine names it), "local" the
 local search, lm the refinement's iterations that lowered the cost; start numbers a
 bootstrap's independent runs), skip for a frame that cannot be fitted (unreadable, all
 NaN, fewer than 30 points) with its reason, and end
@@ -121,6 +122,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Levenberg-Marquardt iterations on the swarm's best after every "
                         f"phase (default {FitSettings.refine}; 0: the pure swarm)")
     refine.add_argument("--no-refine", action="store_true", help="the pure swarm (--refine 0)")
+    p.add_argument("--track-gate", type=float, metavar="G",
+                   help="keep a tracked frame's refined prediction without the swarm when "
+                   "its cost is at most G times the recent frames' median and no limb's "
+                   f"exceeds its own by G (default {FitSettings.track_gate:g}; 0: the "
+                   "swarm on every frame)")
     p.add_argument("--scale", type=float, default=1.0, help="coordinate scale (0.001 for mm)")
     p.add_argument("--sensor-frame", action="store_true",
                    help="the clouds are in the camera's frame (OpenCV: x right, y down, z "
@@ -192,7 +198,7 @@ def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
             track_hierarchical=args.track_hierarchical, topology=args.topology,
             pso=args.pso, max_iter=args.max_iter, starts=args.starts,
             local_search=args.local_search, max_points=args.max_points,
-            refine=0 if args.no_refine else args.refine,
+            refine=0 if args.no_refine else args.refine, track_gate=args.track_gate,
             model_weight=args.model_weight, tau=args.tau,
             viewpoint=parse_viewpoint(args.viewpoint, PROG))
     except OptionError as exc:

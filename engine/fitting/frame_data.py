@@ -5,7 +5,7 @@ per sensor, a pinhole depth buffer looking at the centroid: pixels of twice the 
 median point spacing, each holding the nearest point's depth, empty pixels filled from
 their 3x3 neighbours (``EMPTY`` where still empty).  The model->data term reads these.
 Kernels (exact: no fastmath): ``_nn_distances`` (every point's nearest other point, by a
-sweep) and ``_splat`` (the buffer's min-scatter and fill); references in
+sweep), ``_depth_image`` (projection) and ``_splat`` (the buffer's min-scatter and fill); references in
 ``tests/support/naive.py`` (``nn_distances``, ``splat``).
 Sensors are ``viewpoints`` (C,3) when given, else one virtual sensor
 (:func:`virtual_viewpoint`), deterministic for a given cloud.
@@ -171,43 +171,70 @@ def _camera(origin: np.ndarray, target: np.ndarray) -> np.ndarray:
     if norm < 1e-6:
         raise ValueError(f"viewpoint {origin.tolist()} coincides with the cloud's centroid")
     w = w / norm
-    up = np.array([0.0, 0.0, 1.0]) if abs(w[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(w, up)
-    u /= np.linalg.norm(u)
-    v = np.cross(w, u)
+    up = (0.0, 0.0, 1.0) if abs(w[2]) < 0.95 else (0.0, 1.0, 0.0)
+    u = np.array([w[1] * up[2] - w[2] * up[1], w[2] * up[0] - w[0] * up[2],
+                  w[0] * up[1] - w[1] * up[0]])
+    u /= np.sqrt(u @ u)
+    v = np.array([w[1] * u[2] - w[2] * u[1], w[2] * u[0] - w[0] * u[2],
+                  w[0] * u[1] - w[1] * u[0]])
     return np.stack([u, v, w])
+
+
+@njit(**EXACT)
+def _depth_image(pts, origin, axes, zc, pixel, max_image):
+    """(focal f, u0, v0, depth (H,W) float32) of the points in front of a pinhole at
+    ``origin`` with rows of ``axes`` = u, v, w; pixels of ``pixel`` metres at distance
+    ``zc``, the image at most ``max_image`` a side; f 0 and no image if none is in front."""
+    n = pts.shape[0]
+    u = np.empty(n)
+    v = np.empty(n)
+    z = np.empty(n)
+    m = 0
+    for i in range(n):
+        rx = pts[i, 0] - origin[0]
+        ry = pts[i, 1] - origin[1]
+        rz = pts[i, 2] - origin[2]
+        zz = rx * axes[2, 0] + ry * axes[2, 1] + rz * axes[2, 2]
+        if zz > 1e-3:
+            u[m] = (rx * axes[0, 0] + ry * axes[0, 1] + rz * axes[0, 2]) / zz
+            v[m] = (rx * axes[1, 0] + ry * axes[1, 1] + rz * axes[1, 2]) / zz
+            z[m] = zz
+            m += 1
+    f = zc / pixel
+    if m == 0:
+        return 0.0, 0.0, 0.0, np.full((1, 1), EMPTY, np.float32)
+    ulo = u[:m].min()
+    vlo = v[:m].min()
+    span = max(u[:m].max() - ulo, v[:m].max() - vlo)
+    # Cap the image size: coarser pixels for a huge or very sparse cloud.
+    f = min(f, (max_image - 5) / max(span, 1e-9))
+    u0 = f * ulo - 2.0
+    v0 = f * vlo - 2.0
+    w = int(np.floor(f * (u[:m].max() - ulo))) + 5
+    h = int(np.floor(f * (v[:m].max() - vlo))) + 5
+    rows = np.empty(m, np.int64)
+    cols = np.empty(m, np.int64)
+    for i in range(m):
+        cols[i] = int(np.floor(f * u[i] - u0))
+        rows[i] = int(np.floor(f * v[i] - v0))
+    return f, u0, v0, _splat(rows, cols, z[:m], h, w)
 
 
 def _depth_buffer(pts: np.ndarray, origin: np.ndarray, centroid: np.ndarray, spacing: float):
     """One view's camera record (16,) and depth image (H,W) float32 (-1 = empty)."""
     axes = _camera(origin, centroid)
-    rel = pts - origin
-    cam = rel @ axes.T  # (N,3): x right, y down, z forward
-    front = cam[:, 2] > 1e-3
-    cam = cam[front]
     zc = float(np.linalg.norm(centroid - origin))
     pixel = max(2.0 * spacing, 1e-3)  # 2x the NN spacing + one dilation bridges the gaps
-    f = zc / pixel
-    if cam.shape[0] == 0:
-        rec = np.zeros(16)
-        rec[:3], rec[3:12], rec[12], rec[15] = origin, axes.ravel(), f, pixel
-        return rec, np.full((1, 1), EMPTY, np.float32)
-    uv = cam[:, :2] / cam[:, 2:3]
-    lo = uv.min(axis=0)
-    span = uv.max(axis=0) - lo
-    # Cap the image size: coarser pixels for a huge or very sparse cloud.
-    f = min(f, (MAX_IMAGE - 5) / max(float(span.max()), 1e-9))
-    u0, v0 = f * lo[0] - 2.0, f * lo[1] - 2.0
-    w = int(np.floor(f * span[0])) + 5
-    h = int(np.floor(f * span[1])) + 5
-    cols = np.floor(f * uv[:, 0] - u0).astype(np.int64)
-    rows = np.floor(f * uv[:, 1] - v0).astype(np.int64)
     # Bridge sparse sampling: an empty pixel takes the nearest depth among its 3x3
     # neighbours (filled pixels keep their own value, so edges do not grow twice).
-    depth = _splat(rows, cols, np.ascontiguousarray(cam[:, 2]), h, w)
+    f, u0, v0, depth = _depth_image(pts, np.ascontiguousarray(origin, np.float64),
+                                    np.ascontiguousarray(axes), zc, pixel, MAX_IMAGE)
     rec = np.zeros(16)
     rec[:3] = origin
     rec[3:12] = axes.ravel()
+    if f == 0.0:  # nothing in front of this sensor
+        rec[12], rec[15] = zc / pixel, pixel
+        return rec, depth
     rec[12], rec[13], rec[14], rec[15] = f, u0, v0, zc / f
     return rec, depth
 

@@ -76,17 +76,19 @@ def _jacobian(x: np.ndarray, idx: np.ndarray, hi: np.ndarray, problem: Problem,
 def refine(x: np.ndarray, f: float, lo: np.ndarray, hi: np.ndarray, active: np.ndarray,
            subject: Subject, frame: FrameData, settings: cost.CostSettings,
            iterations: int, method: str = "lm", evaluate=None,
-           trunk_first: bool = True) -> Refined:
+           trunk_first: bool = True, problem: Problem | None = None) -> Refined:
     """The refined pose and its cost (see the module docstring); ``f`` is x's cost.
 
     ``evaluate(params, subject, frame, settings)`` scores the candidates (default: the
     cost's kernel, as ``cost.evaluate``).  With ``trunk_first`` and more than the trunk's
     dofs active, the root's six dofs (the trunk's place) are refined alone first, up to
     ``iterations`` each stage: moved as a rigid whole, the limbs keep their points, where a
-    joint step from a pose centimetres off lets an arm grab the trunk's points."""
+    joint step from a pose centimetres off lets an arm grab the trunk's points.
+    ``problem``: the (subject, frame, settings) kernels' arguments already built."""
     if method not in ("lm", "scipy"):
         raise ValueError(f"refine method must be 'lm' or 'scipy'; got {method!r}")
-    problem = Problem(subject, frame, settings)
+    if problem is None:
+        problem = Problem(subject, frame, settings)
     if evaluate is None:
         score = problem.evaluate
     else:

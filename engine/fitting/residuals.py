@@ -153,6 +153,11 @@ def _assigned_jacobian(params, h, arg, lengths, radii, rest_rel, parent, axis_do
                 jac[perm[j], k] = (res[j] - base[j]) * inv_h
 
 
+# positions in Problem._args (cost._args without params): lengths, radii, the 5 tables, px,
+# py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, hlen, hrad, ell
+_PX, _KIND, _CAMS, _HLEN = 7, 10, 16, 18
+
+
 class Problem:
     """One (subject, frame, cost settings): the kernels' arguments checked and built once,
     for the many small calls of a refinement (the checks cost more than a 4-pose call)."""
@@ -163,6 +168,26 @@ class Problem:
                                 settings)[1:]
         self.n_points = int(frame.px.shape[0])
         self.n_limbs = int(len(subject.lengths))
+
+    def on(self, frame: FrameData) -> Problem:
+        """The same subject and cost settings on another frame from ``prepare_frame``
+        (only the frame's arrays change; the rest is reused)."""
+        new = object.__new__(Problem)
+        new.subject, new.frame, new.settings = self.subject, frame, self.settings
+        a = list(self._args)
+        a[_PX:_PX + 3] = frame.px, frame.py, frame.pz
+        a[_CAMS:_CAMS + 2] = frame.cams, frame.depth
+        new._args = tuple(a)
+        new.n_points = int(frame.px.shape[0])
+        new.n_limbs = self.n_limbs
+        return new
+
+    def evaluate_limbs(self, params: np.ndarray) -> np.ndarray:
+        """``cost.evaluate_limbs`` of (P, 24) poses, (P, L)."""
+        params = np.ascontiguousarray(params, dtype=np.float64)
+        out = np.empty((params.shape[0], self.n_limbs))
+        cost._evaluate_limbs_batch(params, *self._args, out)
+        return out
 
     def evaluate(self, params: np.ndarray) -> np.ndarray:
         """``cost.evaluate`` of (P, 24) poses (finite, as the swarm's), (P,)."""
@@ -187,10 +212,8 @@ class Problem:
         poses[1 + np.arange(idx.size), idx] += h
         r0 = np.empty(n)
         jac = np.empty((n, idx.size))
-        # a: lengths, radii, 5 tables, px, py, pz, kind, tau, m2d_w, st, sc, ss, cams,
-        # depth, hlen, hrad, ell
-        _assigned_jacobian(poses, np.ascontiguousarray(h, np.float64), arg[0], *a[:12],
-                           a[18], a[19], a[20], r0, jac)
+        _assigned_jacobian(poses, np.ascontiguousarray(h, np.float64), arg[0],
+                           *a[:_KIND + 2], *a[_HLEN:_HLEN + 3], r0, jac)
         return r0, jac
 
     def residuals(self, params: np.ndarray) -> np.ndarray:
@@ -218,24 +241,31 @@ def residuals(params: np.ndarray, subject: Subject, frame: FrameData,
 
 @njit(**JIT)
 def _normal_equations(jac, w, r, a, g):
-    """Lower triangle of a = J^T W J, and g = J^T W r; jac (M, K)."""
+    """Lower triangle of a = J^T W J, and g = J^T W r; jac (M, K).  Each row's nonzero
+    entries are gathered first (a point's residual moves only with its own chain's dofs)."""
     m, k = jac.shape
     for p in range(k):
         g[p] = 0.0
         for q in range(k):
             a[p, q] = 0.0
+    nz = np.empty(k, np.int64)
+    val = np.empty(k)
     for i in range(m):
         wi = w[i]
         if wi == 0.0:
             continue
-        ri = r[i]
+        c = 0
         for p in range(k):
-            jp = jac[i, p] * wi
-            if jp == 0.0:
-                continue
-            g[p] += jp * ri
-            for q in range(p + 1):
-                a[p, q] += jp * jac[i, q]
+            if jac[i, p] != 0.0:
+                nz[c] = p
+                val[c] = jac[i, p]
+                c += 1
+        ri = r[i]
+        for u in range(c):
+            jp = val[u] * wi
+            g[nz[u]] += jp * ri
+            for v in range(u + 1):
+                a[nz[u], nz[v]] += jp * val[v]
 
 
 @njit(**JIT)

@@ -53,6 +53,12 @@ class FitSettings:
     refine: int = 2
     refine_bootstrap: int = 4
     refine_method: str = "lm"  # or "scipy" (scipy.optimize.least_squares, for comparison)
+    # A tracked frame first refines the constant-velocity prediction (``gate_refine``
+    # iterations) and keeps it, with no swarm, when its cost is at most ``track_gate``
+    # times the median of the recent frames' costs and no limb is above its own recent
+    # median by that factor; otherwise the swarm runs as usual.  0: the swarm every frame.
+    track_gate: float = 0.0
+    gate_refine: int = 3
     arm_refine: bool = True
     phase_weights: bool = True  # bootstrap phases weigh only fitted limbs' model->data term
     min_points: int = 30
@@ -74,6 +80,10 @@ class FitSettings:
             raise ValueError("starts must be 1..8")
         if not 0.0 <= self.warm_fraction <= 1.0:
             raise ValueError("warm_fraction must be in [0, 1]")
+        if not (self.track_gate == 0 or self.track_gate >= 1):
+            raise ValueError(f"track_gate must be 0 (off) or >= 1; got {self.track_gate!r}")
+        if self.gate_refine < 1:
+            raise ValueError("gate_refine must be >= 1")
         if self.refine < 0 or self.refine_bootstrap < 0:
             raise ValueError("refine iterations must be >= 0")
         if self.refine_method not in ("lm", "scipy"):
@@ -124,6 +134,7 @@ def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
                  local_search: int = FitSettings.local_search,
                  max_points: int = FitSettings.max_points,
                  refine: int | None = None,
+                 track_gate: float | None = None,
                  model_weight: float | None = None, tau: float | None = None,
                  viewpoint: tuple[float, float, float] | None = None,
                  ) -> tuple[FitSettings, dict]:
@@ -137,6 +148,8 @@ def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
     _at_least("--local-search", local_search, 0)
     _at_least("--max-iter", max_iter, 2)
     _at_least("--refine", refine, 0)
+    if track_gate is not None and not (track_gate == 0 or track_gate >= 1):
+        raise OptionError(f"--track-gate must be 0 (off) or >= 1; got {track_gate}")
     if seed < 0:
         raise OptionError(f"--seed must be >= 0; got {seed}")
     if starts > 8:
@@ -163,6 +176,7 @@ def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
         track_flat=not track_hierarchical, pso=PSOParams(kind=pso),
         bootstrap_stop=boot, track_stop=track, track_flat_stop=track_flat, starts=starts,
         local_search=local_search, max_points=max_points, viewpoint=viewpoint,
+        track_gate=base.track_gate if track_gate is None else float(track_gate),
     ), cost_kw
 
 

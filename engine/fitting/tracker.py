@@ -39,7 +39,7 @@ from types import ModuleType
 import numpy as np
 
 from .. import skeleton as sk
-from . import model
+from . import fk_kernel, model
 from .comm import SerialComm, split
 from .hierarchy import Phase, PhaseMonitor, StopRule, phases
 from .refine import refine
@@ -139,6 +139,7 @@ class Tracker:
         self.on_phase_end = on_phase_end
         self._fd = None
         self._problems: dict = {}  # cost settings -> residuals.Problem, this frame's
+        self._made: dict = {}  # cost settings -> the last frame's Problem (rebound per frame)
         # The engine's own cost: its kernels are called with arguments built once per frame
         # (the same numbers as cost.evaluate, without its per-call checks).
         self._fast = self.cost.__name__ == "engine.fitting.cost" if isinstance(
@@ -183,8 +184,14 @@ class Tracker:
                 log += [dict(p, refine=p.pop("recover")) for p in log2]
             mode = "bootstrap"
         else:
-            x, f, log = self._track(bounds)
-            mode = "track"
+            x = None
+            if self.s.track_gate > 0 and len(self.cost_hist) >= 3:
+                x, f, log, limb = self._gated(bounds)
+            if x is not None:
+                mode = "refine"
+            else:
+                x, f, log = self._track(bounds)
+                mode = "track"
         if self.s.local_search > 0:
             # From scratch the swarm may end several degrees off: a longer search with
             # bigger first steps; when tracking a short, fine one.
@@ -192,7 +199,8 @@ class Tracker:
             x, f, n = self._local_search(x, f, bounds, self.s.local_search * (4 if boot else 1),
                                          first_step=1.0 if boot else 0.25)
             log.append({"phase": "local", "iterations": n, "cost": f})
-        limb = self._limb_cost(x)
+        if mode != "refine":
+            limb = self._limb_cost(x)
         if mode == "track":
             x2, f2, limb2, log2 = self._recover(x, f, limb, bounds)
             if log2:
@@ -202,7 +210,7 @@ class Tracker:
         self.limb_hist.append(limb)
         self.cost_hist.append(f)
         self.prev, self.last = self.last, x.copy()
-        joints = model.forward_kinematics(x, self.subject)[0]
+        joints = fk_kernel.forward_kinematics(x, self.subject.lengths)[0]
         iters = int(sum(p["iterations"] for p in log))
         return FrameFit(params=x, joints=joints, cost=float(f), iterations=iters,
                         seconds=time.perf_counter() - t0, mode=mode, phases=log,
@@ -226,8 +234,12 @@ class Tracker:
         return np.asarray(self.cost.evaluate(x, self.subject, self._fd, cs), dtype=np.float64)
 
     def _problem(self, cs: object) -> Problem:
+        """This frame's kernel arguments for cost settings ``cs`` (the engine's cost)."""
         if cs not in self._problems:
-            self._problems[cs] = Problem(self.subject, self._fd, cs)
+            made = self._made.get(cs)
+            self._problems[cs] = Problem(self.subject, self._fd, cs) if made is None \
+                else made.on(self._fd)
+            self._made[cs] = self._problems[cs]
         return self._problems[cs]
 
     def _phase_cost(self, phase: Phase, bootstrap: bool) -> object:
@@ -243,6 +255,8 @@ class Tracker:
         return cs
 
     def _limb_cost(self, x: np.ndarray) -> np.ndarray:
+        if self._fast:
+            return self._problem(self.cost_settings).evaluate_limbs(x[None])[0]
         return np.asarray(self.cost.evaluate_limbs(
             x[None], self.subject, self._fd, self.cost_settings), np.float64)[0]
 
@@ -305,6 +319,28 @@ class Tracker:
         phase_list = phases(flat=True) if self.s.track_flat else self.phase_list
         rule = self.s.track_flat_stop if self.s.track_flat else self.s.track_stop
         return self._run(bounds, phase_list, self.last, bootstrap=False, rule=rule)
+
+    def _gated(self, bounds: Bounds) -> tuple:
+        """The refined prediction if it passes the gate (FitSettings.track_gate), else
+        (None, ...): (pose, cost, log, limb costs)."""
+        pred = self.last if self.prev is None else self.last + (self.last - self.prev)
+        pred = np.clip(pred, bounds.lo, bounds.hi)
+        f0 = float(self._eval(pred[None])[0])
+        res = refine(pred, f0, bounds.lo, bounds.hi, np.ones(D, bool), self.subject,
+                     self._fd, self.cost_settings, self.s.gate_refine,
+                     method=self.s.refine_method,
+                     evaluate=None if self._fast else self.cost.evaluate, trunk_first=False,
+                     problem=self._problem(self.cost_settings) if self._fast else None)
+        self.evaluations += res.evaluations
+        limb = self._limb_cost(res.x)
+        g = self.s.track_gate
+        floor = self.s.lost_floor * float(np.median(self.cost_hist))
+        ok = res.f <= g * float(np.median(self.cost_hist)) and bool(
+            (limb <= g * np.median(np.array(self.limb_hist), axis=0) + floor).all())
+        if not ok:
+            return None, None, None, None
+        log = [{"phase": 0, "iterations": 0, "cost": res.f, "lm": res.iterations}]
+        return res.x, res.f, log, limb
 
     def _init_positions(self, centre: np.ndarray, phase: Phase, bounds: Bounds,
                         bootstrap: bool, first: bool) -> np.ndarray:
@@ -387,7 +423,8 @@ class Tracker:
                 res = refine(best_x, best_f, bounds.lo, bounds.hi, phase.active, self.subject,
                              self._fd, cs, n_ref, method=self.s.refine_method,
                              evaluate=None if self._fast else self.cost.evaluate,
-                             trunk_first=bootstrap)
+                             trunk_first=bootstrap,
+                             problem=self._problem(cs) if self._fast else None)
                 self.evaluations += res.evaluations
                 best_x, best_f = res.x, res.f
                 entry.update(lm=res.iterations, cost=float(best_f))
