@@ -60,25 +60,32 @@ def test_problem_moved_to_another_frame_scores_as_one_built_there():
     cost.CostSettings(kind="endpoints", tau=0.06),
     cost.CostSettings(trunk_aspect=0.7, hands=False),
 ])
-def test_held_point_jacobian_matches_numpy(settings):
-    """Each point held to its nearest limb: only moved limbs' points change, and the
-    differences match the numpy reference's (float32 distances against float64)."""
+def test_point_jacobian_matches_numpy(settings):
+    """The forward differences of the points' residuals, with the min over limbs at every
+    step, re-scoring only moved limbs: as differences of the numpy reference's residuals
+    (float32 distances against float64)."""
     rng = np.random.default_rng(5)
     truth, frame = _rough_frame(rng, views=1)
     x = truth + rng.normal(0, 1, model.N_DOF) * np.where(refine.FD_STEP < 0.01, 0.01, 3.0)
     idx = np.array([0, 4, sk.dof_index("l_shoulder_rz"), sk.dof_index("r_elbow_rx")])
     h = refine.FD_STEP[idx]
     r, jac = residuals.Problem(S, frame, settings).point_jacobian(x, idx, h)
-    r_ref, jac_ref = naive.held_point_jacobian(x, idx, h, S, frame, settings)
+    poses = np.tile(x, (idx.size + 1, 1))
+    poses[1 + np.arange(idx.size), idx] += h
     n = frame.n
-    np.testing.assert_allclose(r, r_ref, rtol=0, atol=2e-6 / n)
+    ref = naive.residuals(poses, S, frame, settings)[:, :n]
+    np.testing.assert_allclose(r, ref[0], rtol=0, atol=2e-6 / n)
     # a 1 mm step moves a distance by at most 1 mm: |entries| <= ~1/N; float32 distances
     # differ from float64 by ~1e-7 m, i.e. 1e-4 of a step
-    np.testing.assert_allclose(jac, jac_ref, rtol=0, atol=2e-3 / n)
-    assert np.abs(jac_ref).max() > 0.3 / n
-    # an elbow step moves only the forearm (and hand): every other point's entry is 0
-    fore = naive.nearest_limb(x, S, frame, settings)[0] == sk.LIMBS.index("r_wrist")
-    assert (jac[~fore, 3] == 0).all() and np.abs(jac[fore, 3]).max() > 0
+    np.testing.assert_allclose(jac, ((ref[1:] - ref[0]) / h[:, None]).T, rtol=0,
+                               atol=2e-3 / n)
+    assert np.abs(jac).max() > 0.3 / n
+    # an elbow step moves only the forearm (and hand): points whose nearest limb is
+    # another and stays so get 0
+    near = naive.nearest_limb(poses[[0, 4]], S, frame, settings)
+    fore = sk.LIMBS.index("r_wrist")
+    other = (near[0] != fore) & (near[1] != fore)
+    assert np.abs(jac[other, 3]).max() < 1e-12 < np.abs(jac[~other, 3]).max()
 
 
 @pytest.mark.parametrize("settings", [

@@ -3,8 +3,8 @@
 ``refine(x, f, lo, hi, active, subject, frame, settings, iterations)`` lowers the cost of the
 pose ``x`` (24,) over the ``active`` dofs, within the bounds [lo, hi]; it never raises it.
 Per iteration: the points' residuals of ``engine.fitting.residuals`` (truncated distances
-to their nearest limb) and their forward-difference Jacobian over the active dofs, each point
-held to that limb, so a step re-scores only the moved limbs' own points (1 + K poses in one
+to their nearest limb) and their forward-difference Jacobian over the active dofs, the min
+over limbs taken at every step (a step re-scores only the limbs it moves; 1 + K poses in one
 parallel kernel call); least squares on them (``WEIGHTING``); a few damped Gauss-Newton steps (Marquardt scaling), clipped into the bounds and scored
 by the real cost (``engine.fitting.cost.evaluate``, one batched call); the best is kept only
 if it lowers the cost.  Deterministic (no randomness), so every MPI rank refining the same
@@ -60,9 +60,8 @@ def _weights(r: np.ndarray, n_points: int, n_limbs: int) -> np.ndarray:
 def _jacobian(x: np.ndarray, idx: np.ndarray, hi: np.ndarray, problem: Problem,
               points_only: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(residuals at x (M,), Jacobian (M, K)) by forward differences (backward at an upper
-    bound).  ``points_only`` (default: not M2D_IN_STEP): the rows are the N points', each
-    held to its nearest limb (``Problem.point_jacobian``); else all N + L rows of the
-    residual kernel, the min over limbs taken at every step."""
+    bound).  ``points_only`` (default: not M2D_IN_STEP): the rows are the N points'
+    (``Problem.point_jacobian``); else all N + L rows of the residual kernel."""
     h = FD_STEP[idx].copy()
     h[x[idx] + h > hi[idx]] *= -1.0
     if (not M2D_IN_STEP) if points_only is None else points_only:

@@ -64,13 +64,11 @@ def _residual_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, t
 
 
 @njit(**JIT)
-def _assigned_one(li, a, b, r32, ell32, rot32, hlen, hrad, kind, tau32, inv_n, px, py, pz,
-                  out):
-    """out[i] = min(D(point i, limb li incl. its hand), tau) / N for the given points."""
+def _limb_raw(li, a, b, r32, ell32, rot32, hlen, hrad, kind, px, py, pz, out):
+    """out[i] = D(point i, limb li), its hand included (the nearer of the two)."""
     m = px.shape[0]
-    best = np.empty(m, np.float32)
     for i in range(m):
-        best[i] = BIG
+        out[i] = BIG
     noarg = np.empty(0, np.int64)
     dx = b[li, 0] - a[li, 0]
     dy = b[li, 1] - a[li, 1]
@@ -78,79 +76,60 @@ def _assigned_one(li, a, b, r32, ell32, rot32, hlen, hrad, kind, tau32, inv_n, p
     ln = np.sqrt(dx * dx + dy * dy + dz * dz)
     if kind == 0 and ell32[li, 0] > 0.0:
         _ell_distances(a[li, 0], a[li, 1], a[li, 2], rot32[li], ln, ell32[li, 0],
-                       ell32[li, 1], ell32[li, 2], px, py, pz, best, noarg, li)
+                       ell32[li, 1], ell32[li, 2], px, py, pz, out, noarg, li)
     else:
         _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2],
-                        r32[li], kind, px, py, pz, best, noarg, li)
+                        r32[li], kind, px, py, pz, out, noarg, li)
     if hlen[li] > 0.0:
         k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
         _limb_distances(b[li, 0], b[li, 1], b[li, 2], b[li, 0] + k * dx, b[li, 1] + k * dy,
-                        b[li, 2] + k * dz, hrad[li], kind, px, py, pz, best, noarg, li)
-    for i in range(m):
-        out[i] = min(best[i], tau32) * inv_n
+                        b[li, 2] + k * dz, hrad[li], kind, px, py, pz, out, noarg, li)
 
 
 @njit(parallel=True, **JIT)
-def _assigned_jacobian(params, h, arg, lengths, radii, rest_rel, parent, axis_dof, order,
-                       trans_dof, px, py, pz, kind, tau, hlen, hrad, ell, r0, jac):
-    """Forward differences of the point residuals with each point held to limb arg[i]:
-    r0[i] = min(D(point i, limb arg[i] incl. its hand), tau) / N at params[0], and
-    jac[i, k] = (that at params[1 + k] - r0[i]) / h[k]; a limb whose segment does not move
-    in step k gets 0 without being scored."""
+def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order,
+                    trans_dof, px, py, pz, kind, tau, hlen, hrad, ell, r0, jac):
+    """Forward differences of the point residuals min(min_limbs D, tau) / N: r0 at
+    params[0], jac[i, k] = (the residual at params[1 + k] - r0[i]) / h[k].  A limb whose
+    segment a step does not move keeps its distances at params[0] (not scored again)."""
     nl = lengths.shape[0]
     n = px.shape[0]
     tau32 = np.float32(tau)
     r32 = radii.astype(np.float32)
     ell32 = ell.astype(np.float32)
     inv_n = 1.0 / n
-    # the points grouped by limb (a counting sort): limb li's are perm[starts[li]:...]
-    starts = np.zeros(nl + 1, np.int64)
-    for i in range(n):
-        starts[arg[i] + 1] += 1
-    for li in range(nl):
-        starts[li + 1] += starts[li]
-    fill = starts[:nl].copy()
-    perm = np.empty(n, np.int64)
-    for i in range(n):
-        perm[fill[arg[i]]] = i
-        fill[arg[i]] += 1
-    gx = np.empty(n, np.float32)
-    gy = np.empty(n, np.float32)
-    gz = np.empty(n, np.float32)
-    for j in range(n):
-        gx[j] = px[perm[j]]
-        gy[j] = py[perm[j]]
-        gz[j] = pz[perm[j]]
     _, _, a0, b0, rot0 = pose_one(params[0], lengths, rest_rel, parent, axis_dof, order,
                                   trans_dof)
-    base = np.empty(n)
+    d0 = np.empty((nl, n), np.float32)
     for li in range(nl):
-        s, e = starts[li], starts[li + 1]
-        _assigned_one(li, a0, b0, r32, ell32, rot0, hlen, hrad, kind, tau32, inv_n,
-                      gx[s:e], gy[s:e], gz[s:e], base[s:e])
-    for j in range(n):
-        r0[perm[j]] = base[j]
+        _limb_raw(li, a0, b0, r32, ell32, rot0, hlen, hrad, kind, px, py, pz, d0[li])
+    for i in range(n):
+        best = d0[0, i]
+        for li in range(1, nl):
+            best = min(best, d0[li, i])
+        r0[i] = min(best, tau32) * inv_n
     for k in prange(params.shape[0] - 1):
         _, _, a, b, rot32 = pose_one(params[1 + k], lengths, rest_rel, parent, axis_dof,
                                      order, trans_dof)
-        res = np.empty(n)
-        inv_h = 1.0 / h[k]
+        best = np.empty(n, np.float32)
+        tmp = np.empty(n, np.float32)
+        for i in range(n):
+            best[i] = BIG
         for li in range(nl):
-            s, e = starts[li], starts[li + 1]
-            if e == s:
-                continue
             same = True
             for c in range(3):
                 if a[li, c] != a0[li, c] or b[li, c] != b0[li, c]:
                     same = False
             if same:
-                for j in range(s, e):
-                    jac[perm[j], k] = 0.0
-                continue
-            _assigned_one(li, a, b, r32, ell32, rot32, hlen, hrad, kind, tau32, inv_n,
-                          gx[s:e], gy[s:e], gz[s:e], res[s:e])
-            for j in range(s, e):
-                jac[perm[j], k] = (res[j] - base[j]) * inv_h
+                for i in range(n):
+                    best[i] = min(best[i], d0[li, i])
+            else:
+                _limb_raw(li, a, b, r32, ell32, rot32, hlen, hrad, kind, px, py, pz, tmp)
+                for i in range(n):
+                    best[i] = min(best[i], tmp[i])
+        inv_h = 1.0 / h[k]
+        for i in range(n):
+            jac[i, k] = (min(best[i], tau32) * inv_n - r0[i]) * inv_h
 
 
 # positions in Problem._args (cost._args without params): lengths, radii, the 5 tables, px,
@@ -199,21 +178,16 @@ class Problem:
     def point_jacobian(self, x: np.ndarray, idx: np.ndarray,
                        h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The point residuals at ``x`` (N,) and their forward-difference Jacobian (N, K)
-        over dofs ``idx`` with steps ``h``, each point held to its nearest limb at ``x``
-        (the derivative of the min where no tie breaks): one full evaluation for the
-        correspondences, then per step only the moved limbs' own points."""
+        over dofs ``idx`` with steps ``h``: the residual kernel's first N columns, the min
+        over limbs taken at every step, but a step re-scores only the limbs it moves."""
         x = np.ascontiguousarray(x, dtype=np.float64)
-        n = self.n_points
         a = self._args
-        out0 = np.empty((1, n + self.n_limbs))
-        arg = np.empty((1, n), np.int64)
-        _residual_batch(x[None], *a, out0, arg)
         poses = np.tile(x, (idx.size + 1, 1))
         poses[1 + np.arange(idx.size), idx] += h
-        r0 = np.empty(n)
-        jac = np.empty((n, idx.size))
-        _assigned_jacobian(poses, np.ascontiguousarray(h, np.float64), arg[0],
-                           *a[:_KIND + 2], *a[_HLEN:_HLEN + 3], r0, jac)
+        r0 = np.empty(self.n_points)
+        jac = np.empty((self.n_points, idx.size))
+        _point_jacobian(poses, np.ascontiguousarray(h, np.float64), *a[:_KIND + 2],
+                        *a[_HLEN:_HLEN + 3], r0, jac)
         return r0, jac
 
     def residuals(self, params: np.ndarray) -> np.ndarray:

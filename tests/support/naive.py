@@ -407,14 +407,3 @@ def splat(rows, cols, z, h, w):
     buf = np.where(np.isinf(buf), filled, buf)
     return np.where(np.isinf(buf), -1.0, buf).astype(np.float32)
 
-
-def held_point_jacobian(x, idx, h, subject, frame, settings):
-    """Point residuals at x (N,) and their forward differences (N, K) over dofs idx with
-    steps h, each point held to its nearest limb at x (hands counting as their forearm)."""
-    subject = surface_subject(subject)
-    poses = np.tile(np.asarray(x, np.float64), (len(idx) + 1, 1))
-    poses[1 + np.arange(len(idx)), idx] += h
-    d = _geometry(poses, subject, frame, settings)[3]  # (K+1, N, L)
-    arg = d[0].argmin(axis=1)
-    held = np.minimum(d[:, np.arange(d.shape[1]), arg], settings.tau) / d.shape[1]
-    return held[0], ((held[1:] - held[0]) / np.asarray(h)[:, None]).T
