@@ -85,7 +85,8 @@ def test_point_jacobian_matches_numpy(settings):
     near = naive.nearest_limb(poses[[0, 4]], S, frame, settings)
     fore = sk.LIMBS.index("r_wrist")
     other = (near[0] != fore) & (near[1] != fore)
-    assert np.abs(jac[other, 3]).max() < 1e-12 < np.abs(jac[~other, 3]).max()
+    # exactly 0 (the normal equations skip zero entries)
+    assert (jac[other, 3] == 0).all() and np.abs(jac[~other, 3]).max() > 0
 
 
 @pytest.mark.parametrize("settings", [

@@ -103,11 +103,13 @@ def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order
     d0 = np.empty((nl, n), np.float32)
     for li in range(nl):
         _limb_raw(li, a0, b0, r32, ell32, rot0, hlen, hrad, kind, px, py, pz, d0[li])
+    t0 = np.empty(n, np.float32)  # min(D, tau) at params[0]
     for i in range(n):
         best = d0[0, i]
         for li in range(1, nl):
             best = min(best, d0[li, i])
-        r0[i] = min(best, tau32) * inv_n
+        t0[i] = min(best, tau32)
+        r0[i] = t0[i] * inv_n
     for k in prange(params.shape[0] - 1):
         _, _, a, b, rot32 = pose_one(params[1 + k], lengths, rest_rel, parent, axis_dof,
                                      order, trans_dof)
@@ -127,9 +129,10 @@ def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order
                 _limb_raw(li, a, b, r32, ell32, rot32, hlen, hrad, kind, px, py, pz, tmp)
                 for i in range(n):
                     best[i] = min(best[i], tmp[i])
-        inv_h = 1.0 / h[k]
+        scale = inv_n / h[k]
         for i in range(n):
-            jac[i, k] = (min(best[i], tau32) * inv_n - r0[i]) * inv_h
+            # exactly 0 where the point's truncated distance did not change
+            jac[i, k] = (np.float64(min(best[i], tau32)) - np.float64(t0[i])) * scale
 
 
 # positions in Problem._args (cost._args without params): lengths, radii, the 5 tables, px,
