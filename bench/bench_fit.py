@@ -272,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
             cost=dataclasses.replace(base_cost, trunk_aspect=0.7)),
         "all flat (--flat)": FitSettings(flat=True),
         "local search 8 (--local-search 8)": FitSettings(local_search=8),
+        "refined prediction gate 1.1 (--track-gate 1.1)": FitSettings(track_gate=1.1),
+        "refined prediction gate 1.2 (--track-gate 1.2)": FitSettings(track_gate=1.2),
         "pure swarm (--no-refine)": FitSettings(refine=0, refine_bootstrap=0),
         "scipy least_squares refinement": FitSettings(refine_method="scipy"),
         "no lost-limb recovery": FitSettings(lost_factor=1e9),
@@ -286,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         results["ablation"][label] = row
         cells = "  ".join(f"{nm} {r['mean_mm']:6.1f} mm {r['track_fps']:5.1f} f/s"
                           for nm, r in row.items())
-        print(f"{label:40s} {cells}")
+        print(f"{label:47s} {cells}")
     (out / "bench_fit.json").write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nresults: {out / 'bench_fit.json'}")
     return 0
