@@ -332,17 +332,86 @@ def test_foreground_kernel_matches_its_numpy_reference(room):
         assert np.array_equal(got, ref)
 
 
+def _column(x, z0, z1, n, rng, y=3.0, spread=0.0):
+    """n points along a vertical line at (x, y) from z0 to z1, jittered by ``spread``."""
+    return np.c_[x + rng.uniform(-spread, spread, n), np.full(n, y) + rng.normal(0, 0.003, n),
+                 np.linspace(z0, z1, n)]
+
+
 def test_an_arm_hanging_beside_the_hips_is_not_cut_as_a_leg():
-    """A forearm 15 cm from the legs' axis, below the root: cut as a leg without the last
-    fit's arms, kept with them; the thigh between stays cut either way."""
+    """A forearm 15 cm from the legs' axis, below the root, apart from the thigh: kept
+    with no fit's arms given; the thigh, and a hand touching the thigh, are cut."""
     rng = np.random.default_rng(4)
     root = np.array([0.0, 3.0, 1.0], np.float32)
-    forearm = np.c_[np.full(50, -0.15), np.full(50, 3.0), np.linspace(0.95, 0.75, 50)]
-    thigh = np.c_[np.full(50, -0.02), np.full(50, 3.0), np.linspace(0.95, 0.6, 50)]
-    pts = (np.r_[forearm, thigh] + rng.normal(0, 0.005, (100, 3))).astype(np.float32)
     lateral = np.array([1.0, 0.0, 0.0])
-    assert len(drop_legs(pts, root=root, lateral=lateral)) == 0
-    arm = np.array([[[-0.15, 3.0, 1.25], [-0.15, 3.0, 0.97]],
-                    [[-0.15, 3.0, 0.97], [-0.15, 3.0, 0.70]]], np.float32)
-    kept = drop_legs(pts, root=root, lateral=lateral, arms=arm)
-    assert len(kept) == 50 and np.allclose(kept[:, 0], -0.15, atol=0.03)
+    forearm = _column(-0.15, 0.95, 0.75, 50, rng)
+    thigh = _column(-0.02, 0.95, 0.6, 50, rng)
+    pts = (np.r_[forearm, thigh] + rng.normal(0, 0.003, (100, 3))).astype(np.float32)
+    kept = drop_legs(pts, root=root, lateral=lateral)
+    assert len(kept) == 50 and np.allclose(kept[:, 0], -0.15, atol=0.02)
+    touching = (np.r_[_column(-0.035, 0.95, 0.75, 50, rng), thigh]).astype(np.float32)
+    assert len(drop_legs(touching, root=root, lateral=lateral)) == 0
+    # well below the cut everything goes, apart or not
+    shin_hand = _column(-0.2, 0.5, 0.4, 20, rng).astype(np.float32)
+    assert len(drop_legs(np.r_[pts, shin_hand], root=root, lateral=lateral)) == 50
+
+
+class _Clouds:
+    """A world-frame sequence of clouds for ``PersonTake`` (its scene cut is ``_AsIs``)."""
+
+    source, fps, kind = "clouds", 10.0, "file"
+
+    def __init__(self, clouds):
+        self.clouds = clouds
+        self.frames = np.arange(len(clouds))
+
+    def source_of(self, index):
+        return f"clouds[{index}]"
+
+    def read(self, index):
+        from engine.io.sequence import Frame
+
+        return Frame(index=index, number=index, points=self.clouds[index], notes=[])
+
+
+class _AsIs:
+    """A scene whose cut keeps every point: the person is the whole cloud."""
+
+    viewpoint = np.zeros(3)
+
+    def cut(self, *, points=None, depth=None, previous=None):
+        from engine.scene.person import Cut
+
+        pts = np.asarray(points, np.float32)
+        return Cut(pts, None, len(pts), pts.mean(axis=0), len(pts))
+
+
+def test_a_wrong_arm_along_a_thigh_does_not_keep_the_thigh():
+    """The last fit put an arm down along the outside of the thigh while the real arms
+    are raised: the next frame's cut still drops the whole thigh (a kept thigh would hold
+    the wrong arm there), and keeps the raised arms."""
+    from engine import skeleton as sk
+    from engine.scene.take import PersonTake
+
+    rng = np.random.default_rng(7)
+    torso = np.c_[rng.uniform(-0.17, 0.17, 800), rng.normal(3.0, 0.01, 800),
+                  rng.uniform(1.0, 1.45, 800)]
+    arms = np.r_[np.c_[np.linspace(0.18, 0.6, 100), np.full(100, 3.0), np.linspace(1.4, 1.6, 100)],
+                 np.c_[np.linspace(-0.18, -0.6, 100), np.full(100, 3.0), np.linspace(1.4, 1.6, 100)]]
+    gx, gz = np.meshgrid(np.arange(0.015, 0.15, 0.01), np.arange(0.1, 1.0, 0.01))
+    thigh = np.c_[gx.ravel(), np.full(gx.size, 3.0), gz.ravel()]  # a 1 cm grid
+    thighs = np.r_[thigh, thigh * [-1, 1, 1]] + rng.normal(0, 0.002, (2 * len(thigh), 3))
+    cloud = np.r_[torso, arms, thighs].astype(np.float32)
+    take = PersonTake(_Clouds([cloud, cloud]), _AsIs())
+    take.read(0)
+    joints = np.tile([0.0, 3.0, 1.0], (len(sk.JOINTS), 1))
+    for name, at in {"root": (0, 3, 1.0), "clavicle": (0, 3, 1.4), "neck_top": (0, 3, 1.46),
+                     "head": (0, 3, 1.55), "l_shoulder": (0.18, 3, 1.4),
+                     "r_shoulder": (-0.18, 3, 1.4), "l_elbow": (0.16, 3, 1.15),
+                     "l_wrist": (0.14, 3, 0.9), "r_elbow": (-0.5, 3, 1.55),
+                     "r_wrist": (-0.6, 3, 1.6)}.items():
+        joints[sk.JOINTS.index(name)] = at
+    take.observe_fit(joints)
+    pts = take.read(1).points
+    assert not (pts[:, 2] < 1.0 - 1e-3).any()  # nothing of the thighs is left
+    assert (pts[:, 0] > 0.5).sum() > 20 and (pts[:, 0] < -0.5).sum() > 20

@@ -162,24 +162,28 @@ def pick_person(pts: np.ndarray, previous: np.ndarray | None = None, *,
                keep.mean(axis=0).astype(np.float64), n_fg)
 
 
-CORE = 0.10  # metres either side of the legs' axis that an arm never claims
+CORE = 0.10  # metres either side of the legs' axis that are always the legs
+LEG_VOXEL = 0.015  # metres: the grid that tells a hand beside the hips from the legs
 
 
 def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.55,
               root: np.ndarray | None = None, lateral: np.ndarray | None = None,
               above_root: float = 0.0, half_width: float = 0.28, shins: float = 0.6,
-              arms: np.ndarray | None = None, arm_radius: float = 0.07) -> np.ndarray:
+              core: float = CORE, voxel: float = LEG_VOXEL) -> np.ndarray:
     """The person's points without the hips and legs.  Below a cut height, a point goes
     when it lies within ``half_width`` of the legs' axis along the body's left-right
     direction ``lateral`` (a striding leg reaches far forward or back, a hand hanging beside
-    the hips lies farther out sideways), and every point below ``shins`` of the cut goes
-    (knees and feet: hands do not reach so low).  A point within ``arm_radius`` of one of
-    the previous fit's arm segments ``arms`` (K,2,3) stays: an arm hanging close beside the
-    hips is not a leg.  The cut is ``above_root`` over the
-    previous fit's ``root`` (3,) and the axis passes through it; without a fit the cut is
-    ``floor_z`` + ``fraction`` of the person's height (the top is the 99.5th percentile of
-    z, so one stray point does not move it), the axis through the median of the points
-    below it, and ``lateral`` the world X (a person facing the sensor)."""
+    the hips lies farther out sideways) and is joined to the legs: in the 26-connected
+    ``voxel`` components (``kernels.voxel_labels``) of the points below the cut, its
+    component holds a point within ``core`` of the axis.  A hand or forearm hanging apart
+    from the thighs is its own component and stays; one touching a thigh goes with it.
+    Every point below ``shins`` of the cut goes (knees and feet: hands do not reach so
+    low).  The cut is ``above_root`` over the previous fit's ``root`` (3,) and the axis
+    passes through it; without a fit the cut is ``floor_z`` + ``fraction`` of the person's
+    height (the top is the 99.5th percentile of z, so one stray point does not move it),
+    the axis through the median of the points below it, and ``lateral`` the world X (a
+    person facing the sensor).  The rule uses only this frame's points and the fit's root
+    and shoulders, never where the fit put the arms, so a wrong arm cannot hold a leg."""
     if not len(pts):
         return pts
     if root is not None:
@@ -193,21 +197,14 @@ def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.55,
         axis = np.median(low[:, :2], axis=0).astype(np.float32)
     side = np.array([1.0, 0.0] if lateral is None else lateral[:2], np.float32)
     side /= max(float(np.linalg.norm(side)), 1e-6)
-    near = np.abs((pts[:, :2] - axis) @ side) < half_width
+    off = np.abs((pts[:, :2] - axis) @ side)
     z = pts[:, 2]
-    legs = (z < cut) & (near | (z < floor_z + shins * (cut - floor_z)))
-    if arms is not None and legs.any():
-        # Only beside the legs: points over the legs' core stay legs even near an arm.
-        out = legs & (np.abs((pts[:, :2] - axis) @ side) > CORE)
-        legs[out] = ~near_segments(pts[out], np.asarray(arms, np.float32), arm_radius)
+    below = np.flatnonzero(z < cut)
+    legs = np.zeros(len(pts), bool)
+    if len(below):
+        lab, n = voxel_labels(pts[below], voxel)
+        joined = np.zeros(n + 1, bool)
+        joined[lab[off[below] < core]] = True
+        legs[below] = joined[lab] & (off[below] < half_width)
+        legs[below] |= z[below] < floor_z + shins * (cut - floor_z)
     return np.ascontiguousarray(pts[~legs])
-
-
-def near_segments(pts: np.ndarray, segs: np.ndarray, radius: float) -> np.ndarray:
-    """Whether each point (N,3) lies within ``radius`` of any segment of ``segs`` (K,2,3)."""
-    out = np.zeros(len(pts), bool)
-    for a, b in segs:
-        ab = b - a
-        t = np.clip((pts - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-        out |= np.linalg.norm(pts - a - t[:, None] * ab, axis=1) < radius
-    return out

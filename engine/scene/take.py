@@ -22,9 +22,6 @@ from .world import Scene
 
 ROOT = sk.JOINTS.index("root")
 L_SHOULDER, R_SHOULDER = sk.JOINTS.index("l_shoulder"), sk.JOINTS.index("r_shoulder")
-ARM_CHAINS = [[sk.JOINTS.index(f"{s}_{j}") for j in ("shoulder", "elbow", "wrist")]
-              for s in "lr"]
-HAND = 0.12  # metres past the wrist that the kept arm reaches (the hand)
 IDENTITY = np.eye(4)
 
 
@@ -43,7 +40,6 @@ class PersonTake(Frames):
         self._previous: np.ndarray | None = None  # the person's centre, world
         self._root: np.ndarray | None = None  # the last fit's root (3,), world
         self._lateral: np.ndarray | None = None  # its right-to-left shoulder direction
-        self._arms: np.ndarray | None = None  # its arm segments (K,2,3), kept by the leg cut
 
     def __repr__(self) -> str:
         return f"PersonTake({self.seq!r})"
@@ -58,16 +54,10 @@ class PersonTake(Frames):
         self._previous = j.mean(axis=0)
         self._root = j[ROOT].copy()
         self._lateral = j[L_SHOULDER] - j[R_SHOULDER]
-        segs = []
-        for sh, el, wr in ARM_CHAINS:
-            fore = j[wr] - j[el]
-            hand = j[wr] + HAND * fore / max(float(np.linalg.norm(fore)), 1e-6)
-            segs += [(j[sh], j[el]), (j[el], hand)]
-        self._arms = np.array(segs, np.float32)
 
     def lost(self) -> None:
         """The fit of the last frame was not kept: search the person afresh."""
-        self._previous, self._root, self._lateral, self._arms = None, None, None, None
+        self._previous, self._root, self._lateral = None, None, None
 
     def load(self, index: int) -> dict:
         """Frame ``index``'s raw data (its depth image, or its sensor-frame points): the
@@ -92,7 +82,7 @@ class PersonTake(Frames):
             self._previous = cut.centre
         pts = cut.points
         if self.legs == "cut":
-            pts = drop_legs(pts, root=self._root, lateral=self._lateral, arms=self._arms)
+            pts = drop_legs(pts, root=self._root, lateral=self._lateral)
         points, notes = validate_points(pts, src, number, 1.0)
         return Frame(index=index, number=number, points=points, notes=notes, kept=int(cut.kept))
 
