@@ -23,6 +23,7 @@ from engine.fitting.swarm import (
     update,
     update_bests,
 )
+from tests.support import naive
 
 B = Bounds(model.LO, model.HI)
 
@@ -75,6 +76,32 @@ def test_update_is_the_constricted_pso_step():
     want_v = p.chi * (1.0 + p.c1 * 0.5 * 2.0 + p.c2 * 0.25 * 4.0)
     np.testing.assert_allclose(s.v, want_v)
     np.testing.assert_allclose(s.x, want_v)
+
+
+@pytest.mark.parametrize("kind", ["constriction", "inertia"])
+def test_update_kernel_matches_numpy_bit_for_bit(kind):
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        s = _swarm(30, int(rng.integers(1 << 30)))
+        nbest = model.LO + rng.random(s.x.shape) * (model.HI - model.LO)
+        r1, r2 = rng.random(s.x.shape), rng.random(s.x.shape)
+        active = rng.random(sk.N_DOF) < 0.7
+        p = PSOParams(kind=kind)
+        x, v = s.x.copy(), s.v.copy()
+        k, w, c1, c2 = p.coefficients(0.3)
+        naive.pso_update(x, v, s.pbest_x, nbest, r1, r2, active, B.lo, B.hi, B.vmax, k, w,
+                         c1, c2)
+        update(s, nbest, r1, r2, active, B, p, progress=0.3)
+        np.testing.assert_array_equal(s.x, x)
+        np.testing.assert_array_equal(s.v, v)
+        assert (s.x == B.lo).any() or (s.x == B.hi).any()  # some hit a wall
+    # the global best as one (D,) row, as the tracker passes it
+    s = _swarm(5, 3)
+    x, v = s.x.copy(), s.v.copy()
+    naive.pso_update(x, v, s.pbest_x, nbest[0], r1[:5], r2[:5], active, B.lo, B.hi, B.vmax,
+                     k, w, c1, c2)
+    update(s, nbest[0], r1[:5], r2[:5], active, B, p, progress=0.3)
+    np.testing.assert_array_equal(s.x, x)
 
 
 def test_personal_bests_only_improve():

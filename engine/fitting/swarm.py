@@ -25,7 +25,9 @@ Kennedy 2002") or a plain inertia weight (K = 1, w decreasing linearly from ``w_
 to ``w_end`` over the phase).  The velocity is clamped to ``vmax_frac`` of each dof's
 range, and the limits are hard constraints: a coordinate that leaves its box is put back
 on the boundary and that velocity component is zeroed ("absorbing walls"), so every
-particle is always a legal pose.
+particle is always a legal pose.  The step is one exact numba kernel (``_step``; the
+same IEEE operations in the same order as numpy's, so the same numbers); reference:
+``tests/support/naive.py`` (``pso_update``).
 """
 
 from __future__ import annotations
@@ -33,7 +35,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from scipy.special import ndtri
+
+from .jit import EXACT
 
 TOPOLOGIES = ("global", "ring")
 
@@ -124,21 +129,44 @@ def update(
 ) -> None:
     """One velocity and position step of every particle, in place.
 
-    ``nbest`` (P, D) is each particle's neighbourhood best position (``neighbour_best``),
+    ``nbest`` (P, D) is each particle's neighbourhood best position (``neighbour_best``;
+    (D,) for the global best),
     ``r1``/``r2`` (P, D) uniform [0, 1) draws from the particles' own streams, ``active``
     (D,) bool marks the dofs this phase moves; inactive dofs keep position and zero
     velocity.
     """
     k, w, c1, c2 = params.coefficients(progress)
-    x, v = state.x, state.v
-    v *= w
-    v += c1 * r1 * (state.pbest_x - x)
-    v += c2 * r2 * (nbest - x)
-    v *= k
-    np.clip(v, -bounds.vmax, bounds.vmax, out=v)
-    v[:, ~active] = 0.0
-    x += v
-    enforce_limits(x, v, bounds.lo, bounds.hi)
+    shape = state.x.shape
+
+    def full(a):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float64), shape))
+
+    _step(state.x, state.v, state.pbest_x, full(nbest), full(r1), full(r2),
+          np.ascontiguousarray(active, np.bool_), bounds.lo, bounds.hi, bounds.vmax,
+          float(k), float(w), float(c1), float(c2))
+
+
+@njit(**EXACT)
+def _step(x, v, pbest, nbest, r1, r2, active, lo, hi, vmax, k, w, c1, c2):
+    """In place, per particle p and dof d: v = k (w v + c1 r1 (pbest - x) + c2 r2 (nbest -
+    x)) clamped to +-vmax, 0 on inactive dofs; x += v; a coordinate out of [lo, hi] is put
+    on the bound and its velocity zeroed (``enforce_limits``)."""
+    for p in range(x.shape[0]):
+        for d in range(x.shape[1]):
+            if not active[d]:
+                vd = 0.0
+            else:
+                vd = v[p, d] * w
+                vd = vd + c1 * r1[p, d] * (pbest[p, d] - x[p, d])
+                vd = vd + c2 * r2[p, d] * (nbest[p, d] - x[p, d])
+                vd = vd * k
+                vd = min(max(vd, -vmax[d]), vmax[d])
+            xd = x[p, d] + vd
+            if xd < lo[d] or xd > hi[d]:
+                xd = min(max(xd, lo[d]), hi[d])
+                vd = 0.0
+            x[p, d] = xd
+            v[p, d] = vd
 
 
 def update_bests(state: SwarmState) -> None:

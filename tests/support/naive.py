@@ -407,3 +407,18 @@ def splat(rows, cols, z, h, w):
     buf = np.where(np.isinf(buf), filled, buf)
     return np.where(np.isinf(buf), -1.0, buf).astype(np.float32)
 
+
+
+# ------------------------------------------------------------------ swarm (engine.fitting.swarm)
+def pso_update(x, v, pbest, nbest, r1, r2, active, lo, hi, vmax, k, w, c1, c2):
+    """The velocity and position step, in place, as whole-array numpy operations."""
+    v *= w
+    v += c1 * r1 * (pbest - x)
+    v += c2 * r2 * (nbest - x)
+    v *= k
+    np.clip(v, -vmax, vmax, out=v)
+    v[:, ~active] = 0.0
+    x += v
+    out = (x < lo) | (x > hi)
+    np.clip(x, lo, hi, out=x)
+    v[out] = 0.0
