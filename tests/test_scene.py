@@ -415,3 +415,17 @@ def test_a_wrong_arm_along_a_thigh_does_not_keep_the_thigh():
     pts = take.read(1).points
     assert not (pts[:, 2] < 1.0 - 1e-3).any()  # nothing of the thighs is left
     assert (pts[:, 0] > 0.5).sum() > 20 and (pts[:, 0] < -0.5).sum() > 20
+
+
+def test_the_first_cut_leaves_no_thigh_tops_below_the_root():
+    """Without a fit, a person 1.7 m tall whose thighs reach the root at 1.0 m (0.59 of
+    the height, as the report's takes): the thighs go up to the root, the trunk stays."""
+    rng = np.random.default_rng(3)
+    gx, gz = np.meshgrid(np.arange(-0.15, 0.151, 0.01), np.arange(0.1, 1.0, 0.01))
+    thighs = np.c_[gx.ravel(), np.full(gx.size, 3.0), gz.ravel()]
+    tx, tz = np.meshgrid(np.arange(-0.17, 0.171, 0.01), np.arange(1.0, 1.7, 0.01))
+    trunk = np.c_[tx.ravel(), np.full(tx.size, 3.0), tz.ravel()]
+    pts = (np.r_[thighs, trunk] + rng.normal(0, 0.002, (len(thighs) + len(trunk), 3)))
+    kept = drop_legs(pts.astype(np.float32))
+    assert not (kept[:, 2] < 0.99).any()  # nothing of the thighs is left
+    assert (kept[:, 2] > 1.05).sum() > 0.9 * (trunk[:, 2] > 1.05).sum()

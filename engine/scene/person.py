@@ -166,7 +166,7 @@ CORE = 0.10  # metres either side of the legs' axis that are always the legs
 LEG_VOXEL = 0.015  # metres: the grid that tells a hand beside the hips from the legs
 
 
-def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.55,
+def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.6,
               root: np.ndarray | None = None, lateral: np.ndarray | None = None,
               above_root: float = 0.0, half_width: float = 0.28, shins: float = 0.6,
               core: float = CORE, voxel: float = LEG_VOXEL) -> np.ndarray:
@@ -180,8 +180,10 @@ def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.55,
     Every point below ``shins`` of the cut goes (knees and feet: hands do not reach so
     low).  The cut is ``above_root`` over the previous fit's ``root`` (3,) and the axis
     passes through it; without a fit the cut is ``floor_z`` + ``fraction`` of the person's
-    height (the top is the 99.5th percentile of z, so one stray point does not move it),
-    the axis through the median of the points below it, and ``lateral`` the world X (a
+    height (the top is the 99.5th percentile of z, so one stray point does not move it):
+    at or a little above the root (the pelvis), as a few centimetres of trunk lost on the
+    first frame cost less than thigh tops left to pull the root and the arms down; the
+    axis through the median of the points below it, and ``lateral`` the world X (a
     person facing the sensor).  The rule uses only this frame's points and the fit's root
     and shoulders, never where the fit put the arms, so a wrong arm cannot hold a leg."""
     if not len(pts):
