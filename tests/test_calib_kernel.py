@@ -80,3 +80,37 @@ def test_bad_shapes_are_refused():
     with pytest.raises(ValueError, match="softmin"):
         calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
                                     lengths, radii, lo, hi, 0.0)
+
+
+def test_problem_heads_top_is_the_fitters_capsule():
+    """The joint problem's head is the fitter's capsule (``model.surface_lengths``): every
+    point of a clean cloud of the model's surface, the head's dome included, is on it, even
+    with no end rounded by the settings; and its free-space samples stop where the side
+    does."""
+    from scipy.spatial import cKDTree
+
+    from engine import skeleton as sk
+    from engine.calibration.frames import Frame
+    from engine.calibration.problem import JointProblem
+    from engine.calibration.settings import CalibrationSettings
+    from engine.fitting import cost, model
+    from tests.support.synthetic import sample_surface, test_pose
+
+    subject = model.Subject()
+    pose = test_pose(seed=3)
+    pts = sample_surface(pose, subject, 3000, seed=1)
+    fd = cost.prepare_frame(pts, np.array([[0.0, -3.0, 1.0]]), max_points=3000, seed=0)
+    sub = pts.astype(np.float64)
+    frame = Frame(0, 0, pts, fd, cKDTree(sub), sub)
+    s = CalibrationSettings(hands=False, round_lo=(), round_hi=(), softmin=1e-6)
+    prob = JointProblem([frame], s)
+    x = prob.pack(subject.lengths, subject.radii, 1.0, pose[None])
+    seg_len, seg_rad, _, _, rot, head = prob.geometry(x)
+    np.testing.assert_allclose(seg_len, model.surface_lengths(subject))
+    d, arg = prob.data_distances(rot, head, seg_len, seg_rad)
+    hd = sk.LIMBS.index("head")
+    on_head = arg[0] == hd
+    # some of the head's points lie on its dome, above where its side ends
+    along = (sub - head[0, hd]) @ rot[0, hd, :, 1]
+    assert (along[on_head] > seg_len[hd] + 0.5 * seg_rad[hd]).sum() > 10
+    assert np.abs(d).max() < 1e-4, np.abs(d).max()

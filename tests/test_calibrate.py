@@ -27,7 +27,8 @@ SUBJECT = model.Subject(lengths=TRUE_LENGTHS, radii=TRUE_RADII)
 # limbs, so every radius from the silhouette) and without the collar prior: the test poses
 # shrug and swing the collars at random, which the default prior (10 deg, meant for real
 # recordings) trades against the trunk's length (measured: trunk +12 mm at 30 deg); and
-# with the bare model's flat-ended cylinders (no rounded joints: real bodies have them).
+# with the bare model's cylinders (no rounded joints: real bodies have them; the head's
+# top domed, as the model has it).
 FAST = cal.CalibrationSettings(count=5, candidates=5, particles=50, rounds=1, points=350,
                                max_iter=25, scales=(0.9, 1.0), section=(), hands=False,
                                silhouette=sk.LIMBS, collar_sd=1000.0, round_lo=(),
@@ -50,8 +51,8 @@ def _sequence(tmp_path: Path, hide_left_arm: bool = False) -> io.Sequence:
     poses = _poses(5)
     clouds = []
     for k, p in enumerate(poses):
-        # the calibration's own surface: a flat-topped head (the fitter's cost domes it)
-        pts = sample_surface(p, SUBJECT, 1500, seed=k, viewpoint=VIEW, head_top="flat")
+        # the calibration's own surface, the fitter's: the head's top a dome
+        pts = sample_surface(p, SUBJECT, 1500, seed=k, viewpoint=VIEW)
         if hide_left_arm:
             a, b = model.segments(p, SUBJECT)
             d = np.stack([_seg_dist(pts, a[0, j], b[0, j]) - SUBJECT.radii[j]

@@ -122,9 +122,19 @@ def test_fit_without_subject_starts_at_once_and_decides(tmp_path):
     assert kinds.count("subject") == 1 and kinds.index("frame") < kinds.index("subject")
     sub = recs[kinds.index("subject")]
     c = sub["costs"]
-    # The calibrated subject and the default at each scale, the unscaled one first fitted.
-    assert sub["held_out"] >= 1 and set(c) == {"calibrated", *online.candidates(
-        online.CalibrationSettings().scales)}
+    # The calibrated subjects (one per seed) and the default at each scale, the unscaled
+    # one first fitted.
+    # Seven frames: two calibrations of six frames each may leave none held out, and then
+    # only the first competes.
+    calibrated = {online.calibrated_name(e) for e in online.SEEDS}
+    assert len(calibrated) == len(online.SEEDS) >= 2
+    defaults = set(online.candidates(online.CalibrationSettings().scales))
+    assert sub["held_out"] >= 1 and "calibrated" in c and set(c) - defaults <= calibrated
+    assert defaults <= set(c)
+    # The record's calibration is the calibrated candidate of the lowest held-out cost.
+    if sub["kept"] in calibrated:
+        assert sub["kept"] == min(calibrated, key=c.get)
+        assert sub["calibration"]["lengths"] == sub["lengths"]
     best = min(c, key=c.get)
     header = online.name_of(1.0)
     beats = best != header and c[best] < (1 - online.MARGIN) * c[header]

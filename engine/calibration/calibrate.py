@@ -216,7 +216,8 @@ def calibrate(
                  "its split is where a skeleton puts its neck-base and skull-base joints, a "
                  "convention the cloud cannot show, and the printed sds do not include it")
     if s.hands:
-        notes.append(f"hands (not in the model, fitted so the forearms do not absorb them): "
+        how = "fitted" if s.free_hands else "the fitter's, from the arm's lengths"
+        notes.append(f"hands (not in the model, {how}, so the forearms do not absorb them): "
                      f"length {1e3 * hand_len:.0f} mm, radius {1e3 * hand_rad:.0f} mm")
     return CalibrationResult(
         subject=subject, length_sd=length_sd, radius_sd=radius_sd,

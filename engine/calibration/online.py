@@ -1,12 +1,12 @@
 """The subject when no subject file is given: fit at once, calibrate beside, keep the better.
 
 * The fit starts at once with the default proportions.
-* ``decide``: ``calibrate`` on the first seconds, then the candidates (the calibrated
-  subject, the default proportions at a few global scales) tracked with the fit's own
-  settings over a validation window (the calibration stretch and a second after it); one is
-  kept instead of the default only if its mean cost over the window's frames that the
-  calibration did not use (held out) is lower by ``MARGIN``.  A pure function of its
-  inputs and seeds: returns a plain dict.
+* ``decide``: ``calibrate`` on the first seconds (once per seed of ``SEEDS``), then the
+  candidates (each calibrated subject, the default proportions at a few global scales)
+  tracked with the fit's own settings over a validation window (the calibration stretch and
+  a second after it); one is kept instead of the default only if its mean cost over the
+  window's frames that no calibration used (held out) is lower by ``MARGIN``.  A pure
+  function of its inputs and seeds: returns a plain dict.
 * ``Background``: ``decide`` in a spawned process (numba threads given), polled between
   frames; killed with its parent.
 
@@ -34,6 +34,9 @@ from .settings import CalibrationSettings
 
 MARGIN = 0.01  # the calibrated lengths must lower the held-out mean cost by 1 %
 AFTER = 1.0    # seconds of frames after the calibration stretch in the validation window
+# Calibrations from different seeds, each a candidate: one calibration's lengths depend on
+# its pose fits' luck (docs/calibration.md), and the held-out cost picks the better.
+SEEDS = (0, 1)
 
 
 def scaled(scale: float) -> model.Subject:
@@ -68,16 +71,23 @@ def name_of(scale: float) -> str:
     return "default proportions" if scale == 1.0 else f"default proportions x {scale:.2f}"
 
 
+def calibrated_name(extra: int) -> str:
+    """The candidate calibrated with seed + ``extra`` (``SEEDS``)."""
+    return "calibrated" if extra == 0 else f"calibrated (seed + {extra})"
+
+
 def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
            seed: int, settings: FitSettings, threads: int | None = None) -> dict:
-    """Calibrate, then compare the calibrated subject and the default proportions at each
-    of ``CalibrationSettings.scales`` on held-out frames.  ``opener()`` gives
+    """Calibrate (seed + each of ``SEEDS``), then compare the calibrated subjects and the
+    default proportions at each of ``CalibrationSettings.scales`` on held-out frames (those
+    no calibration used; if there are none, only the first calibration competes).  ``opener()`` gives
     ``(sequence, facts)`` afresh (``engine.scene.take``); ``frames`` is the calibration
     stretch (frame numbers, B exclusive).  The fit started with the unscaled default
     ("header"); another candidate is kept only if its held-out mean cost is lower by
     ``MARGIN``.  Returns {"kept": "header" | a candidate's name, "subject": its json,
-    "source": str, "costs": {name: mean cost}, "held_out": n, "calibration": the
-    calibration's subject json or None, "note": str, "seconds": float}."""
+    "source": str, "costs": {name: mean cost}, "held_out": n, "calibration": the subject
+    json of the calibration of the lowest held-out cost (the first if none was compared) or
+    None, "note": str, "seconds": float}."""
     from .calibrate import calibrate  # scipy: only when used
 
     if threads:
@@ -92,18 +102,29 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
     seq = opener()[0]
     subjects = candidates(cs.scales)
     used: set[int] = set()
-    try:
-        res = calibrate(seq, frames=frames, viewpoints=viewpoints, seed=seed,
-                        report=lambda line: None)
-    except EngineError as exc:
-        failed = f"calibration failed ({exc}); "
-    else:
-        failed = ""
-        out["calibration"] = res.to_json()
-        used = {int(n) for n in res.frames}
-        subjects["calibrated"] = res.subject
+    results = {}
+    failed = ""
+    for extra in SEEDS:
+        name = calibrated_name(extra)
+        try:
+            res = calibrate(opener()[0], frames=frames, viewpoints=viewpoints,
+                            seed=seed + extra, report=lambda line: None)
+        except EngineError as exc:
+            failed += f"{name}: calibration failed ({exc}); "
+        else:
+            results[name] = res
+            used |= {int(n) for n in res.frames}
+            subjects[name] = res.subject
+    if results:
+        out["calibration"] = next(iter(results.values())).to_json()
     positions = window(seq, todo, cs.seconds)
     held = {i for i in positions if int(seq.frames[i]) not in used}
+    if not held and len(results) > 1:  # a short take: only the first calibration competes
+        first = next(iter(results))
+        for name in list(results)[1:]:
+            del results[name], subjects[name]
+        used = {int(n) for n in results[first].frames}
+        held = {i for i in positions if int(seq.frames[i]) not in used}
     if not held:
         out.update(note=f"{failed}no held-out frame to compare on: {header} kept",
                    seconds=time.perf_counter() - t0)
@@ -114,9 +135,12 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
         costs[name], n = mean_cost(opener()[0], positions, subject, vs, held)
     out["costs"], out["held_out"] = costs, n
     best = min(costs, key=costs.get)
+    calibrated = [k for k in results if np.isfinite(costs[k])]
+    if calibrated:  # the calibration reported: the best calibrated one
+        out["calibration"] = results[min(calibrated, key=costs.get)].to_json()
     if best != header and costs[best] < (1.0 - MARGIN) * costs[header]:
         out.update(kept=best, subject=subjects[best].to_json(),
-                   source=res.source if best == "calibrated" else best)
+                   source=results[best].source if best in results else best)
         verdict = f"{best} kept"
     else:
         verdict = f"{header} kept"

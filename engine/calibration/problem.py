@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from .. import skeleton as sk
-from ..fitting import model
+from ..fitting import cost, model
 from .frames import Frame
 from .kernel import data_distances
 from .layout import (
@@ -74,8 +74,14 @@ class JointProblem:
         self.fixed = np.zeros(N_SHAPE + self.k * D, dtype=bool)  # variables held still
         segs = SEGMENTS[:self.n_seg]
         self.round_lo = np.array([n in s.round_lo for n in segs])
-        self.round_hi = np.array([n in s.round_hi for n in segs])
-        self.fixed[[HAND_LEN, HAND_RAD]] = not s.hands
+        # A capped limb (``skeleton.CAPPED_LIMBS``) is the fitter's capsule: its side ends
+        # at ``model.surface_lengths`` and a dome of its radius reaches the tail joint.
+        self.round_hi = np.array([n in s.round_hi or n in sk.CAPPED_LIMBS for n in segs])
+        # The fitter's hands are capsules (``cost.hand_geometry``): round at both ends.
+        fitter_hand = np.array([n not in sk.LIMBS and not s.free_hands for n in segs])
+        self.round_lo |= fitter_hand
+        self.round_hi |= fitter_hand
+        self.fixed[[HAND_LEN, HAND_RAD]] = not (s.hands and s.free_hands)
 
     # -- packing -------------------------------------------------------------------
     def pack(self, lengths: np.ndarray, radii: np.ndarray, scale: float,
@@ -87,10 +93,22 @@ class JointProblem:
         return np.concatenate([np.log(lengths), np.log(radii), [math.log(scale)],
                                np.log(hand), p.ravel()])
 
+    def hand(self, x: np.ndarray) -> tuple[float, float]:
+        """The hand segment's length and radius (m): the nuisance numbers with
+        ``free_hands``, else the fitter's hand (``cost.hand_geometry``; the mean of the two
+        sides, which the symmetry prior keeps alike)."""
+        if self.s.free_hands:
+            return float(np.exp(x[HAND_LEN])), float(np.exp(x[HAND_RAD]))
+        hl, hr = self._fitter_hands(np.exp(x[:L]), np.exp(x[L:2 * L]))
+        return float(hl.mean()), float(hr.mean())
+
     @staticmethod
-    def hand(x: np.ndarray) -> tuple[float, float]:
-        """The nuisance hand's length and radius (m)."""
-        return float(np.exp(x[HAND_LEN])), float(np.exp(x[HAND_RAD]))
+    def _fitter_hands(lengths: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(2,) hand segment lengths and radii, left then right, as the fitter has them."""
+        hl, hr = cost.hand_geometry(model.Subject(lengths=lengths, radii=radii),
+                                    cost.CostSettings(hands=True))
+        fa = list(FOREARMS)
+        return hl[fa], hr[fa]
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
         lengths = np.exp(x[:L])
@@ -122,19 +140,27 @@ class JointProblem:
 
     # -- pieces --------------------------------------------------------------------
     def geometry(self, x: np.ndarray):
-        """Segments of every frame: limbs then hands (frames, heads, lengths, radii)."""
+        """Segments of every frame: limbs then hands (frames, heads, surface lengths, radii).
+
+        A limb's segment is its capsule's as the fitter's cost has it
+        (``model.surface_lengths``: a capped limb's side stops a radius short of its tail
+        joint, and ``round_hi`` domes it)."""
         lengths, radii, scale, poses = self.unpack(x)
         subject = model.Subject(lengths=lengths, radii=radii)
         rot, head = model.bone_frames(poses, subject)  # (K,9,3,3), (K,9,3)
+        surface = model.surface_lengths(subject)
         if not self.s.hands:
-            return lengths, radii, scale, poses, rot, head
+            return surface, radii, scale, poses, rot, head
         fa = list(FOREARMS)
-        hand_len, hand_rad = self.hand(x)
+        if self.s.free_hands:
+            hand_len, hand_rad = (np.full(2, v) for v in self.hand(x))
+        else:
+            hand_len, hand_rad = self._fitter_hands(lengths, radii)
         rot = np.concatenate([rot, rot[:, fa]], axis=1)                   # (K,11,3,3)
         tips = head[:, fa] + rot[:, fa][:, :, :, 1] * lengths[fa][None, :, None]
         head = np.concatenate([head, tips], axis=1)                        # (K,11,3)
-        seg_len = np.concatenate([lengths, [hand_len, hand_len]])
-        seg_rad = np.concatenate([radii, [hand_rad, hand_rad]])
+        seg_len = np.concatenate([surface, hand_len])
+        seg_rad = np.concatenate([radii, hand_rad])
         return seg_len, seg_rad, scale, poses, rot, head
 
     def data_distances(self, rot, head, lengths, radii) -> tuple[np.ndarray, np.ndarray]:
@@ -147,7 +173,9 @@ class JointProblem:
         (~delta^2 / 2r), which leaves the length of an end limb nearly undetermined.  But
         rounded where a body is round (``round_lo``/``round_hi``): the deltoid over the
         shoulder, the elbow, the jaw and chin below the skull base; with flat ends only,
-        those surfaces were explained by stretching the neighbour.  A soft minimum over limbs
+        those surfaces were explained by stretching the neighbour.  A capped limb (the
+        head) is the fitter's capsule at its top: its side ends at the surface length and a
+        dome of its radius reaches the tail joint (``geometry``).  A soft minimum over limbs
         (temperature ``softmin`` metres): the hard minimum's kinks where the nearest limb
         changes would defeat the Gauss-Newton model.  The numba kernel is
         ``engine.calibration.kernel``; its numpy reference ``tests/support/naive.py``.
@@ -209,11 +237,13 @@ class JointProblem:
         s = self.s
         ll, lr, ls = x[:L], x[L:2 * L], x[2 * L]
         fa = list(FOREARMS)
+        # The nuisance hands' priors (zero rows when the hands are the fitter's).
+        free = float(s.hands and s.free_hands)
         r = [(ll - ls - np.log(DEF_LEN)) / s.length_sd,
              (lr - ls - np.log(DEF_RAD)) / s.radius_sd,
              [ls / s.scale_sd],
-             [(x[HAND_LEN] - math.log(HAND_RATIO) - ll[fa].mean()) / s.hand_sd,
-              (x[HAND_RAD] - ls - math.log(HAND_RADIUS)) / s.radius_sd]]
+             [free * (x[HAND_LEN] - math.log(HAND_RATIO) - ll[fa].mean()) / s.hand_sd,
+              free * (x[HAND_RAD] - ls - math.log(HAND_RADIUS)) / s.radius_sd]]
         # The column root -> head top (sitting height less the seat) is anthropometrically
         # tight where its split into trunk, neck and head is a rig's convention: a narrow
         # prior on the sum keeps a column that reached for a hand raised above the head

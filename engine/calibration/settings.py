@@ -30,7 +30,10 @@ class CalibrationSettings:
     noise: float = 0.01         # residual unit (metres)
     robust: float = 0.015       # Cauchy scale of the distance residuals (metres)
     softmin: float = 0.002      # temperature of the soft minimum over limbs (metres)
-    hands: bool = True          # fit nuisance hands (False: clouds of the bare model)
+    hands: bool = True          # hands in the data term (False: clouds of the bare model)
+    # The hands' length and radius fitted as two nuisance numbers; False: the fitter's
+    # hands (``engine.fitting.cost.hand_geometry``, from the arm's lengths).
+    free_hands: bool = False
     n_eff: float = 60.0         # independent points a frame is worth
     model_weight: float = 1.0   # weight of model->data against data->model
     occlusion_margin: float = 0.03  # a sample this far behind the data is occluded (m)
