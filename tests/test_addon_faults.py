@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 WAVE = ROOT / "sample_scenes" / "wave"
 DRIVER = ROOT / "tests" / "blender" / "blender_faults_driver.py"
 MPIEXEC = Path(sys.executable).with_name("mpiexec")
+LONG = 3000  # frames of the take Blender leaves a fit running on (hundreds of frames/s)
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def clouds(tmp_path_factory) -> dict[str, Path]:
     seq = eio.open_sequence(WAVE / "cloud.npz")
     frames = [seq.read(i).points for i in range(len(seq))]
     long = tmp_path_factory.mktemp("clouds") / "long take.npz"
-    eio.save_npz(long, (frames[k % len(frames)] for k in range(600)), fps=30.0,
+    eio.save_npz(long, (frames[k % len(frames)] for k in range(LONG)), fps=30.0,
                  viewpoints=seq.viewpoints)
     return {"cloud": WAVE / "cloud.npz", "long": long, "subject": WAVE / "subject.json"}
 
@@ -153,7 +154,7 @@ def test_blender_quitting_during_a_fit_leaves_no_engine(faults):
     print(f"engine gone {faults['quit_waited']:.2f} s after Blender quit")
     recs = faults["quit_records"]
     frames = [r for r in recs if r["type"] == "frame"]
-    assert 1 <= len(frames) < 600  # stopped, not finished
+    assert 1 <= len(frames) < LONG  # stopped, not finished
     assert recs[-1]["type"] == "error" and "has gone" in recs[-1]["message"]
 
 

@@ -32,6 +32,7 @@ MPIEXEC = Path(sys.executable).with_name("mpiexec")
 FAST = ["--particles", "10", "--max-iter", "4", "--starts", "1", "--local-search", "0",
         "--threads", "1", "--quiet", "--subject", str(WAVE.with_name("subject.json"))]
 TIMEOUT = 60  # no case may hang: each run is bounded
+LONG = 3000  # frames of the take the fit is stopped in
 
 
 def _env(**extra: str) -> dict[str, str]:
@@ -43,13 +44,14 @@ def _env(**extra: str) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def long_seq(tmp_path_factory) -> Path:
-    """300 frames: the wave sample's 60 played five times (long enough to be killed in)."""
+    """LONG frames: the wave sample's 60 played over and over (long enough to be killed in:
+    the fit runs at hundreds of frames/s with these settings)."""
     if not WAVE.exists():
         pytest.skip(f"{WAVE} missing (make samples)")
     seq = eio.open_sequence(WAVE)
     clouds = [seq.read(i).points for i in range(len(seq))]
     path = tmp_path_factory.mktemp("faults") / "long take.npz"
-    eio.save_npz(path, (clouds[k % len(clouds)] for k in range(300)), fps=30.0,
+    eio.save_npz(path, (clouds[k % len(clouds)] for k in range(LONG)), fps=30.0,
                  viewpoints=seq.viewpoints)
     return path
 
@@ -112,7 +114,7 @@ def test_engine_killed_mid_sequence_leaves_valid_jsonl(long_seq, tmp_path):
     assert proc.returncode == -signal.SIGKILL
     recs = _records(out)
     frames = _assert_partial(recs)
-    assert 3 <= len(frames) < 300
+    assert 3 <= len(frames) < LONG
     header, loaded = wire.load(str(out))  # the add-on's and scripts' reader agree
     assert header is not None and [r["frame"] for r in loaded] == frames
 
@@ -187,7 +189,7 @@ def test_a_write_failing_mid_run_keeps_the_frames_before_it(long_seq, tmp_path):
     line = _one_line(r.stderr)
     assert line == f"error: {out}: cannot write: File too large", line
     frames = _assert_partial(_records(out))
-    assert 1 <= len(frames) < 300
+    assert 1 <= len(frames) < LONG
     assert out.stat().st_size == 12_000  # filled to the limit: the last line is torn
 
 
@@ -246,10 +248,18 @@ def test_the_error_record_after_a_full_disk_is_not_a_second_failure(monkeypatch,
 
 
 # ---------------------------------------------------------------------------- parent gone
-def test_parent_watch_stops_the_engine_when_its_stdin_closes(long_seq, tmp_path):
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("sigint", ["handled", "ignored"])
+def test_parent_watch_stops_the_engine_when_its_stdin_closes(long_seq, tmp_path, sigint):
+    """Also when the launcher left SIGINT ignored, as a shell does for a job it starts in
+    the background."""
     out = tmp_path / "orphan.jsonl"
     proc = subprocess.Popen(_engine(long_seq, out, "--parent-watch"), cwd=ROOT, env=_env(),
-                            stdin=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdin=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_ignore_sigint if sigint == "ignored" else None)
     try:
         _wait_for_frames(proc, out, 2)
         proc.stdin.close()  # what the kernel does when the parent dies
@@ -266,7 +276,7 @@ def test_parent_watch_stops_the_engine_when_its_stdin_closes(long_seq, tmp_path)
     recs = _records(out)
     _assert_partial(recs)
     assert recs[-1]["type"] == "error"
-    assert len([r for r in recs if r["type"] == "frame"]) < 300
+    assert len([r for r in recs if r["type"] == "frame"]) < LONG
 
 
 @needs_mpi

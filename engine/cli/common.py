@@ -11,6 +11,7 @@ import _thread
 import argparse
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -102,7 +103,13 @@ def watch_parent() -> None:
     """``--parent-watch``: whoever started us holds our stdin open (a pipe it never writes
     to); end of file means it has gone -- Blender quit or was killed -- so stop the way
     Ctrl-C does (one line, an error record, every MPI rank ends) instead of running on as
-    an orphan.  Under mpiexec only rank 0 has the launcher's stdin."""
+    an orphan.  Under mpiexec only rank 0 has the launcher's stdin.  The stop goes through
+    SIGINT's handler, so one is installed when the launcher left SIGINT ignored (a job
+    started in the background by a non-interactive shell inherits it ignored, and
+    ``_thread.interrupt_main`` then does nothing)."""
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, signal.SIG_DFL):
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def watch() -> None:
         try:
