@@ -114,24 +114,16 @@ def _nn_distances(pts, out):
         s[m, 2] = pts[order[m], o2]
     for m in range(n):
         best = np.inf
-        j = m + 1
-        while j < n:
-            dx = s[j, 0] - s[m, 0]
-            if dx * dx >= best:
-                break
-            dy = s[j, 1] - s[m, 1]
-            dz = s[j, 2] - s[m, 2]
-            best = min(best, dx * dx + dy * dy + dz * dz)
-            j += 1
-        j = m - 1
-        while j >= 0:
-            dx = s[m, 0] - s[j, 0]
-            if dx * dx >= best:
-                break
-            dy = s[j, 1] - s[m, 1]
-            dz = s[j, 2] - s[m, 2]
-            best = min(best, dx * dx + dy * dy + dz * dz)
-            j -= 1
+        for step in (1, -1):
+            j = m + step
+            while 0 <= j < n:
+                dx = s[j, 0] - s[m, 0]
+                if dx * dx >= best:
+                    break
+                dy = s[j, 1] - s[m, 1]
+                dz = s[j, 2] - s[m, 2]
+                best = min(best, dx * dx + dy * dy + dz * dz)
+                j += step
         out[order[m]] = np.sqrt(best)
 
 
