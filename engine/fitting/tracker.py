@@ -138,8 +138,8 @@ class Tracker:
         self.trace: list | None = None
         self.on_phase_end = on_phase_end
         self._fd = None
-        self._problems: dict = {}  # cost settings -> residuals.Problem, this frame's
-        self._made: dict = {}  # cost settings -> the last frame's Problem (rebound per frame)
+        # cost settings -> residuals.Problem, rebound to each new frame (Problem.on)
+        self._problems: dict = {}
         # The engine's own cost: its kernels are called with arguments built once per frame
         # (the same numbers as cost.evaluate, without its per-call checks).
         self._fast = self.cost.__name__ == "engine.fitting.cost" if isinstance(
@@ -171,7 +171,6 @@ class Tracker:
         if n_points < self.s.min_points:
             self.skip()
             return FrameSkip(f"{n_points} point(s); need at least {self.s.min_points}")
-        self._problems = {}
         self._fd = self.cost.prepare_frame(points, self.viewpoints,
                                            max_points=self.s.max_points,
                                            seed=self.s.seed + index)
@@ -235,12 +234,12 @@ class Tracker:
 
     def _problem(self, cs: object) -> Problem:
         """This frame's kernel arguments for cost settings ``cs`` (the engine's cost)."""
-        if cs not in self._problems:
-            made = self._made.get(cs)
-            self._problems[cs] = Problem(self.subject, self._fd, cs) if made is None \
-                else made.on(self._fd)
-            self._made[cs] = self._problems[cs]
-        return self._problems[cs]
+        prob = self._problems.get(cs)
+        if prob is None:
+            prob = self._problems[cs] = Problem(self.subject, self._fd, cs)
+        elif prob.frame is not self._fd:
+            prob = self._problems[cs] = prob.on(self._fd)
+        return prob
 
     def _phase_cost(self, phase: Phase, bootstrap: bool) -> object:
         """Cost settings for a phase: from scratch, limbs still at their canonical pose
@@ -334,8 +333,9 @@ class Tracker:
         self.evaluations += res.evaluations
         limb = self._limb_cost(res.x)
         g = self.s.track_gate
-        floor = self.s.lost_floor * float(np.median(self.cost_hist))
-        ok = res.f <= g * float(np.median(self.cost_hist)) and bool(
+        med = float(np.median(self.cost_hist))
+        floor = self.s.lost_floor * med
+        ok = res.f <= g * med and bool(
             (limb <= g * np.median(np.array(self.limb_hist), axis=0) + floor).all())
         if not ok:
             return None, None, None, None
