@@ -141,9 +141,8 @@ def segments(params: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def forward_kinematics(params: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Numba twin of ``model.forward_kinematics``: joint positions (P,10,3) float64."""
-    rot, head = bone_frames(params, lengths)
-    joints = np.empty((rot.shape[0], model.N_JOINT, 3))
+    head, tail = segments(params, lengths)
+    joints = np.empty((head.shape[0], model.N_JOINT, 3))
     joints[:, model.HEAD_JOINT] = head
-    joints[:, model.TAIL_JOINT] = head + rot[:, :, :, 1] * np.asarray(
-        lengths, dtype=np.float64)[None, :, None]
+    joints[:, model.TAIL_JOINT] = tail
     return joints

@@ -5,9 +5,10 @@ pose ``x`` (24,) over the ``active`` dofs, within the bounds [lo, hi]; it never 
 Per iteration: the points' residuals of ``engine.fitting.residuals`` (truncated distances
 to their nearest limb) and their forward-difference Jacobian over the active dofs, the min
 over limbs taken at every step (a step re-scores only the limbs it moves; 1 + K poses in one
-parallel kernel call); least squares on them (``WEIGHTING``); a few damped Gauss-Newton steps (Marquardt scaling), clipped into the bounds and scored
-by the real cost (``engine.fitting.cost.evaluate``, one batched call); the best is kept only
-if it lowers the cost.  Deterministic (no randomness), so every MPI rank refining the same
+parallel kernel call); least squares on them (``WEIGHTING``); a few damped Gauss-Newton
+steps (Marquardt scaling), clipped into the bounds and scored by the real cost
+(``engine.fitting.cost.evaluate``, one batched call); the best is kept only if it lowers the
+cost.  Deterministic (no randomness), so every MPI rank refining the same
 pose gets the same result.  ``method="scipy"`` runs ``scipy.optimize.least_squares``
 (trf, bounds, soft_l1 loss) on the same residuals instead, for comparison.
 """
