@@ -237,6 +237,32 @@ def test_the_writer_turns_enospc_after_k_lines_into_one_error(tmp_path):
     assert _records(path) == recs[:3]
 
 
+def test_an_interrupt_inside_a_kernel_is_still_an_interrupt(capsys):
+    """A KeyboardInterrupt raised as a compiled kernel returns comes back as a SystemError
+    caused by it: still the interrupt's line and status, not an internal error."""
+    def body():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("CPUDispatcher(<_depth_image>) returned a result with an "
+                              "exception set") from exc
+
+    assert common.run(body) == 130
+    assert capsys.readouterr().err.strip() == "interrupted"
+    common.PARENT_GONE.set()
+    try:
+        assert common.run(body) == 130
+        assert "has gone" in capsys.readouterr().err
+    finally:
+        common.PARENT_GONE.clear()
+
+    def broken():
+        raise SystemError("something else")
+
+    assert common.run(broken) == 1
+    assert capsys.readouterr().err.strip() == "internal error: SystemError: something else"
+
+
 def test_the_error_record_after_a_full_disk_is_not_a_second_failure(monkeypatch, capsys):
     """``_fail`` tries to append an error record to the full output: it must not raise."""
     fake = FullDisk(k=0)

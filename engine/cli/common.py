@@ -218,6 +218,10 @@ def run(body: Callable[[], int],
     except MemoryError:
         return report("error: out of memory", 1)
     except Exception as exc:  # never a traceback; HPSO_DEBUG=1 shows one
+        if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
+            # the interrupt landed as a compiled kernel returned, which turns it into
+            # "SystemError: ... returned a result with an exception set"
+            return report(PARENT_GONE_MESSAGE if PARENT_GONE.is_set() else "interrupted", 130)
         if os.environ.get("HPSO_DEBUG"):
             raise
         return report(f"internal error: {type(exc).__name__}: {exc}", 1)
