@@ -444,3 +444,14 @@ def test_idle_limbs_weighted_out_sharpen_the_trunk(scene):
     base = cost.evaluate_limbs(trunk, S, frame, cost.CostSettings(model_weight=0.0))
     np.testing.assert_allclose(limbs[0, 3:], base[0, 3:])  # idle limbs: data share only
     assert full[0] > only[0]
+
+
+def test_thinned_frame_keeps_every_kth_point_and_the_depth_buffers():
+    rng = np.random.default_rng(0)
+    fd = cost.prepare_frame(rng.normal(size=(1000, 3)).astype(np.float32))
+    assert fd.thinned(0) is fd and fd.thinned(1000) is fd
+    th = fd.thinned(300)  # every 4th point: 250
+    assert th.n == 250
+    np.testing.assert_array_equal(th.points, fd.points[::4])
+    assert th.px.flags.c_contiguous and th.depth is fd.depth and th.cams is fd.cams
+    assert fd.n == 1000  # the frame itself is unchanged

@@ -169,3 +169,74 @@ def test_track_flat_bootstraps_hierarchically_then_moves_all_dofs_at_once():
     nxt = tr.fit(_cloud(1), 1)
     assert {p["phase"] for p in boot.phases if "start" in p} == {1, 2, 3, 4, 5}
     assert nxt.mode == "track" and [p["phase"] for p in nxt.phases] == [0]
+
+
+def test_the_numbers_do_not_depend_on_the_thread_count():
+    """Small swarms run on one thread (jit.threads_for), large ones on all: either way
+    every parallel loop runs over independent poses, so the fit is the same."""
+    import numba
+
+    from engine.fitting import jit
+
+    def run(particles, threads):
+        before = numba.get_num_threads()
+        numba.set_num_threads(threads)
+        try:
+            tr = Tracker(S, FitSettings(particles=particles, starts=1, seed=7),
+                         viewpoints=VIEW[None])
+            return [tr.fit(_cloud(k, 0.004), k).params for k in range(3)]
+        finally:
+            numba.set_num_threads(before)
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+    for particles in (20, jit.SERIAL_BELOW):
+        one, two = run(particles, 1), run(particles, 2)
+        for a, b in zip(one, two):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_threads_for_runs_small_batches_on_one_thread():
+    import numba
+
+    from engine.fitting import jit
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+    before = numba.get_num_threads()
+    numba.set_num_threads(2)
+    try:
+        with jit.threads_for(jit.SERIAL_BELOW - 1):
+            assert numba.get_num_threads() == 1
+        assert numba.get_num_threads() == 2
+        with jit.threads_for(jit.SERIAL_BELOW):
+            assert numba.get_num_threads() == 2
+        with pytest.raises(RuntimeError), jit.threads_for(1):
+            raise RuntimeError("restored on the way out")
+        assert numba.get_num_threads() == 2
+    finally:
+        numba.set_num_threads(before)
+
+
+def test_the_tracked_swarm_scores_thinned_points_and_the_frame_all():
+    """Every tracked-frame swarm evaluation sees at most swarm_points points; the frame's
+    reported cost is that of all its points."""
+    seen = []
+
+    class Counting(CheckingCost):
+        def evaluate(self, params, subject, frame, settings):
+            seen.append(frame.n)
+            return super().evaluate(params, subject, frame, settings)
+
+    tr = Tracker(S, FitSettings(particles=20, starts=1, seed=3, swarm_points=200),
+                 cost=Counting(), viewpoints=VIEW[None])
+    tr.fit(_cloud(0, n=800), 0)
+    assert set(seen) == {800}  # the bootstrap: all points
+    seen.clear()
+    fit = tr.fit(_cloud(1, n=800), 1)
+    assert fit.mode == "track" and _err_mm(fit, POSES[1]) < 25.0
+    assert set(seen) == {200, 800}
+    full = cost.evaluate(fit.params, S, cost.prepare_frame(_cloud(1, n=800), VIEW[None]))[0]
+    assert fit.cost == pytest.approx(full, rel=1e-12)
+    with pytest.raises(ValueError, match="swarm_points"):
+        FitSettings(swarm_points=-1)

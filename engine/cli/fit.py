@@ -141,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tau", type=float, help="cost truncation (metres)")
     p.add_argument("--max-points", type=int, default=FitSettings.max_points,
                    help="points used per frame (random subset above this)")
+    p.add_argument("--swarm-points", type=int, default=FitSettings.swarm_points,
+                   help="points the swarm of a tracked frame scores (every k-th; its "
+                   "refinement uses all); 0: all")
     p.add_argument("--chunks", type=int, default=1, metavar="K",
                    help="fit K stretches of the sequence in parallel (default 1)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
@@ -198,7 +201,7 @@ def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
             track_hierarchical=args.track_hierarchical, topology=args.topology,
             pso=args.pso, max_iter=args.max_iter, starts=args.starts,
             local_search=args.local_search, max_points=args.max_points,
-            refine=0 if args.no_refine else args.refine, track_gate=args.track_gate,
+            swarm_points=args.swarm_points, refine=0 if args.no_refine else args.refine, track_gate=args.track_gate,
             model_weight=args.model_weight, tau=args.tau,
             viewpoint=parse_viewpoint(args.viewpoint, PROG))
     except OptionError as exc:

@@ -13,6 +13,7 @@ Sensors are ``viewpoints`` (C,3) when given, else one virtual sensor
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,6 +62,18 @@ class FrameData:
     def points(self) -> np.ndarray:
         """(N,3) float32 copy of the prepared cloud."""
         return np.stack([self.px, self.py, self.pz], axis=1)
+
+    def thinned(self, max_points: int) -> FrameData:
+        """The same frame with at most ``max_points`` of its points: every k-th point in
+        input order (k the smallest that fits), the depth buffers unchanged.  Returns
+        ``self`` when it already fits; ``max_points`` 0 means all points."""
+        n = self.n
+        if max_points <= 0 or n <= max_points:
+            return self
+        k = -(-n // max_points)
+        return dataclasses.replace(self, px=np.ascontiguousarray(self.px[::k]),
+                                   py=np.ascontiguousarray(self.py[::k]),
+                                   pz=np.ascontiguousarray(self.pz[::k]))
 
 
 def _check_points(points: object, name: str = "points") -> np.ndarray:

@@ -63,6 +63,10 @@ class FitSettings:
     phase_weights: bool = True  # bootstrap phases weigh only fitted limbs' model->data term
     min_points: int = 30
     max_points: int = 1500
+    # The swarm of a tracked frame scores at most this many of the frame's points (every
+    # k-th, FrameData.thinned); its refinement, the lost-limb checks and the frame's cost
+    # use them all.  0: all points.
+    swarm_points: int = 250
     lost_factor: float = 3.0
     lost_floor: float = 0.1
     lost_window: int = 10
@@ -84,6 +88,8 @@ class FitSettings:
             raise ValueError(f"track_gate must be 0 (off) or >= 1; got {self.track_gate!r}")
         if self.gate_refine < 1:
             raise ValueError("gate_refine must be >= 1")
+        if self.swarm_points < 0:
+            raise ValueError("swarm_points must be >= 0 (0: all points)")
         if self.refine < 0 or self.refine_bootstrap < 0:
             raise ValueError("refine iterations must be >= 0")
         if self.refine_method not in ("lm", "scipy"):
@@ -133,6 +139,7 @@ def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
                  max_iter: int | None = None, starts: int = FitSettings.starts,
                  local_search: int = FitSettings.local_search,
                  max_points: int = FitSettings.max_points,
+                 swarm_points: int = FitSettings.swarm_points,
                  refine: int | None = None,
                  track_gate: float | None = None,
                  model_weight: float | None = None, tau: float | None = None,
@@ -145,6 +152,7 @@ def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
     _at_least("--particles", particles, 2)
     _at_least("--starts", starts, 1)
     _at_least("--max-points", max_points, 10)
+    _at_least("--swarm-points", swarm_points, 0)
     _at_least("--local-search", local_search, 0)
     _at_least("--max-iter", max_iter, 2)
     _at_least("--refine", refine, 0)
@@ -175,7 +183,8 @@ def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
         base, particles=particles, seed=seed, topology=topology, flat=flat,
         track_flat=not track_hierarchical, pso=PSOParams(kind=pso),
         bootstrap_stop=boot, track_stop=track, track_flat_stop=track_flat, starts=starts,
-        local_search=local_search, max_points=max_points, viewpoint=viewpoint,
+        local_search=local_search, max_points=max_points, swarm_points=int(swarm_points),
+        viewpoint=viewpoint,
         track_gate=base.track_gate if track_gate is None else float(track_gate),
     ), cost_kw
 

@@ -42,6 +42,7 @@ from .. import skeleton as sk
 from . import fk_kernel, model
 from .comm import SerialComm, split
 from .hierarchy import Phase, PhaseMonitor, StopRule, phases
+from .jit import threads_for
 from .refine import refine
 from .residuals import Problem
 from .settings import FitSettings, FrameFit, FrameSkip
@@ -137,8 +138,8 @@ class Tracker:
         # convergence plots (bench/bench_fit.py); None in normal runs.
         self.trace: list | None = None
         self.on_phase_end = on_phase_end
-        self._fd = None
-        # cost settings -> residuals.Problem, rebound to each new frame (Problem.on)
+        self._fd = self._fd_thin = None
+        # (cost settings, thinned) -> residuals.Problem, rebound to each new frame (Problem.on)
         self._problems: dict = {}
         # The engine's own cost: its kernels are called with arguments built once per frame
         # (the same numbers as cost.evaluate, without its per-call checks).
@@ -167,6 +168,10 @@ class Tracker:
     def fit(self, points: np.ndarray, index: int) -> FrameFit | FrameSkip:
         """Fit one frame's points (N,3) float32; ``index`` keys the random streams."""
         t0 = time.perf_counter()
+        with threads_for(self.stop - self.start):
+            return self._fit(points, index, t0)
+
+    def _fit(self, points: np.ndarray, index: int, t0: float) -> FrameFit | FrameSkip:
         n_points = int(points.shape[0])
         if n_points < self.s.min_points:
             self.skip()
@@ -174,6 +179,8 @@ class Tracker:
         self._fd = self.cost.prepare_frame(points, self.viewpoints,
                                            max_points=self.s.max_points,
                                            seed=self.s.seed + index)
+        thin = getattr(self._fd, "thinned", None)
+        self._fd_thin = thin(self.s.swarm_points) if thin is not None else self._fd
         self._index = index
         bounds = self._bounds()
         if self.last is None:
@@ -223,22 +230,27 @@ class Tracker:
         hi[:3] = np.minimum(hi[:3], np.asarray(self._fd.hi, np.float64) + m)
         return Bounds(lo, hi, vmax_frac=self.s.pso.vmax_frac)
 
-    def _eval(self, x: np.ndarray, cs: object = None) -> np.ndarray:
+    def _eval(self, x: np.ndarray, cs: object = None, thin: bool = False) -> np.ndarray:
+        """Costs of poses ``x`` (P, 24) on this frame, or on its thinned points (the
+        tracked swarm's, ``FitSettings.swarm_points``) when ``thin``."""
         if x.shape[0] == 0:
             return np.empty(0)
         self.evaluations += x.shape[0]
         cs = self.cost_settings if cs is None else cs
         if self._fast:
-            return self._problem(cs).evaluate(x)
-        return np.asarray(self.cost.evaluate(x, self.subject, self._fd, cs), dtype=np.float64)
+            return self._problem(cs, thin).evaluate(x)
+        fd = self._fd_thin if thin else self._fd
+        return np.asarray(self.cost.evaluate(x, self.subject, fd, cs), dtype=np.float64)
 
-    def _problem(self, cs: object) -> Problem:
-        """This frame's kernel arguments for cost settings ``cs`` (the engine's cost)."""
-        prob = self._problems.get(cs)
+    def _problem(self, cs: object, thin: bool = False) -> Problem:
+        """This frame's kernel arguments for cost settings ``cs`` (the engine's cost), on
+        all its points or on the thinned ones."""
+        fd = self._fd_thin if thin else self._fd
+        prob = self._problems.get((cs, thin))
         if prob is None:
-            prob = self._problems[cs] = Problem(self.subject, self._fd, cs)
-        elif prob.frame is not self._fd:
-            prob = self._problems[cs] = prob.on(self._fd)
+            prob = self._problems[(cs, thin)] = Problem(self.subject, fd, cs)
+        elif prob.frame is not fd:
+            prob = self._problems[(cs, thin)] = prob.on(fd)
         return prob
 
     def _phase_cost(self, phase: Phase, bootstrap: bool) -> object:
@@ -382,13 +394,14 @@ class Tracker:
                                      first=(k == 0))
             st = SwarmState.create(x, self.pid)
             cs = self._phase_cost(phase, bootstrap)
-            st.f = self._eval(st.x, cs)
+            thin = not bootstrap and self._fd_thin is not self._fd
+            st.f = self._eval(st.x, cs, thin)
             st.pbest_f = st.f.copy()
             if k == 0 and not bootstrap and self.state is not None \
                     and self.state.pbest_x.shape == st.x.shape:
                 # Last frame's personal bests, re-evaluated on this frame, where better.
                 old = np.clip(self.state.pbest_x, bounds.lo, bounds.hi)
-                old_f = self._eval(old)
+                old_f = self._eval(old, cs, thin)
                 keep = old_f < st.pbest_f
                 st.pbest_x[keep] = old[keep]
                 st.pbest_f[keep] = old_f[keep]
@@ -404,7 +417,7 @@ class Tracker:
                 r1, r2 = self.streams.pso()
                 update(st, nbest, r1, r2, phase.active, bounds, self.s.pso,
                        progress=mon.iterations / rule.cap)
-                st.f = self._eval(st.x, cs)
+                st.f = self._eval(st.x, cs, thin)
                 update_bests(st)
                 best_f, best_x = self._gbest(st)
                 self.swarm_iterations += 1
@@ -414,6 +427,8 @@ class Tracker:
                     break
             if self.on_phase_end is not None:
                 self.on_phase_end(phase.number, list(mon.history))
+            if thin:  # the frame's cost from here on: on all its points
+                best_f = float(self._eval(best_x[None], cs)[0])
             entry = {"phase": phase.number, "iterations": mon.iterations,
                      "cost": float(best_f)}
             n_ref = self.s.refine_bootstrap if bootstrap else self.s.refine
