@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 from engine import skeleton as sk
 from engine.fitting import comm as comm_mod
 from engine.fitting import hierarchy, model
+from engine.fitting.streams import ParticleStreams
 from engine.fitting.swarm import (
     Bounds,
-    ParticleStreams,
     PSOParams,
     SwarmState,
     enforce_limits,
@@ -149,6 +149,32 @@ def test_streams_depend_only_on_seed_frame_attempt_and_global_index():
     assert not np.array_equal(u, other.uniform())
     z = whole.normal()
     assert np.all(np.isfinite(z)) and abs(z.mean()) < 0.5
+
+
+@pytest.mark.parametrize("seed,frame,attempt", [(0, 0, 0), (7, 9, 2), (2**63 + 5, 10**6, 63)])
+def test_stream_kernel_matches_the_reference(seed, frame, attempt):
+    pid = np.array([0, 3, 4, 19, 1000])
+    s = ParticleStreams(seed, pid, dim=24)
+    s.start(frame, attempt)
+    u = np.stack([s.uniform() for _ in range(3)], axis=1)
+    r = np.stack([np.stack(s.pso(), axis=1) for _ in range(2)], axis=1).reshape(5, 4, 24)
+    np.testing.assert_array_equal(u, naive.stream_rows(seed, pid, frame, attempt, 0, 0, 3, 24))
+    np.testing.assert_array_equal(r, naive.stream_rows(seed, pid, frame, attempt, 1, 0, 4, 24))
+
+
+def test_stream_values_look_uniform():
+    s = ParticleStreams(3, np.arange(50))
+    s.start(5, 1)
+    u = np.concatenate([np.concatenate(s.pso()) for _ in range(40)]).ravel()  # 96,000
+    assert u.min() >= 0.0 and u.max() < 1.0
+    hist = np.histogram(u, bins=20, range=(0, 1))[0]
+    expected = u.size / 20
+    chi2 = float(((hist - expected) ** 2 / expected).sum())
+    assert chi2 < 45.0  # 19 dof: p ~ 0.001
+    # neighbouring dofs, rows and particles are uncorrelated
+    a = u.reshape(-1, 24)
+    for x, y in ((a[:, :-1], a[:, 1:]), (a[:-1], a[1:])):
+        assert abs(np.corrcoef(x.ravel(), y.ravel())[0, 1]) < 0.02
 
 
 def test_phases_are_supersets_and_flat_is_everything():

@@ -36,7 +36,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
-from scipy.special import ndtri
 
 from .jit import EXACT
 
@@ -201,76 +200,3 @@ def ring_best(
 def local_best(pbest_f: np.ndarray) -> int:
     """Index of this process's best personal best (first on ties)."""
     return int(np.argmin(pbest_f))
-
-
-class ParticleStreams:
-    """One numpy Generator per particle, keyed to the particle's GLOBAL index.
-
-    Particle ``pid``'s generator is PCG64 seeded with ``SeedSequence([seed, pid])``; the
-    draws for frame ``frame``, attempt ``attempt`` come from its own non-overlapping
-    sub-stream, the base state advanced by ``(frame * 64 + attempt) * 2**64`` steps
-    (PCG64's ``advance``, the documented way to jump).  So a particle's numbers depend only
-    on (seed, frame, attempt, pid): not on its rank, its position in a local array, or
-    what ran before (``--frames`` resumes and ``--chunks`` reproduce the same numbers, and
-    one seed gives the same swarm on any number of MPI ranks).  The generators are built
-    once per run; per frame each particle draws one block up front, so the hot loop makes
-    no per-particle Python calls.
-    """
-
-    MAX_ATTEMPTS = 64
-
-    def __init__(self, seed: int, pid: np.ndarray, dim: int = 24, block: int = 32):
-        self.pid = np.asarray(pid, dtype=np.int64)
-        self.gens = [
-            np.random.Generator(np.random.PCG64(np.random.SeedSequence(
-                [int(seed) & 0xFFFFFFFFFFFFFFFF, int(p)])))
-            for p in self.pid
-        ]
-        self._base = [g.bit_generator.state for g in self.gens]
-        self.dim = dim
-        self.block = block
-        self.start(0, 0)
-
-    def start(self, frame: int, attempt: int = 0, init_rows: int = 12) -> None:
-        """Position every stream at (frame, attempt) and draw that frame's first blocks."""
-        if not 0 <= attempt < self.MAX_ATTEMPTS or frame < 0:
-            raise ValueError("stream key: frame >= 0 and 0 <= attempt < 64")
-        jump = (int(frame) * self.MAX_ATTEMPTS + int(attempt)) << 64
-        for g, base in zip(self.gens, self._base):
-            g.bit_generator.state = base
-            g.bit_generator.advance(jump)
-        # One draw per particle for the phase initialisations and the first PSO block.
-        buf = self._draw(init_rows + 2 * self.block)
-        self._init = buf[:, :init_rows]
-        self._ti = 0
-        self._pso = buf[:, init_rows:].reshape(len(self.gens), self.block, 2, self.dim)
-        self._tp = 0
-
-    def _draw(self, rows: int) -> np.ndarray:
-        buf = np.empty((len(self.gens), rows, self.dim))
-        for g, row in zip(self.gens, buf):
-            g.random(out=row)
-        return buf
-
-    def uniform(self) -> np.ndarray:
-        """The next (P, D) uniform [0, 1) row, one from each particle's stream."""
-        if self._ti >= self._init.shape[1]:
-            self._init = self._draw(self._init.shape[1] or 1)
-            self._ti = 0
-        row = self._init[:, self._ti]
-        self._ti += 1
-        return row
-
-    def normal(self) -> np.ndarray:
-        """The next (P, D) standard-normal row (inverse CDF of a uniform row)."""
-        return ndtri(np.clip(self.uniform(), 1e-12, 1.0 - 1e-12))
-
-    def pso(self) -> tuple[np.ndarray, np.ndarray]:
-        """The next iteration's (r1, r2), each (P, D)."""
-        if self._tp >= self.block:
-            self._pso = self._draw(2 * self.block).reshape(
-                len(self.gens), self.block, 2, self.dim)
-            self._tp = 0
-        t = self._tp
-        self._tp += 1
-        return self._pso[:, t, 0], self._pso[:, t, 1]

@@ -23,7 +23,7 @@ Per frame:
 
 Everything that decides the control flow (global bests, phase ends, lost flags) is the
 same number on every MPI rank, so the ranks walk the same path; particle randomness is
-keyed to global particle indices (``engine.fitting.swarm.ParticleStreams``).
+keyed to global particle indices (``engine.fitting.streams``).
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ from .jit import threads_for
 from .refine import refine
 from .residuals import Problem
 from .settings import FitSettings, FrameFit, FrameSkip
-from .swarm import Bounds, ParticleStreams, SwarmState, ring_best, update, update_bests
+from .streams import ParticleStreams
+from .swarm import Bounds, SwarmState, ring_best, update, update_bests
 
 D = sk.N_DOF
 YAW = sk.dof_index("root_ry")

@@ -422,3 +422,27 @@ def pso_update(x, v, pbest, nbest, r1, r2, active, lo, hi, vmax, k, w, c1, c2):
     out = (x < lo) | (x > hi)
     np.clip(x, lo, hi, out=x)
     v[out] = 0.0
+
+
+def stream_rows(seed, pid, frame, attempt, stream, first, rows, dim):
+    """SplitMix64 in Python integers: (P, rows, dim) values of each particle's stream, as
+    ``engine.fitting.streams`` documents its keys (frames keyed as frame * 64 + attempt)."""
+    mask = (1 << 64) - 1
+    g = 0x9E3779B97F4A7C15
+
+    def mix(z):
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & mask
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
+        return z ^ (z >> 31)
+
+    out = np.empty((len(pid), rows, dim))
+    k0 = mix((seed + g) & mask)
+    for i, p in enumerate(pid):
+        k = mix(k0 ^ (((int(p) + 1) * g) & mask))
+        k = mix(k ^ (((frame * 64 + attempt + 1) * g) & mask))
+        k = mix(k ^ (((stream + 1) * g) & mask))
+        for r in range(rows):
+            for d in range(dim):
+                n = (first + r) * dim + d
+                out[i, r, d] = (mix((k + (n + 1) * g) & mask) >> 11) * 2.0 ** -53
+    return out
