@@ -44,7 +44,8 @@ SEQUENCES = [  # (name, BVH path under the shared folder, BVH frames)
 
 # The paper's kind of tracker, for the speed ratio: per-frame hierarchical phases, 100
 # particles, pure swarm.
-PLAIN = FitSettings(particles=100, track_flat=False, refine=0, refine_bootstrap=0)
+PLAIN = FitSettings(particles=100, track_flat=False, refine=0, refine_bootstrap=0,
+                    swarm_points=0)
 
 
 def shared() -> Path:

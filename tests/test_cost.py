@@ -314,6 +314,16 @@ def test_nn_distances_kernel_matches_numpy(case):
     assert frame_data.spacing_of(pts) == pytest.approx(np.median(want), rel=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("n", [1, 7, 1000, 20000])
+def test_columns_kernel_matches_numpy_bit_for_bit(dtype, n):
+    rng = np.random.default_rng(n)
+    pts = (rng.normal(size=(n, 3)) * [0.3, 0.2, 0.8] + [0.1, 2.5, 1.0]).astype(dtype)
+    for got, want in zip(frame_data._columns(pts), naive.columns(pts)):
+        assert got.dtype == want.dtype and got.flags.c_contiguous
+        np.testing.assert_array_equal(got, want)
+
+
 def test_splat_kernel_matches_numpy():
     rng = np.random.default_rng(12)
     for h, w, n in [(7, 9, 20), (40, 30, 500), (1, 1, 3), (5, 5, 0)]:

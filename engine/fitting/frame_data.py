@@ -4,9 +4,10 @@
 per sensor, a pinhole depth buffer looking at the centroid: pixels of twice the cloud's
 median point spacing, each holding the nearest point's depth, empty pixels filled from
 their 3x3 neighbours (``EMPTY`` where still empty).  The model->data term reads these.
-Kernels (exact: no fastmath): ``_nn_distances`` (every point's nearest other point, by a
-sweep), ``_depth_image`` (projection) and ``_splat`` (the buffer's min-scatter and fill); references in
-``tests/support/naive.py`` (``nn_distances``, ``splat``).
+Kernels (exact: no fastmath): ``_columns`` (the cloud's arrays and bounds),
+``_nn_distances`` (every point's nearest other point, by a sweep), ``_depth_image``
+(projection) and ``_splat`` (the buffer's min-scatter and fill); references in
+``tests/support/naive.py`` (``columns``, ``nn_distances``, ``splat``).
 Sensors are ``viewpoints`` (C,3) when given, else one virtual sensor
 (:func:`virtual_viewpoint`), deterministic for a given cloud.
 """
@@ -101,6 +102,30 @@ def check_frame(frame: object) -> FrameData:
                 and a.flags.c_contiguous and a.shape[0] == frame.px.shape[0] and a.shape[0] > 0):
             raise ValueError(f"frame.{name} must be a non-empty C-contiguous float32 (N,) array")
     return frame
+
+
+@njit(**EXACT)
+def _columns(points):
+    """(points as float64 (N,3), x, y, z float32 (N,), mean (3,), min (3,), max (3,)) of
+    ``points`` (N,3) float32/float64, N >= 1: the numbers of ``astype``, ``mean(axis=0)``
+    (a running sum, as numpy reduces that axis), ``min`` / ``max(axis=0)``."""
+    n = points.shape[0]
+    pts = np.empty((n, 3))
+    cols = np.empty((3, n), np.float32)
+    total = np.zeros(3)
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for c in range(3):
+        lo[c] = hi[c] = np.float64(points[0, c])
+    for i in range(n):
+        for c in range(3):
+            v = np.float64(points[i, c])
+            pts[i, c] = v
+            cols[c, i] = np.float32(points[i, c])
+            total[c] += v
+            lo[c] = min(lo[c], v)
+            hi[c] = max(hi[c], v)
+    return pts, cols[0].copy(), cols[1].copy(), cols[2].copy(), total / n, lo, hi
 
 
 @njit(**EXACT)
@@ -327,8 +352,7 @@ def prepare_frame(
     if n > max_points:
         idx = np.sort(np.random.default_rng(seed).choice(n, size=int(max_points), replace=False))
         points = points[idx]
-    pts = points.astype(np.float64)
-    centroid = pts.mean(axis=0)
+    pts, px, py, pz, centroid, lo, hi = _columns(points)
     spacing = max(spacing_of(pts), 1e-3)
     sensors = viewpoints if viewpoints is not None else virtual_viewpoint(pts, centroid)[None]
     recs, bufs = zip(*(_depth_buffer(pts, o, centroid, spacing) for o in sensors))
@@ -337,15 +361,14 @@ def prepare_frame(
     depth = np.full((len(bufs), h, w), EMPTY, np.float32)
     for i, b in enumerate(bufs):
         depth[i, : b.shape[0], : b.shape[1]] = b
-    p32 = np.ascontiguousarray(points, dtype=np.float32)
     return FrameData(
-        px=np.ascontiguousarray(p32[:, 0]),
-        py=np.ascontiguousarray(p32[:, 1]),
-        pz=np.ascontiguousarray(p32[:, 2]),
+        px=px,
+        py=py,
+        pz=pz,
         viewpoints=viewpoints,
         centroid=centroid,
-        lo=pts.min(axis=0),
-        hi=pts.max(axis=0),
+        lo=lo,
+        hi=hi,
         sensors=np.ascontiguousarray(sensors, dtype=np.float64),
         cams=np.ascontiguousarray(np.stack(recs), dtype=np.float64),
         depth=depth,

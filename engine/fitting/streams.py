@@ -51,16 +51,16 @@ def _keys(seed, pid, frame_attempt, stream, out):
 
 @njit(**EXACT)
 def _rows(keys, first, out):
-    """out[i, r, d] = value (first + r) * dim + d of stream keys[i], in [0, 1)."""
+    """out[r, i, d] = value (first + r) * dim + d of stream keys[i], in [0, 1)."""
     dim = out.shape[2]
     scale = 2.0 ** -53
-    for i in range(out.shape[0]):
-        k = keys[i]
-        for r in range(out.shape[1]):
-            base = np.uint64((first + r) * dim + 1)
+    for r in range(out.shape[0]):
+        base = np.uint64((first + r) * dim + 1)
+        for i in range(out.shape[1]):
+            k = keys[i]
             for d in range(dim):
                 z = _mix(k + (base + np.uint64(d)) * _G)
-                out[i, r, d] = np.float64(z >> np.uint64(11)) * scale
+                out[r, i, d] = np.float64(z >> np.uint64(11)) * scale
 
 
 class ParticleStreams:
@@ -95,10 +95,10 @@ class ParticleStreams:
 
     def uniform(self) -> np.ndarray:
         """The next (P, dim) uniform [0, 1) row, one from each particle's stream."""
-        out = np.empty((self.pid.size, 1, self.dim))
+        out = np.empty((1, self.pid.size, self.dim))
         _rows(self._init_keys, self._ti, out)
         self._ti += 1
-        return out[:, 0]
+        return out[0]
 
     def normal(self) -> np.ndarray:
         """The next (P, dim) standard-normal row (inverse CDF of a uniform row)."""
@@ -106,7 +106,7 @@ class ParticleStreams:
 
     def pso(self) -> tuple[np.ndarray, np.ndarray]:
         """The next iteration's (r1, r2), each (P, dim)."""
-        out = np.empty((self.pid.size, 2, self.dim))
+        out = np.empty((2, self.pid.size, self.dim))
         _rows(self._pso_keys, 2 * self._tp, out)
         self._tp += 1
-        return out[:, 0], out[:, 1]
+        return out[0], out[1]

@@ -136,28 +136,36 @@ def update(
     """
     k, w, c1, c2 = params.coefficients(progress)
     shape = state.x.shape
+    nbest = np.asarray(nbest, np.float64)
+    # one row for the global best (the kernel reads row 0 for every particle)
+    nb = np.ascontiguousarray(nbest if nbest.ndim == 2 and nbest.shape[0] != 1
+                              else np.broadcast_to(nbest, (1, shape[1])))
 
     def full(a):
-        return np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float64), shape))
+        a = np.asarray(a, np.float64)
+        return a if a.shape == shape and a.flags.c_contiguous else \
+            np.ascontiguousarray(np.broadcast_to(a, shape))
 
-    _step(state.x, state.v, state.pbest_x, full(nbest), full(r1), full(r2),
+    _step(state.x, state.v, state.pbest_x, nb, full(r1), full(r2),
           np.ascontiguousarray(active, np.bool_), bounds.lo, bounds.hi, bounds.vmax,
           float(k), float(w), float(c1), float(c2))
 
 
 @njit(**EXACT)
 def _step(x, v, pbest, nbest, r1, r2, active, lo, hi, vmax, k, w, c1, c2):
-    """In place, per particle p and dof d: v = k (w v + c1 r1 (pbest - x) + c2 r2 (nbest -
+    """``nbest`` (P, D), or (1, D): the same row for every particle.  In place, per particle p and dof d: v = k (w v + c1 r1 (pbest - x) + c2 r2 (nbest -
     x)) clamped to +-vmax, 0 on inactive dofs; x += v; a coordinate out of [lo, hi] is put
     on the bound and its velocity zeroed (``enforce_limits``)."""
+    one = nbest.shape[0] == 1
     for p in range(x.shape[0]):
+        q = 0 if one else p
         for d in range(x.shape[1]):
             if not active[d]:
                 vd = 0.0
             else:
                 vd = v[p, d] * w
                 vd = vd + c1 * r1[p, d] * (pbest[p, d] - x[p, d])
-                vd = vd + c2 * r2[p, d] * (nbest[p, d] - x[p, d])
+                vd = vd + c2 * r2[p, d] * (nbest[q, d] - x[p, d])
                 vd = vd * k
                 vd = min(max(vd, -vmax[d]), vmax[d])
             xd = x[p, d] + vd

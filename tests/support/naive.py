@@ -446,3 +446,12 @@ def stream_rows(seed, pid, frame, attempt, stream, first, rows, dim):
                 n = (first + r) * dim + d
                 out[i, r, d] = (mix((k + (n + 1) * g) & mask) >> 11) * 2.0 ** -53
     return out
+
+
+def columns(points):
+    """The cloud's arrays as numpy makes them: float64 points, float32 x / y / z, the mean,
+    min and max over the points."""
+    pts = points.astype(np.float64)
+    p32 = points.astype(np.float32)
+    return pts, p32[:, 0], p32[:, 1], p32[:, 2], pts.mean(axis=0), pts.min(axis=0), \
+        pts.max(axis=0)
