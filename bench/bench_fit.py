@@ -11,7 +11,7 @@ OUT/bench_fit.json and the convergence plot to OUT/fig6_convergence.png.  Frames
 frames' own seconds (``FrameFit.seconds``, as in the fit's records; the bootstrap frame
 apart), after the kernels are compiled.  The plain hierarchical PSO is the paper's
 algorithm on our cost: its five phases on every frame, warm-started from the last pose,
-100 particles, no local refinement (``PLAIN``).
+100 particles, all points, no local refinement (``PLAIN``).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ SEQUENCES = [  # (name, BVH path under the shared folder, BVH frames)
 
 
 # The paper's kind of tracker, for the speed ratio: per-frame hierarchical phases, 100
-# particles, pure swarm.
+# particles, pure swarm on all the frame's points.
 PLAIN = FitSettings(particles=100, track_flat=False, refine=0, refine_bootstrap=0,
                     swarm_points=0)
 
@@ -212,8 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         r = track(data, PLAIN, n)
         results["tracking"][name + " plain HPSO"] = r
         d = results["tracking"][name]
-        print(f"{name:12s} plain hierarchical PSO (100 particles, phases every frame, no "
-              f"refinement): {r['mean_mm']:6.1f} mm, {r['track_fps']:6.1f} frames/s "
+        print(f"{name:12s} plain hierarchical PSO (100 particles, phases every frame, all "
+              f"points, no refinement): {r['mean_mm']:6.1f} mm, {r['track_fps']:6.1f} frames/s "
               f"({r['track_iterations']:.0f} it/frame) -> default is "
               f"{d['track_fps'] / r['track_fps']:.1f}x faster")
     rows = results["tracking"]
@@ -276,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         "refined prediction gate 1.1 (--track-gate 1.1)": FitSettings(track_gate=1.1),
         "refined prediction gate 1.2 (--track-gate 1.2)": FitSettings(track_gate=1.2),
         "pure swarm (--no-refine)": FitSettings(refine=0, refine_bootstrap=0),
+        "fresh Jacobian every iteration (no chord)": FitSettings(refine_chord=False),
+        "swarm on all points (--swarm-points 0)": FitSettings(swarm_points=0),
         "scipy least_squares refinement": FitSettings(refine_method="scipy"),
         "no lost-limb recovery": FitSettings(lost_factor=1e9),
         "no per-phase limb weights (bootstrap)": FitSettings(phase_weights=False),

@@ -121,8 +121,10 @@ def test_residual_kernel_matches_numpy(settings, views):
 
 
 # ----------------------------------------------------------------- the refinement
-@pytest.mark.parametrize("method", ["lm", "scipy"])
+@pytest.mark.parametrize("method", ["lm", "chord", "scipy"])
 def test_never_leaves_the_limits_nor_raises_the_cost(method):
+    chord = method == "chord"
+    method = "lm" if chord else method
     rng = np.random.default_rng(5)
     cs = cost.CostSettings()
     for _trial in range(6 if method == "lm" else 3):
@@ -137,7 +139,8 @@ def test_never_leaves_the_limits_nor_raises_the_cost(method):
         x0[pinned] = np.where(rng.random(pinned.sum()) < 0.5, lo[pinned], hi[pinned])
         active = rng.random(model.N_DOF) < 0.8
         f0 = float(cost.evaluate(x0, S, frame, cs)[0])
-        r = refine.refine(x0, f0, lo, hi, active, S, frame, cs, 6, method=method)
+        r = refine.refine(x0, f0, lo, hi, active, S, frame, cs, 6, method=method,
+                          chord=chord)
         assert np.all(r.x >= lo) and np.all(r.x <= hi)
         assert r.f <= f0
         assert r.f == pytest.approx(float(cost.evaluate(r.x, S, frame, cs)[0]), rel=1e-12)
@@ -199,6 +202,35 @@ def test_recovers_many_poses_with_the_arms_15deg_off_as_well():
         assert err < 25.0
         good += err < 5.0
     assert good >= 6
+
+
+def test_the_chord_iterations_score_one_pose_for_a_jacobian():
+    truth, frame = _frame(4, 800)
+    cs = cost.CostSettings()
+    x0 = truth.copy()
+    x0[:3] += 0.03
+    x0[3:] += 4.0
+    x0 = model.clip(x0)
+    f0 = float(cost.evaluate(x0, S, frame, cs)[0])
+    full = refine.refine(x0, f0, model.LO, model.HI, ALL, S, frame, cs, 3, trunk_first=False)
+    chord = refine.refine(x0, f0, model.LO, model.HI, ALL, S, frame, cs, 3, trunk_first=False,
+                          chord=True)
+    one = refine.refine(x0, f0, model.LO, model.HI, ALL, S, frame, cs, 1, trunk_first=False)
+    assert full.iterations == chord.iterations == 3
+    # iteration 1 the same; then one pose (the residuals) instead of 1 + 24 per iteration
+    assert full.evaluations - chord.evaluations == 2 * model.N_DOF
+    # the old Jacobian's later steps still lower the cost (less than fresh ones from here)
+    assert full.f <= chord.f < one.f < f0
+
+
+def test_gradient_kernel_matches_numpy():
+    rng = np.random.default_rng(3)
+    jac = rng.normal(size=(200, 9))
+    jac[rng.random(jac.shape) < 0.4] = 0.0
+    w = rng.random(200) * (rng.random(200) < 0.8)
+    r = rng.random(200)
+    np.testing.assert_allclose(residuals.gradient(jac, w, r), naive.normal_equations(jac, w, r)[1],
+                               rtol=1e-10, atol=1e-12)
 
 
 def test_normal_equations_and_damped_steps_match_numpy():

@@ -8,8 +8,9 @@ over limbs taken at every step (a step re-scores only the limbs it moves; 1 + K 
 parallel kernel call); least squares on them (``WEIGHTING``); a few damped Gauss-Newton
 steps (Marquardt scaling), clipped into the bounds and scored by the real cost
 (``engine.fitting.cost.evaluate``, one batched call); the best is kept only if it lowers the
-cost.  Deterministic (no randomness), so every MPI rank refining the same
-pose gets the same result.  ``method="scipy"`` runs ``scipy.optimize.least_squares``
+cost.  With ``chord`` the later iterations reuse the first Jacobian (the chord method:
+one residual evaluation instead of 1 + K poses).  Deterministic (no randomness), so every
+MPI rank refining the same pose gets the same result.  ``method="scipy"`` runs ``scipy.optimize.least_squares``
 (trf, bounds, soft_l1 loss) on the same residuals instead, for comparison.
 """
 
@@ -23,7 +24,7 @@ from .. import skeleton as sk
 from . import cost
 from .frame_data import FrameData
 from .model import Subject
-from .residuals import Problem, damped_steps, normal_equations
+from .residuals import Problem, damped_steps, gradient, normal_equations
 
 D = sk.N_DOF
 # Forward-difference steps (metres / degrees): ~1 mm at the hands.
@@ -76,7 +77,8 @@ def _jacobian(x: np.ndarray, idx: np.ndarray, hi: np.ndarray, problem: Problem,
 def refine(x: np.ndarray, f: float, lo: np.ndarray, hi: np.ndarray, active: np.ndarray,
            subject: Subject, frame: FrameData, settings: cost.CostSettings,
            iterations: int, method: str = "lm", evaluate=None,
-           trunk_first: bool = True, problem: Problem | None = None) -> Refined:
+           trunk_first: bool = True, problem: Problem | None = None,
+           chord: bool = False) -> Refined:
     """The refined pose and its cost (see the module docstring); ``f`` is x's cost.
 
     ``evaluate(params, subject, frame, settings)`` scores the candidates (default: the
@@ -84,7 +86,9 @@ def refine(x: np.ndarray, f: float, lo: np.ndarray, hi: np.ndarray, active: np.n
     dofs active, the root's six dofs (the trunk's place) are refined alone first, up to
     ``iterations`` each stage: moved as a rigid whole, the limbs keep their points, where a
     joint step from a pose centimetres off lets an arm grab the trunk's points.
-    ``problem``: the (subject, frame, settings) kernels' arguments already built."""
+    ``problem``: the (subject, frame, settings) kernels' arguments already built.
+    ``chord``: iterations after a stage's first keep its Jacobian and normal matrix and
+    re-score only the residuals (the chord method; "lm" only)."""
     if method not in ("lm", "scipy"):
         raise ValueError(f"refine method must be 'lm' or 'scipy'; got {method!r}")
     if problem is None:
@@ -105,19 +109,29 @@ def refine(x: np.ndarray, f: float, lo: np.ndarray, hi: np.ndarray, active: np.n
         idx = np.flatnonzero(stage)
         if iterations <= 0 or idx.size == 0:
             continue
-        run = _lm if method == "lm" else _scipy
-        x, f, d, e = run(x, f, lo, hi, idx, problem, score, iterations)
+        if method == "lm":
+            x, f, d, e = _lm(x, f, lo, hi, idx, problem, score, iterations, chord)
+        else:
+            x, f, d, e = _scipy(x, f, lo, hi, idx, problem, score, iterations)
         done, evals = done + d, evals + e
     return Refined(x, f, done, evals)
 
 
-def _lm(x, f, lo, hi, idx, problem: Problem, score, iterations):
+def _lm(x, f, lo, hi, idx, problem: Problem, score, iterations, chord=False):
     evals = done = 0
     lam = LAMBDA0
-    for _ in range(iterations):
-        r, jac = _jacobian(x, idx, hi, problem)
-        evals += idx.size + 1
-        a, g = normal_equations(jac, _weights(r, problem.n_points, problem.n_limbs), r)
+    for it in range(iterations):
+        if it == 0 or not chord:
+            r, jac = _jacobian(x, idx, hi, problem)
+            evals += idx.size + 1
+            w = _weights(r, problem.n_points, problem.n_limbs)
+            a, g = normal_equations(jac, w, r)
+        else:  # the first Jacobian, the residuals at the new pose
+            r, _ = _jacobian(x, idx[:0], hi, problem)
+            evals += 1
+            if WEIGHTING != "plain":
+                w = _weights(r, problem.n_points, problem.n_limbs)
+            g = gradient(jac, w, r)
         moved = False
         for _retry in range(RETRIES + 1):
             lams = lam * np.array(DAMPING)

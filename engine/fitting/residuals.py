@@ -246,6 +246,23 @@ def _normal_equations(jac, w, r, a, g):
 
 
 @njit(**JIT)
+def _gradient(jac, w, r, g):
+    """g = J^T W r; jac (M, K)."""
+    m, k = jac.shape
+    for p in range(k):
+        g[p] = 0.0
+    for i in range(m):
+        wi = w[i]
+        if wi == 0.0:
+            continue
+        ri = r[i]
+        for p in range(k):
+            v = jac[i, p]
+            if v != 0.0:
+                g[p] += v * wi * ri
+
+
+@njit(**JIT)
 def _damped_steps(a, g, lams, out):
     """out[t] = -(A + lams[t] diag(A))^-1 g, A given by its lower triangle."""
     k = g.shape[0]
@@ -289,6 +306,14 @@ def normal_equations(jac: np.ndarray, w: np.ndarray,
     _normal_equations(jac, np.ascontiguousarray(w, np.float64),
                       np.ascontiguousarray(r, np.float64), a, g)
     return a, g
+
+
+def gradient(jac: np.ndarray, w: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """g = J^T diag(w) r alone (``normal_equations``' second half); jac (M, K)."""
+    g = np.empty(jac.shape[1])
+    _gradient(np.ascontiguousarray(jac, np.float64), np.ascontiguousarray(w, np.float64),
+              np.ascontiguousarray(r, np.float64), g)
+    return g
 
 
 def damped_steps(a: np.ndarray, g: np.ndarray, lams: np.ndarray) -> np.ndarray:

@@ -52,6 +52,9 @@ class FitSettings:
     # phase of a tracked frame, and after each bootstrap (or re-explore) phase; 0: pure swarm.
     refine: int = 2
     refine_bootstrap: int = 4
+    # A tracked frame's later refinement iterations reuse its first Jacobian (the chord
+    # method): as accurate on bench_fit's clouds, a Jacobian fewer per frame.
+    refine_chord: bool = True
     refine_method: str = "lm"  # or "scipy" (scipy.optimize.least_squares, for comparison)
     # A tracked frame first refines the constant-velocity prediction (``gate_refine``
     # iterations) and keeps it, with no swarm, when its cost is at most ``track_gate``

@@ -440,7 +440,8 @@ class Tracker:
                              self._fd, cs, n_ref, method=self.s.refine_method,
                              evaluate=None if self._fast else self.cost.evaluate,
                              trunk_first=bootstrap,
-                             problem=self._problem(cs) if self._fast else None)
+                             problem=self._problem(cs) if self._fast else None,
+                             chord=self.s.refine_chord and not bootstrap)
                 self.evaluations += res.evaluations
                 best_x, best_f = res.x, res.f
                 entry.update(lm=res.iterations, cost=float(best_f))
