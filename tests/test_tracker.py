@@ -240,3 +240,11 @@ def test_the_tracked_swarm_scores_thinned_points_and_the_frame_all():
     assert fit.cost == pytest.approx(full, rel=1e-12)
     with pytest.raises(ValueError, match="swarm_points"):
         FitSettings(swarm_points=-1)
+
+
+def test_the_trackers_median_is_numpys():
+    rng = np.random.default_rng(4)
+    for n in range(1, 12):
+        rows = rng.random((n, 9))
+        np.testing.assert_array_equal(tracker._median(list(rows)), np.median(rows, axis=0))
+        assert tracker._median(list(rows[:, 0])) == np.median(rows[:, 0])

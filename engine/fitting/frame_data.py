@@ -171,7 +171,9 @@ def spacing_of(pts: np.ndarray) -> float:
         return 0.0
     d = np.empty(pts.shape[0])
     _nn_distances(np.ascontiguousarray(pts, dtype=np.float64), d)
-    return float(np.median(d))
+    n = d.shape[0]  # np.median's number: the mean of the middle one or two
+    part = np.partition(d, [(n - 1) // 2, n // 2])
+    return float((part[(n - 1) // 2] + part[n // 2]) / 2.0)
 
 
 @njit(**EXACT)

@@ -86,6 +86,13 @@ GROUP_NAME = {sk.DOF_NAMES[_ARM["l"][0]]: "left arm", sk.DOF_NAMES[_ARM["r"][0]]
               sk.DOF_NAMES[_NECK[0]]: "neck"}
 
 
+def _median(rows) -> np.ndarray:
+    """``np.median(rows, axis=0)``, the same numbers, without its overhead (a few rows)."""
+    a = np.sort(np.asarray(rows, np.float64), axis=0)
+    n = a.shape[0]
+    return (a[(n - 1) // 2] + a[n // 2]) / 2.0
+
+
 def yaw_facing(direction: np.ndarray) -> float:
     """The root yaw (degrees) that turns the subject's front towards ``direction``.
 
@@ -346,10 +353,10 @@ class Tracker:
         self.evaluations += res.evaluations
         limb = self._limb_cost(res.x)
         g = self.s.track_gate
-        med = float(np.median(self.cost_hist))
+        med = float(_median(self.cost_hist))
         floor = self.s.lost_floor * med
         ok = res.f <= g * med and bool(
-            (limb <= g * np.median(np.array(self.limb_hist), axis=0) + floor).all())
+            (limb <= g * _median(self.limb_hist) + floor).all())
         if not ok:
             return None, None, None, None
         log = [{"phase": 0, "iterations": 0, "cost": res.f, "lm": res.iterations}]
@@ -476,8 +483,8 @@ class Tracker:
         """Re-explore lost limbs (or re-bootstrap a lost trunk); empty log if none."""
         if len(self.limb_hist) < 3:
             return x, f, limb, []
-        med = np.median(np.array(self.limb_hist), axis=0)
-        med_total = float(np.median(self.cost_hist))
+        med = _median(self.limb_hist)
+        med_total = float(_median(self.cost_hist))
         floor = self.s.lost_floor * med_total
         lost = limb > self.s.lost_factor * med + floor
         log: list[dict] = []
