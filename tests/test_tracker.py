@@ -248,3 +248,28 @@ def test_the_trackers_median_is_numpys():
         rows = rng.random((n, 9))
         np.testing.assert_array_equal(tracker._median(list(rows)), np.median(rows, axis=0))
         assert tracker._median(list(rows[:, 0])) == np.median(rows[:, 0])
+
+
+def test_swap_particles_move_a_share_between_collar_and_shoulder():
+    tr = Tracker(S, FitSettings(particles=20, starts=1, seed=2, collar_swap=15.0),
+                 viewpoints=VIEW[None])
+    tr.fit(_cloud(0), 0)
+    tr.fit(_cloud(1), 1)  # a velocity for the prediction
+    centre = tr.last.copy()
+    phase = tracker.phases(flat=True)[0]
+    x = tr._init_positions(centre, phase, tr._bounds(), bootstrap=False, first=True)
+    for k, ((collar, shoulder), sign) in enumerate(tracker.SWAPS):
+        want = centre.copy()
+        want[collar] += sign * 15.0
+        want[shoulder] -= sign * 15.0
+        np.testing.assert_allclose(x[2 + k], np.clip(want, model.LO, model.HI))
+    names = {sk.DOF_NAMES[i] for pair, _ in tracker.SWAPS for i in pair}
+    assert names == {"l_collar_rx", "l_shoulder_rx", "r_collar_rx", "r_shoulder_rx"}
+    # later phases and collar_swap 0 leave those particles to chance
+    none = Tracker(S, FitSettings(particles=20, starts=1, seed=2, collar_swap=0.0),
+                   viewpoints=VIEW[None])
+    none.fit(_cloud(0), 0)
+    y = none._init_positions(centre, phase, none._bounds(), bootstrap=False, first=True)
+    assert not np.allclose(y[2], x[2])
+    with pytest.raises(ValueError, match="collar_swap"):
+        FitSettings(collar_swap=-1.0)

@@ -53,8 +53,8 @@ class FitSettings:
     refine: int = 2
     refine_bootstrap: int = 4
     # A tracked frame's later refinement iterations reuse its first Jacobian (the chord
-    # method): as accurate on bench_fit's clouds, a Jacobian fewer per frame.
-    refine_chord: bool = True
+    # method): a Jacobian fewer per frame, but 1 mm worse over the report's takes.
+    refine_chord: bool = False
     refine_method: str = "lm"  # or "scipy" (scipy.optimize.least_squares, for comparison)
     # A tracked frame first refines the constant-velocity prediction (``gate_refine``
     # iterations) and keeps it, with no swarm, when its cost is at most ``track_gate``
@@ -62,6 +62,9 @@ class FitSettings:
     # median by that factor; otherwise the swarm runs as usual.  0: the swarm every frame.
     track_gate: float = 0.0
     gate_refine: int = 3
+    # Degrees a tracked frame's swap particles move between an arm's collar and shoulder
+    # x turns (engine.fitting.tracker.SWAPS); 0: none.
+    collar_swap: float = 15.0
     arm_refine: bool = True
     phase_weights: bool = True  # bootstrap phases weigh only fitted limbs' model->data term
     min_points: int = 30
@@ -91,6 +94,8 @@ class FitSettings:
             raise ValueError(f"track_gate must be 0 (off) or >= 1; got {self.track_gate!r}")
         if self.gate_refine < 1:
             raise ValueError("gate_refine must be >= 1")
+        if not (math.isfinite(self.collar_swap) and self.collar_swap >= 0):
+            raise ValueError(f"collar_swap must be >= 0 degrees; got {self.collar_swap!r}")
         if self.swarm_points < 0:
             raise ValueError("swarm_points must be >= 0 (0: all points)")
         if self.refine < 0 or self.refine_bootstrap < 0:

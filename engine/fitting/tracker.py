@@ -10,7 +10,10 @@ Per frame:
    window, which is what tells front from back on a one-sided cloud), and ``starts``
    independent hierarchical runs are made, keeping the best.
 3. Otherwise a warm start: particle 0 is the last best, particle 1 its constant-velocity
-   prediction, a ``warm_fraction`` of the swarm is spread tightly around the last best and
+   prediction, particles 2-5 the last best with ``collar_swap`` degrees moved between an
+   arm's collar and shoulder x turns (which swing the upper arm about nearly one axis, so
+   a track can settle on the wrong share of them and stay there), a ``warm_fraction`` of
+   the swarm is spread tightly around the last best and
    the rest explores with a wider spread; the previous frame's personal bests are
    re-evaluated on the new frame and kept where they still beat the new positions.
 4. The phases in order (``engine.fitting.hierarchy``), each ending on the error-derivative test or
@@ -82,6 +85,10 @@ LIMB_GROUP: dict[str, np.ndarray | None] = {
     "l_shoulder": _ARM["l"], "l_elbow": _ARM["l"], "l_wrist": _ARM["l"],
     "r_shoulder": _ARM["r"], "r_elbow": _ARM["r"], "r_wrist": _ARM["r"],
 }
+# (collar dof, shoulder dof) turning an upper arm about nearly the same axis, and the
+# direction a tracked frame's swap particle moves the share: FitSettings.collar_swap.
+SWAPS = [((sk.dof_index(f"{side}_collar_rx"), sk.dof_index(f"{side}_shoulder_rx")), sign)
+         for side in "lr" for sign in (1.0, -1.0)]
 GROUP_NAME = {sk.DOF_NAMES[_ARM["l"][0]]: "left arm", sk.DOF_NAMES[_ARM["r"][0]]: "right arm",
               sk.DOF_NAMES[_NECK[0]]: "neck"}
 
@@ -387,6 +394,15 @@ class Tracker:
             if first and self.prev is not None:
                 pred = self.last + (self.last - self.prev)
                 x[self.pid == 1] = pred
+            if first and self.s.collar_swap > 0 and self.s.particles >= 2 + len(SWAPS) + 4:
+                # The collar and the shoulder turn the upper arm about nearly one axis;
+                # these particles try the centre with a share moved between them.
+                for k, (dofs, sign) in enumerate(SWAPS):
+                    at = self.pid == 2 + k
+                    if at.any():
+                        x[at] = centre
+                        x[at, dofs[0]] += sign * self.s.collar_swap
+                        x[at, dofs[1]] -= sign * self.s.collar_swap
         x[self.pid == 0] = centre  # elitism: the phase never starts worse than its centre
         return np.clip(x, bounds.lo, bounds.hi)
 
