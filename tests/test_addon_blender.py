@@ -163,6 +163,8 @@ def test_cancel_half_way_keeps_frames_and_leaves_no_process(session):
     assert session["cancel_poll"]
     assert session["cancel_result"] == ["CANCELLED"]
     keyed, written = session["cancel_keyed"], session["cancel_written"]
+    print(f"cancel: {len(keyed)} of {session['cancel_total']} keyed, "
+          f"growth {session['cancel_growth']}")
     assert 2 <= len(keyed) < session["cancel_total"]
     # Cancel stops keying at once: what is keyed is the engine's first frames, the rest of
     # what it wrote stays in its output file (the status says so).

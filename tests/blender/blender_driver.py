@@ -314,9 +314,9 @@ def main() -> None:
     arm2 = pkg.armature.build_armature(ctx, pkg.armature.subject_of(arm), name="HPSO_Cancel")
     s.armature = arm2
     s.output_path = str(work / "cancel.jsonl")
-    # Big enough that the engine cannot finish the short sequence between two timer
-    # ticks (tracking is ~40 frames/s at 100 particles): the cancel must land half way.
-    s.particles = max(args.particles, 500)
+    # Big enough that the engine cannot finish the short sequence between two polls
+    # (tracking 500 particles on one thread: ~4 ms a frame): the cancel must land half way.
+    s.particles = max(args.particles, 1000)
     log = []
 
     class FakeOperator(pkg.ops_fit._FitBase):
@@ -337,7 +337,7 @@ def main() -> None:
             growth.append(op.session.done)
         if "PASS_THROUGH" not in result or op.session.done >= want:
             break
-        time.sleep(0.05)
+        time.sleep(0.005)
     RESULT["panel_running"] = draw_panels(ctx)
     ops_seen = RESULT["panel_running"]["operators"]
     cancel_poll = bpy.ops.hpso.cancel_fit.poll()
