@@ -14,7 +14,7 @@ Sensors are ``viewpoints`` (C,3) when given, else one virtual sensor
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,9 +72,11 @@ class FrameData:
         if max_points <= 0 or n <= max_points:
             return self
         k = -(-n // max_points)
-        return dataclasses.replace(self, px=np.ascontiguousarray(self.px[::k]),
-                                   py=np.ascontiguousarray(self.py[::k]),
-                                   pz=np.ascontiguousarray(self.pz[::k]))
+        out = copy.copy(self)  # the same frame but its points (dataclasses.replace is slow)
+        out.px = np.ascontiguousarray(self.px[::k])
+        out.py = np.ascontiguousarray(self.py[::k])
+        out.pz = np.ascontiguousarray(self.pz[::k])
+        return out
 
 
 def _check_points(points: object, name: str = "points") -> np.ndarray:

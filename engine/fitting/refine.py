@@ -36,6 +36,7 @@ EPS = 0.002  # metres: residuals below this weigh as if they were this (IRLS)
 # RETRIES tries with ten thousand times more damping (shorter steps), then stop.
 LAMBDA0 = 1e-2
 DAMPING = (0.1, 1.0, 10.0, 100.0)
+_DAMPING = np.array(DAMPING)
 RETRIES = 2
 WEIGHTING = "plain"  # or "irls" (weights 1 / max(r, EPS): squares matching the L1-like mean)
 M2D_IN_STEP = False  # the limbs' model->data residuals in the step (always in the cost test)
@@ -134,10 +135,11 @@ def _lm(x, f, lo, hi, idx, problem: Problem, score, iterations, chord=False):
             g = gradient(jac, w, r)
         moved = False
         for _retry in range(RETRIES + 1):
-            lams = lam * np.array(DAMPING)
-            cand = np.tile(x, (lams.size, 1))
+            lams = lam * _DAMPING
+            cand = np.empty((lams.size, x.size))
+            cand[:] = x
             cand[:, idx] += damped_steps(a, g, lams)
-            cand = np.clip(cand, lo, hi)
+            np.minimum(np.maximum(cand, lo, out=cand), hi, out=cand)  # np.clip's numbers
             fc = score(cand)
             evals += cand.shape[0]
             k = int(np.argmin(fc))

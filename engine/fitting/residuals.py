@@ -138,6 +138,7 @@ def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order
 # positions in Problem._args (cost._args without params): lengths, radii, the 5 tables, px,
 # py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, hlen, hrad, ell
 _PX, _KIND, _CAMS, _HLEN = 7, 10, 16, 18
+_STEP_ROWS = np.arange(1, 65)  # poses[1 + k] is step k's (at most 64 dofs)
 
 
 class Problem:
@@ -185,8 +186,9 @@ class Problem:
         over limbs taken at every step, but a step re-scores only the limbs it moves."""
         x = np.ascontiguousarray(x, dtype=np.float64)
         a = self._args
-        poses = np.tile(x, (idx.size + 1, 1))
-        poses[1 + np.arange(idx.size), idx] += h
+        poses = np.empty((idx.size + 1, x.size))
+        poses[:] = x
+        poses[_STEP_ROWS[:idx.size], idx] += h
         r0 = np.empty(self.n_points)
         jac = np.empty((self.n_points, idx.size))
         _point_jacobian(poses, np.ascontiguousarray(h, np.float64), *a[:_KIND + 2],

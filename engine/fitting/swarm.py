@@ -138,8 +138,7 @@ def update(
     shape = state.x.shape
     nbest = np.asarray(nbest, np.float64)
     # one row for the global best (the kernel reads row 0 for every particle)
-    nb = np.ascontiguousarray(nbest if nbest.ndim == 2 and nbest.shape[0] != 1
-                              else np.broadcast_to(nbest, (1, shape[1])))
+    nb = np.ascontiguousarray(nbest if nbest.ndim == 2 else nbest.reshape(1, shape[1]))
 
     def full(a):
         a = np.asarray(a, np.float64)
