@@ -43,9 +43,9 @@ SEQUENCES = [  # (name, BVH path under the shared folder, BVH frames)
 
 
 # The paper's kind of tracker, for the speed ratio: per-frame hierarchical phases, 100
-# particles, pure swarm on all the frame's points.
+# particles, pure swarm on all the frame's points, no swap particles.
 PLAIN = FitSettings(particles=100, track_flat=False, refine=0, refine_bootstrap=0,
-                    swarm_points=0)
+                    swarm_points=0, collar_swap=0.0)
 
 
 def shared() -> Path:

@@ -10,11 +10,11 @@ Per frame:
    window, which is what tells front from back on a one-sided cloud), and ``starts``
    independent hierarchical runs are made, keeping the best.
 3. Otherwise a warm start: particle 0 is the last best, particle 1 its constant-velocity
-   prediction, particles 2-5 the last best with ``collar_swap`` degrees moved between an
-   arm's collar and shoulder x turns (which swing the upper arm about nearly one axis, so
-   a track can settle on the wrong share of them and stay there), a ``warm_fraction`` of
-   the swarm is spread tightly around the last best and
-   the rest explores with a wider spread; the previous frame's personal bests are
+   prediction, particles 2-5 (in a phase that moves those dofs) the last best with
+   ``collar_swap`` degrees moved between an arm's collar and shoulder x turns (which swing
+   the upper arm about nearly one axis, so a track can settle on the wrong share of them
+   and stay there), a ``warm_fraction`` of the swarm is spread tightly around the last
+   best and the rest explores with a wider spread; the previous frame's personal bests are
    re-evaluated on the new frame and kept where they still beat the new positions.
 4. The phases in order (``engine.fitting.hierarchy``), each ending on the error-derivative test or
    its cap.  Inactive dofs keep the canonical pose (bootstrap) or the last estimate.
@@ -399,7 +399,7 @@ class Tracker:
                 # these particles try the centre with a share moved between them.
                 for k, (dofs, sign) in enumerate(SWAPS):
                     at = self.pid == 2 + k
-                    if at.any():
+                    if at.any() and act[list(dofs)].all():
                         x[at] = centre
                         x[at, dofs[0]] += sign * self.s.collar_swap
                         x[at, dofs[1]] -= sign * self.s.collar_swap
