@@ -132,7 +132,7 @@ def check_fit1(ok: Checks, out: Path, res: dict, fit1: dict) -> None:
     ok(any(re.search(r"\d+/\d+ frames", t) for t in statuses) and max(dones, default=0) > 0,
        "progress in the panel's properties while running",
        f"e.g. {next((t for t in reversed(statuses) if '/' in t), statuses[-1] if statuses else '')!r}")
-    if not ok(esc is not None, "Esc pressed (xdotool) half way", json.dumps(esc)[:200] if esc else
+    if not ok(esc is not None, "Esc pressed (xdotool) part way", json.dumps(esc)[:200] if esc else
               "the fit ended before the key count reached the cancel point"):
         return
     ok(all(c["rc"] == 0 for c in esc["xdotool"]), "xdotool delivered the key",

@@ -16,7 +16,7 @@ The driver only *observes* and writes ``result.json`` (plus the screenshots it a
 4. start Fit Sequence with INVOKE_DEFAULT from a timer under a window/area/region override (the
    UI path: the modal operator with its timer), sample the keyed frames and the panel's settings
    at every tick, screenshot the X display from outside Blender while it runs;
-5. press a real Esc (xdotool, X server level) half way; sample the key count every few
+5. press a real Esc (xdotool, X server level) a third of the way; sample the key count every few
    milliseconds after it and read the operator's own clock of the stop and of its last key;
    record that the operator ended, the keys stayed, and which engine processes are left;
 6. run Fit Sequence again to the end; record every keyed frame's joint positions, evaluated from
@@ -51,10 +51,10 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--engine-python", default=None,
                    help="set the add-on's engine-Python preference (default: none set)")
     p.add_argument("--module", required=True, help="the extension's module, bl_ext.REPO.ID")
-    p.add_argument("--cancel-at", type=float, default=0.5,
+    p.add_argument("--cancel-at", type=float, default=0.3,
                    help="press Esc once this fraction of the frames is keyed")
     # 2000 particles on one thread slow the fit to a few frames/s (the engine tracks the sample
-    # at ~30 ms a frame with its defaults), so the keys are seen streaming in and Esc lands
+    # at ~6 ms a frame with its defaults), so the keys are seen streaming in and Esc lands
     # while frames are still coming.
     p.add_argument("--particles", type=int, default=2000, help="set in the panel; 0 = default")
     p.add_argument("--threads", type=int, default=1, help="set in the panel; 0 = default")
@@ -313,7 +313,7 @@ def script():
     yield 0.5
     screenshot("01_ready")
 
-    # ---- Fit 1: the modal operator, cancelled with a real Esc half way.
+    # ---- Fit 1: the modal operator, cancelled with a real Esc a third of the way.
     total = bpy.context.scene.frame_end - bpy.context.scene.frame_start + 1
     samples = yield from run_fit("fit1", total, cancel_at=ARGS.cancel_at)
     RESULT["fit1"] = samples
