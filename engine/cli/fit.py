@@ -201,7 +201,8 @@ def settings_from(args: argparse.Namespace) -> tuple[FitSettings, dict]:
             track_hierarchical=args.track_hierarchical, topology=args.topology,
             pso=args.pso, max_iter=args.max_iter, starts=args.starts,
             local_search=args.local_search, max_points=args.max_points,
-            swarm_points=args.swarm_points, refine=0 if args.no_refine else args.refine, track_gate=args.track_gate,
+            swarm_points=args.swarm_points, refine=0 if args.no_refine else args.refine,
+            track_gate=args.track_gate,
             model_weight=args.model_weight, tau=args.tau,
             viewpoint=parse_viewpoint(args.viewpoint, PROG))
     except OptionError as exc:

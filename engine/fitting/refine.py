@@ -10,8 +10,9 @@ steps (Marquardt scaling), clipped into the bounds and scored by the real cost
 (``engine.fitting.cost.evaluate``, one batched call); the best is kept only if it lowers the
 cost.  With ``chord`` the later iterations reuse the first Jacobian (the chord method:
 one residual evaluation instead of 1 + K poses).  Deterministic (no randomness), so every
-MPI rank refining the same pose gets the same result.  ``method="scipy"`` runs ``scipy.optimize.least_squares``
-(trf, bounds, soft_l1 loss) on the same residuals instead, for comparison.
+MPI rank refining the same pose gets the same result.  ``method="scipy"`` runs
+``scipy.optimize.least_squares`` (trf, bounds, soft_l1 loss) on the same residuals
+instead, for comparison.
 """
 
 from __future__ import annotations

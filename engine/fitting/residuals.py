@@ -138,7 +138,7 @@ def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order
 # positions in Problem._args (cost._args without params): lengths, radii, the 5 tables, px,
 # py, pz, kind, tau, m2d_w, st, sc, ss, cams, depth, hlen, hrad, ell
 _PX, _KIND, _CAMS, _HLEN = 7, 10, 16, 18
-_STEP_ROWS = np.arange(1, 65)  # poses[1 + k] is step k's (at most 64 dofs)
+_STEP_ROWS = np.arange(1, len(cost.model.CANONICAL) + 1)  # poses[1 + k] is step k's
 
 
 class Problem:

@@ -152,9 +152,10 @@ def update(
 
 @njit(**EXACT)
 def _step(x, v, pbest, nbest, r1, r2, active, lo, hi, vmax, k, w, c1, c2):
-    """``nbest`` (P, D), or (1, D): the same row for every particle.  In place, per particle p and dof d: v = k (w v + c1 r1 (pbest - x) + c2 r2 (nbest -
+    """In place, per particle p and dof d: v = k (w v + c1 r1 (pbest - x) + c2 r2 (nbest -
     x)) clamped to +-vmax, 0 on inactive dofs; x += v; a coordinate out of [lo, hi] is put
-    on the bound and its velocity zeroed (``enforce_limits``)."""
+    on the bound and its velocity zeroed (``enforce_limits``).  ``nbest`` is (P, D), or
+    (1, D): the same row for every particle."""
     one = nbest.shape[0] == 1
     for p in range(x.shape[0]):
         q = 0 if one else p

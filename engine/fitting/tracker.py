@@ -89,6 +89,9 @@ LIMB_GROUP: dict[str, np.ndarray | None] = {
 # direction a tracked frame's swap particle moves the share: FitSettings.collar_swap.
 SWAPS = [((sk.dof_index(f"{side}_collar_rx"), sk.dof_index(f"{side}_shoulder_rx")), sign)
          for side in "lr" for sign in (1.0, -1.0)]
+# The swaps only in a swarm that keeps this many particles to chance besides them, the
+# centre and the prediction.
+SWAP_FREE = 4
 GROUP_NAME = {sk.DOF_NAMES[_ARM["l"][0]]: "left arm", sk.DOF_NAMES[_ARM["r"][0]]: "right arm",
               sk.DOF_NAMES[_NECK[0]]: "neck"}
 
@@ -394,7 +397,8 @@ class Tracker:
             if first and self.prev is not None:
                 pred = self.last + (self.last - self.prev)
                 x[self.pid == 1] = pred
-            if first and self.s.collar_swap > 0 and self.s.particles >= 2 + len(SWAPS) + 4:
+            if first and self.s.collar_swap > 0 and \
+                    self.s.particles >= 2 + len(SWAPS) + SWAP_FREE:
                 # The collar and the shoulder turn the upper arm about nearly one axis;
                 # these particles try the centre with a share moved between them.
                 for k, (dofs, sign) in enumerate(SWAPS):
