@@ -256,11 +256,46 @@ def test_an_interrupt_inside_a_kernel_is_still_an_interrupt(capsys):
     finally:
         common.PARENT_GONE.clear()
 
+    def deep():  # numba's unpickling helpers chain one SystemError per C frame
+        try:
+            body()
+        except SystemError as exc:
+            raise SystemError("CPUDispatcher(<_columns>) returned a result with an "
+                              "exception set") from exc
+
+    assert common.run(deep) == 130
+    assert capsys.readouterr().err.strip() == "interrupted"
+
     def broken():
         raise SystemError("something else")
 
     assert common.run(broken) == 1
     assert capsys.readouterr().err.strip() == "internal error: SystemError: something else"
+
+
+def test_an_interrupt_during_a_real_kernel_loop_is_an_interrupt(capsys):
+    """``--parent-watch`` interrupts the main thread wherever it is; in a fit that is most
+    often inside a compiled kernel, whichever way numba hands the interrupt back."""
+    import _thread
+    import threading
+
+    import numpy as np
+
+    from engine.fitting.frame_data import _columns
+
+    pts = np.random.default_rng(0).random((20000, 3), dtype=np.float32)
+    _columns(pts)  # compiled before the clock starts
+
+    def body():
+        threading.Timer(0.3, _thread.interrupt_main).start()
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            _columns(pts)
+        return 0
+
+    for _ in range(5):
+        assert common.run(body) == 130
+        assert capsys.readouterr().err.strip() == "interrupted"
 
 
 def test_the_error_record_after_a_full_disk_is_not_a_second_failure(monkeypatch, capsys):

@@ -197,6 +197,19 @@ def command(argv: list[str] | None, build_parser: Callable[[], argparse.Argument
     return run(body, fail)
 
 
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` is an interrupt in disguise: one landing while a compiled kernel
+    returns comes back as "SystemError: ... returned a result with an exception set",
+    chained once per C frame it crossed (numba's own helpers add several)."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def run(body: Callable[[], int],
         fail: Callable[[str, int], int] | None = None) -> int:
     """``body()``'s exit status, every error mapped to one line and a status; ``fail``
@@ -218,9 +231,7 @@ def run(body: Callable[[], int],
     except MemoryError:
         return report("error: out of memory", 1)
     except Exception as exc:  # never a traceback; HPSO_DEBUG=1 shows one
-        if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
-            # the interrupt landed as a compiled kernel returned, which turns it into
-            # "SystemError: ... returned a result with an exception set"
+        if _interrupted(exc):
             return report(PARENT_GONE_MESSAGE if PARENT_GONE.is_set() else "interrupted", 130)
         if os.environ.get("HPSO_DEBUG"):
             raise
