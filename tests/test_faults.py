@@ -288,14 +288,21 @@ def test_an_interrupt_during_a_real_kernel_loop_is_an_interrupt(capsys):
 
     def body():
         threading.Timer(0.3, _thread.interrupt_main).start()
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
             _columns(pts)
         return 0
 
-    for _ in range(5):
-        assert common.run(body) == 130
-        assert capsys.readouterr().err.strip() == "interrupted"
+    # A job started in the background by a non-interactive shell (CI) inherits SIGINT
+    # ignored, and interrupt_main then does nothing: Python's handler, as --parent-watch
+    # installs it.
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        for _ in range(5):
+            assert common.run(body) == 130
+            assert capsys.readouterr().err.strip() == "interrupted"
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def test_the_error_record_after_a_full_disk_is_not_a_second_failure(monkeypatch, capsys):
