@@ -32,17 +32,15 @@ def fk_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot, head):
     """One particle: ``q`` (24,) metres/degrees -> ``rot`` (L,3,3), ``head`` (L,3), float64.
 
     ``rot[b]`` has the bone's local axes as columns (local Y along the limb), as in
-    ``model.bone_frames``; writes into the given arrays.
+    ``model.bone_frames``; writes into the given arrays and allocates nothing (the Euler
+    matrix is nine scalars; a turn about axis k changes only the other two rows).
     """
     deg = np.pi / 180.0
-    euler = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    ax = np.empty((3, 3))
     for b in range(rest_rel.shape[0]):
-        # R = R_last @ ... @ R_first (Blender: the first letter is applied first)
-        for i in range(3):
-            for j in range(3):
-                euler[i, j] = 1.0 if i == j else 0.0
+        # E = R_last @ ... @ R_first (Blender: the first letter is applied first)
+        e00, e01, e02 = 1.0, 0.0, 0.0
+        e10, e11, e12 = 0.0, 1.0, 0.0
+        e20, e21, e22 = 0.0, 0.0, 1.0
         for step in range(3):
             k = order[b, step]
             d = axis_dof[b, k]
@@ -51,37 +49,43 @@ def fk_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot, head):
             ang = q[d] * deg
             c = np.cos(ang)
             s = np.sin(ang)
-            for i in range(3):
-                for j in range(3):
-                    ax[i, j] = 1.0 if i == j else 0.0
-            i1 = (k + 1) % 3
-            j1 = (k + 2) % 3
-            ax[i1, i1] = c
-            ax[j1, j1] = c
-            ax[i1, j1] = -s
-            ax[j1, i1] = s
-            for i in range(3):
-                for j in range(3):
-                    tmp[i, j] = ax[i, 0] * euler[0, j] + ax[i, 1] * euler[1, j] + ax[i, 2] * euler[2, j]
-            for i in range(3):
-                for j in range(3):
-                    euler[i, j] = tmp[i, j]
-        # local = REST_REL[b] @ euler
-        for i in range(3):
-            for j in range(3):
-                tmp[i, j] = (rest_rel[b, i, 0] * euler[0, j] + rest_rel[b, i, 1] * euler[1, j]
-                             + rest_rel[b, i, 2] * euler[2, j])
+            # rows i = k+1, j = k+2 (mod 3): row_i <- c row_i - s row_j, row_j <- s row_i + c row_j
+            if k == 0:
+                e10, e11, e12, e20, e21, e22 = (c * e10 - s * e20, c * e11 - s * e21,
+                                                c * e12 - s * e22, s * e10 + c * e20,
+                                                s * e11 + c * e21, s * e12 + c * e22)
+            elif k == 1:
+                e20, e21, e22, e00, e01, e02 = (c * e20 - s * e00, c * e21 - s * e01,
+                                                c * e22 - s * e02, s * e20 + c * e00,
+                                                s * e21 + c * e01, s * e22 + c * e02)
+            else:
+                e00, e01, e02, e10, e11, e12 = (c * e00 - s * e10, c * e01 - s * e11,
+                                                c * e02 - s * e12, s * e00 + c * e10,
+                                                s * e01 + c * e11, s * e02 + c * e12)
+        # L = REST_REL[b] @ E
+        rr = rest_rel[b]
+        l00 = rr[0, 0] * e00 + rr[0, 1] * e10 + rr[0, 2] * e20
+        l01 = rr[0, 0] * e01 + rr[0, 1] * e11 + rr[0, 2] * e21
+        l02 = rr[0, 0] * e02 + rr[0, 1] * e12 + rr[0, 2] * e22
+        l10 = rr[1, 0] * e00 + rr[1, 1] * e10 + rr[1, 2] * e20
+        l11 = rr[1, 0] * e01 + rr[1, 1] * e11 + rr[1, 2] * e21
+        l12 = rr[1, 0] * e02 + rr[1, 1] * e12 + rr[1, 2] * e22
+        l20 = rr[2, 0] * e00 + rr[2, 1] * e10 + rr[2, 2] * e20
+        l21 = rr[2, 0] * e01 + rr[2, 1] * e11 + rr[2, 2] * e21
+        l22 = rr[2, 0] * e02 + rr[2, 1] * e12 + rr[2, 2] * e22
         p = parent[b]
         if p < 0:
+            rot[b, 0, 0], rot[b, 0, 1], rot[b, 0, 2] = l00, l01, l02
+            rot[b, 1, 0], rot[b, 1, 1], rot[b, 1, 2] = l10, l11, l12
+            rot[b, 2, 0], rot[b, 2, 1], rot[b, 2, 2] = l20, l21, l22
             for i in range(3):
-                for j in range(3):
-                    rot[b, i, j] = tmp[i, j]
                 head[b, i] = q[trans_dof[i]]
         else:
-            for i in range(3):
-                for j in range(3):
-                    rot[b, i, j] = (rot[p, i, 0] * tmp[0, j] + rot[p, i, 1] * tmp[1, j]
-                                    + rot[p, i, 2] * tmp[2, j])
+            for i in range(3):  # rot[b] = rot[p] @ L
+                g0, g1, g2 = rot[p, i, 0], rot[p, i, 1], rot[p, i, 2]
+                rot[b, i, 0] = g0 * l00 + g1 * l10 + g2 * l20
+                rot[b, i, 1] = g0 * l01 + g1 * l11 + g2 * l21
+                rot[b, i, 2] = g0 * l02 + g1 * l12 + g2 * l22
                 head[b, i] = head[p, i] + rot[p, i, 1] * lengths[p]
 
 
