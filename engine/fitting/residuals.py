@@ -88,10 +88,11 @@ def _limb_raw(li, a, b, r32, ell32, rot32, hlen, hrad, kind, px, py, pz, out):
 
 @njit(parallel=True, **JIT)
 def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order,
-                    trans_dof, px, py, pz, kind, tau, hlen, hrad, ell, r0, jac):
+                    trans_dof, px, py, pz, kind, tau, hlen, hrad, ell, r0, jt):
     """Forward differences of the point residuals min(min_limbs D, tau) / N: r0 at
-    params[0], jac[i, k] = (the residual at params[1 + k] - r0[i]) / h[k].  A limb whose
-    segment a step does not move keeps its distances at params[0] (not scored again)."""
+    params[0], jt[k, i] = (the residual at params[1 + k] - r0[i]) / h[k] (the Jacobian
+    transposed, a column per row).  A limb whose segment a step does not move keeps its
+    distances at params[0] (not scored again)."""
     nl = lengths.shape[0]
     n = px.shape[0]
     tau32 = np.float32(tau)
@@ -132,7 +133,7 @@ def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order
         scale = inv_n / h[k]
         for i in range(n):
             # exactly 0 where the point's truncated distance did not change
-            jac[i, k] = (np.float64(min(best[i], tau32)) - np.float64(t0[i])) * scale
+            jt[k, i] = (np.float64(min(best[i], tau32)) - np.float64(t0[i])) * scale
 
 
 # positions in Problem._args (cost._args without params): lengths, radii, the 5 tables, px,
@@ -183,17 +184,19 @@ class Problem:
                        h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The point residuals at ``x`` (N,) and their forward-difference Jacobian (N, K)
         over dofs ``idx`` with steps ``h``: the residual kernel's first N columns, the min
-        over limbs taken at every step, but a step re-scores only the limbs it moves."""
+        over limbs taken at every step, but a step re-scores only the limbs it moves.  The
+        Jacobian is the transpose of a C-contiguous (K, N) array (what
+        ``normal_equations`` reads)."""
         x = np.ascontiguousarray(x, dtype=np.float64)
         a = self._args
         poses = np.empty((idx.size + 1, x.size))
         poses[:] = x
         poses[_STEP_ROWS[:idx.size], idx] += h
         r0 = np.empty(self.n_points)
-        jac = np.empty((self.n_points, idx.size))
+        jt = np.empty((idx.size, self.n_points))
         _point_jacobian(poses, np.ascontiguousarray(h, np.float64), *a[:_KIND + 2],
-                        *a[_HLEN:_HLEN + 3], r0, jac)
-        return r0, jac
+                        *a[_HLEN:_HLEN + 3], r0, jt)
+        return r0, jt.T
 
     def residuals(self, params: np.ndarray) -> np.ndarray:
         """``residuals`` of (P, 24) poses, (P, N + L)."""
@@ -219,49 +222,48 @@ def residuals(params: np.ndarray, subject: Subject, frame: FrameData,
 
 
 @njit(**JIT)
-def _normal_equations(jac, w, r, a, g):
-    """Lower triangle of a = J^T W J, and g = J^T W r; jac (M, K).  Each row's nonzero
-    entries are gathered first (a point's residual moves only with its own chain's dofs)."""
-    m, k = jac.shape
+def _normal_equations(jt, w, r, a, g):
+    """Lower triangle of a = J^T W J (the upper zero) and g = J^T W r from jt = J^T (K, M):
+    dot products of the Jacobian's columns, four at a time."""
+    k, m = jt.shape
+    wp = np.empty(m)
     for p in range(k):
-        g[p] = 0.0
-        for q in range(k):
+        s = 0.0
+        for i in range(m):
+            v = jt[p, i] * w[i]
+            wp[i] = v
+            s += v * r[i]
+        g[p] = s
+        for q in range(p + 1, k):
             a[p, q] = 0.0
-    nz = np.empty(k, np.int64)
-    val = np.empty(k)
-    for i in range(m):
-        wi = w[i]
-        if wi == 0.0:
-            continue
-        c = 0
-        for p in range(k):
-            if jac[i, p] != 0.0:
-                nz[c] = p
-                val[c] = jac[i, p]
-                c += 1
-        ri = r[i]
-        for u in range(c):
-            jp = val[u] * wi
-            g[nz[u]] += jp * ri
-            for v in range(u + 1):
-                a[nz[u], nz[v]] += jp * val[v]
+        q = 0
+        while q + 4 <= p + 1:
+            s0 = s1 = s2 = s3 = 0.0
+            for i in range(m):
+                v = wp[i]
+                s0 += v * jt[q, i]
+                s1 += v * jt[q + 1, i]
+                s2 += v * jt[q + 2, i]
+                s3 += v * jt[q + 3, i]
+            a[p, q], a[p, q + 1], a[p, q + 2], a[p, q + 3] = s0, s1, s2, s3
+            q += 4
+        while q <= p:
+            s0 = 0.0
+            for i in range(m):
+                s0 += wp[i] * jt[q, i]
+            a[p, q] = s0
+            q += 1
 
 
 @njit(**JIT)
-def _gradient(jac, w, r, g):
-    """g = J^T W r; jac (M, K)."""
-    m, k = jac.shape
+def _gradient(jt, w, r, g):
+    """g = J^T W r from jt = J^T (K, M)."""
+    k, m = jt.shape
     for p in range(k):
-        g[p] = 0.0
-    for i in range(m):
-        wi = w[i]
-        if wi == 0.0:
-            continue
-        ri = r[i]
-        for p in range(k):
-            v = jac[i, p]
-            if v != 0.0:
-                g[p] += v * wi * ri
+        s = 0.0
+        for i in range(m):
+            s += jt[p, i] * w[i] * r[i]
+        g[p] = s
 
 
 @njit(**JIT)
@@ -301,20 +303,21 @@ def _damped_steps(a, g, lams, out):
 def normal_equations(jac: np.ndarray, w: np.ndarray,
                      r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A = J^T diag(w) J (lower triangle filled, the upper zero) and g = J^T diag(w) r;
-    jac (M, K), w and r (M,) float64."""
-    jac = np.ascontiguousarray(jac, dtype=np.float64)
-    a = np.empty((jac.shape[1], jac.shape[1]))
-    g = np.empty(jac.shape[1])
-    _normal_equations(jac, np.ascontiguousarray(w, np.float64),
+    jac (M, K) (read as its transpose: no copy when that is C-contiguous, as
+    ``Problem.point_jacobian`` gives it), w and r (M,) float64."""
+    jt = np.ascontiguousarray(np.asarray(jac, dtype=np.float64).T)
+    a = np.empty((jt.shape[0], jt.shape[0]))
+    g = np.empty(jt.shape[0])
+    _normal_equations(jt, np.ascontiguousarray(w, np.float64),
                       np.ascontiguousarray(r, np.float64), a, g)
     return a, g
 
 
 def gradient(jac: np.ndarray, w: np.ndarray, r: np.ndarray) -> np.ndarray:
     """g = J^T diag(w) r alone (``normal_equations``' second half); jac (M, K)."""
-    g = np.empty(jac.shape[1])
-    _gradient(np.ascontiguousarray(jac, np.float64), np.ascontiguousarray(w, np.float64),
-              np.ascontiguousarray(r, np.float64), g)
+    jt = np.ascontiguousarray(np.asarray(jac, dtype=np.float64).T)
+    g = np.empty(jt.shape[0])
+    _gradient(jt, np.ascontiguousarray(w, np.float64), np.ascontiguousarray(r, np.float64), g)
     return g
 
 

@@ -144,6 +144,11 @@ class Tracker:
         self.streams = ParticleStreams(settings.seed, self.pid, D)
         n_warm = int(round(settings.warm_fraction * n))
         self.is_warm = self.pid < max(n_warm, 2)
+        # Local rows of the particles with a role (global index 0: the centre, 1: the
+        # prediction, 2 + k: swap k), empty where another rank holds them.
+        self._row = {g: np.flatnonzero(self.pid == g) for g in range(2 + len(SWAPS))}
+        self._scale = settings.track_spread * np.where(self.is_warm, 1.0,
+                                                       settings.explore_scale)[:, None]
         self.phase_list = phases(settings.flat)
         self.last: np.ndarray | None = None
         self.prev: np.ndarray | None = None
@@ -391,23 +396,21 @@ class Tracker:
             old = act & ~new
             x[:, old] += (0.3 * SPREAD * z)[:, old]
         else:
-            scale = self.s.track_spread * np.where(self.is_warm, 1.0,
-                                                   self.s.explore_scale)[:, None]
-            x[:, act] += (scale * SPREAD * z)[:, act]
+            x[:, act] += (self._scale * SPREAD * z)[:, act]
             if first and self.prev is not None:
-                pred = self.last + (self.last - self.prev)
-                x[self.pid == 1] = pred
+                x[self._row[1]] = self.last + (self.last - self.prev)
             if first and self.s.collar_swap > 0 and \
                     self.s.particles >= 2 + len(SWAPS) + SWAP_FREE:
                 # The collar and the shoulder turn the upper arm about nearly one axis;
                 # these particles try the centre with a share moved between them.
-                for k, (dofs, sign) in enumerate(SWAPS):
-                    at = self.pid == 2 + k
-                    if at.any() and act[list(dofs)].all():
-                        x[at] = centre
-                        x[at, dofs[0]] += sign * self.s.collar_swap
-                        x[at, dofs[1]] -= sign * self.s.collar_swap
-        x[self.pid == 0] = centre  # elitism: the phase never starts worse than its centre
+                swap = self.s.collar_swap
+                for k, ((c, sh), sign) in enumerate(SWAPS):
+                    if act[c] and act[sh]:
+                        for r in self._row[2 + k]:
+                            x[r] = centre
+                            x[r, c] += sign * swap
+                            x[r, sh] -= sign * swap
+        x[self._row[0]] = centre  # elitism: the phase never starts worse than its centre
         return np.clip(x, bounds.lo, bounds.hi)
 
     def _run(self, bounds: Bounds, phase_list: list[Phase], centre: np.ndarray,
