@@ -72,7 +72,7 @@ class FitSettings:
     # The swarm of a tracked frame scores at most this many of the frame's points (every
     # k-th, FrameData.thinned); its refinement, the lost-limb checks and the frame's cost
     # use them all.  0: all points.
-    swarm_points: int = 250
+    swarm_points: int = 200
     lost_factor: float = 3.0
     lost_floor: float = 0.1
     lost_window: int = 10
