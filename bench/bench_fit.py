@@ -11,7 +11,8 @@ OUT/bench_fit.json and the convergence plot to OUT/fig6_convergence.png.  Frames
 frames' own seconds (``FrameFit.seconds``, as in the fit's records; the bootstrap frame
 apart), after the kernels are compiled.  The plain hierarchical PSO is the paper's
 algorithm on our cost: its five phases on every frame, warm-started from the last pose,
-100 particles, all points, no local refinement (``PLAIN``).
+100 particles, all points, no local refinement (``PLAIN``).  For the ratio the two
+alternate take by take over ``PASSES`` passes and each rate is over the summed seconds.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ SEQUENCES = [  # (name, BVH path under the shared folder, BVH frames)
 # particles, pure swarm on all the frame's points, no swap particles.
 PLAIN = FitSettings(particles=100, track_flat=False, refine=0, refine_bootstrap=0,
                     swarm_points=0, collar_swap=0.0)
+PASSES = 2  # passes of the default / plain comparison, alternating
 
 
 def shared() -> Path:
@@ -93,6 +95,7 @@ def track(data: Data, settings: FitSettings, n: int | None = None) -> dict:
         modes.append(fit.mode)
     secs_t = np.array(secs[1:])
     return {
+        "tracked": len(secs_t), "track_seconds": float(secs_t.sum()),
         "frames": len(errs), "mean_mm": float(np.mean(errs)),
         "median_frame_mm": float(np.median(errs)),
         "bootstrap_s": float(secs[0]), "bootstrap_mm": float(errs[0]),
@@ -201,21 +204,36 @@ def main(argv: list[str] | None = None) -> int:
           f"{default.track_flat_stop.min_iter}/{default.track_flat_stop.cap} iterations, "
           f"refinement {default.refine} iterations per stage (bootstrap "
           f"{default.refine_bootstrap}), {default.starts} bootstrap starts")
-    for name, data in datas.items():
-        r = track(data, default, n)
-        results["tracking"][name] = r
+    # Default and plain alternate, take by take, for PASSES passes; each frame rate is the
+    # frames over the summed seconds of its passes, so a slow spell of a shared machine
+    # weighs on both sides of the ratio alike.  (The fits repeat to the bit: one seed.)
+    runs: dict = {}
+    for _ in range(PASSES):
+        for name, data in datas.items():
+            for label, s in (("", default), (" plain HPSO", PLAIN)):
+                runs.setdefault(name + label, []).append(track(data, s, n))
+    for key, rs in runs.items():
+        r = dict(rs[0])
+        secs = sum(x["track_seconds"] for x in rs)
+        r["track_fps"] = sum(x["tracked"] for x in rs) / secs if secs > 0 else None
+        r["passes"] = [x["track_fps"] for x in rs]
+        results["tracking"][key] = r
+    for name in datas:
+        r = results["tracking"][name]
         print(f"{name:12s} {r['frames']:4d} frames  mean joint error {r['mean_mm']:6.1f} mm  "
               f"tracking {r['track_fps']:6.1f} frames/s ({r['track_iterations']:.0f} it/frame)"
               f"  bootstrap {r['bootstrap_s']:.2f} s / {r['bootstrap_mm']:.1f} mm"
               f"  recovered {r['recovered_frames']}")
-    for name, data in datas.items():
-        r = track(data, PLAIN, n)
-        results["tracking"][name + " plain HPSO"] = r
+    for name in datas:
+        r = results["tracking"][name + " plain HPSO"]
         d = results["tracking"][name]
         print(f"{name:12s} plain hierarchical PSO (100 particles, phases every frame, all "
               f"points, no refinement): {r['mean_mm']:6.1f} mm, {r['track_fps']:6.1f} frames/s "
               f"({r['track_iterations']:.0f} it/frame) -> default is "
               f"{d['track_fps'] / r['track_fps']:.1f}x faster")
+    print("passes, frames/s: " + "; ".join(
+        f"{k} " + " / ".join(f"{v:.1f}" for v in r["passes"])
+        for k, r in results["tracking"].items()))
     rows = results["tracking"]
     allm = np.mean([rows[k]["mean_mm"] for k in datas])
     fps = np.mean([rows[k]["track_fps"] for k in datas])
