@@ -41,6 +41,9 @@ _DAMPING = np.array(DAMPING)
 RETRIES = 2
 WEIGHTING = "plain"  # or "irls" (weights 1 / max(r, EPS): squares matching the L1-like mean)
 M2D_IN_STEP = False  # the limbs' model->data residuals in the step (always in the cost test)
+# The points' Jacobian: "closed" (engine.fitting.jacobian, where the cost allows it: the
+# cylinder kind without elliptic limbs) or "forward" differences.
+JACOBIAN = "closed"
 
 
 @dataclass
@@ -63,12 +66,16 @@ def _weights(r: np.ndarray, n_points: int, n_limbs: int) -> np.ndarray:
 
 def _jacobian(x: np.ndarray, idx: np.ndarray, hi: np.ndarray, problem: Problem,
               points_only: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(residuals at x (M,), Jacobian (M, K)) by forward differences (backward at an upper
-    bound).  ``points_only`` (default: not M2D_IN_STEP): the rows are the N points'
-    (``Problem.point_jacobian``); else all N + L rows of the residual kernel."""
+    """(residuals at x (M,), Jacobian (M, K)): in closed form (``JACOBIAN``, where the cost
+    allows it), else by forward differences (backward at an upper bound).  ``points_only``
+    (default: not M2D_IN_STEP): the rows are the N points' (``Problem.point_jacobian``);
+    else all N + L rows of the residual kernel (forward differences)."""
+    points = (not M2D_IN_STEP) if points_only is None else points_only
+    if points and JACOBIAN == "closed" and problem.closed_form:
+        return problem.point_jacobian_closed(x, idx)
     h = FD_STEP[idx].copy()
     h[x[idx] + h > hi[idx]] *= -1.0
-    if (not M2D_IN_STEP) if points_only is None else points_only:
+    if points:
         return problem.point_jacobian(x, idx, h)
     poses = np.tile(x, (idx.size + 1, 1))
     poses[1 + np.arange(idx.size), idx] += h

@@ -21,6 +21,7 @@ from . import cost
 from .data_term import BIG, _ell_distances, _limb_distances, d2m_one
 from .fk_kernel import pose_one
 from .frame_data import FrameData
+from .jacobian import _analytic_jacobian
 from .jit import JIT
 from .model import Subject
 from .model_term import m2d_one
@@ -179,6 +180,24 @@ class Problem:
         out = np.empty(params.shape[0])
         cost._evaluate_batch(params, *self._args, out)
         return out
+
+    @property
+    def closed_form(self) -> bool:
+        """Whether ``point_jacobian_closed`` applies: the cylinder kind, no elliptic limb."""
+        a = self._args
+        return a[_KIND] == 0 and not np.any(a[_HLEN + 2][:, 0] > 0.0)
+
+    def point_jacobian_closed(self, x: np.ndarray,
+                              idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``point_jacobian``'s (r0 (N,), Jacobian (N, K)) in closed form
+        (``engine.fitting.jacobian``; only where ``closed_form``)."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        a = self._args
+        r0 = np.empty(self.n_points)
+        jt = np.empty((idx.size, self.n_points))
+        _analytic_jacobian(x, np.ascontiguousarray(idx, np.int64), *a[:_KIND],
+                           a[_KIND + 1], a[_HLEN], a[_HLEN + 1], r0, jt)
+        return r0, jt.T
 
     def point_jacobian(self, x: np.ndarray, idx: np.ndarray,
                        h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

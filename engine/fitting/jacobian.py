@@ -1,0 +1,168 @@
+"""The points' residual Jacobian in closed form, for the cylinder cost without elliptic limbs.
+
+Residual i is ``min(D_i, tau) / N`` with ``D_i = | |p_i - c_i| - r |``, ``c_i`` the
+nearest point of the nearest limb's (or its hand's) segment.  A dof moves that segment
+rigidly: a translation at velocity ``e_k``; an Euler turn of bone j about its world axis
+``w`` through the bone's head ``o``, every limb below j with it (``c' = w x (c - o)``).
+With the unit normal ``n = (p - c) / |p - c|`` (the closest point's own slide along the
+segment is normal to ``n``), ``dD = -sign(|p - c| - r) n . c'``, zero where ``D >= tau``,
+for a point on the axis, and for dofs that do not move the nearest limb.  The min over
+limbs is taken at the pose (a step that would change a point's nearest limb is not
+seen; forward differences see it).  One pass over the limbs, then a vectorised loop per
+dof.  Distances and ``r0`` are the cost kernel's own float32 numbers.  Reference: central
+differences of ``tests/support/naive.py``'s residuals (``tests/test_refine.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .data_term import BIG, _limb_distances
+from .fk_kernel import fk_one, segments_f32
+from .jit import JIT
+
+
+@njit(**JIT)
+def _closest(ax, ay, az, bx, by, bz, px, py, pz):
+    """(closest point of segment ab to p, float64 x, y, z)."""
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    l2 = abx * abx + aby * aby + abz * abz
+    t = 0.0
+    if l2 > 0.0:
+        t = ((px - ax) * abx + (py - ay) * aby + (pz - az) * abz) / l2
+        t = min(max(t, 0.0), 1.0)
+    return ax + t * abx, ay + t * aby, az + t * abz
+
+
+@njit(**JIT)
+def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
+                       px, py, pz, tau, hlen, hrad, r0, jt):
+    """r0[i] = min(D_i, tau) / N at pose ``x`` (24,); jt[k, i] = d r_i / d x[idx[k]]
+    (per metre or degree); cylinder kind, no elliptic limb."""
+    nl = lengths.shape[0]
+    n = px.shape[0]
+    nd = x.shape[0]
+    rot = np.empty((nl, 3, 3))
+    head = np.empty((nl, 3))
+    fk_one(x, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot, head)
+    a = np.empty((nl, 3), np.float32)
+    b = np.empty((nl, 3), np.float32)
+    segments_f32(rot, head, lengths, a, b)
+    r32 = radii.astype(np.float32)
+    tau32 = np.float32(tau)
+    inv_n = 1.0 / n
+    # the nearest limb of every point, as the cost kernel finds it
+    best = np.empty(n, np.float32)
+    arg = np.zeros(n, np.int64)
+    for i in range(n):
+        best[i] = BIG
+    for li in range(nl):
+        _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2], r32[li],
+                        0, px, py, pz, best, arg, li)
+    hb = np.zeros((nl, 3), np.float32)  # hand tips
+    for li in range(nl):
+        if hlen[li] > 0.0:
+            dx, dy, dz = b[li, 0] - a[li, 0], b[li, 1] - a[li, 1], b[li, 2] - a[li, 2]
+            ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+            k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
+            hb[li, 0], hb[li, 1], hb[li, 2] = b[li, 0] + k * dx, b[li, 1] + k * dy, \
+                b[li, 2] + k * dz
+            _limb_distances(b[li, 0], b[li, 1], b[li, 2], hb[li, 0], hb[li, 1], hb[li, 2],
+                            hrad[li], 0, px, py, pz, best, arg, li)
+    # per point: sign(|p - c| - r) / N (0 if clamped), the normal n and c x n
+    g = np.zeros(n)
+    nrm = np.zeros((3, n))
+    cxn = np.zeros((3, n))
+    for i in range(n):
+        t = min(best[i], tau32)
+        r0[i] = t * inv_n
+        if best[i] >= tau32:
+            continue
+        li = arg[i]
+        p0, p1, p2 = np.float64(px[i]), np.float64(py[i]), np.float64(pz[i])
+        c0, c1, c2 = _closest(np.float64(a[li, 0]), np.float64(a[li, 1]), np.float64(a[li, 2]),
+                              np.float64(b[li, 0]), np.float64(b[li, 1]), np.float64(b[li, 2]),
+                              p0, p1, p2)
+        rad = np.float64(r32[li])
+        if hlen[li] > 0.0:  # the hand, where it is the nearer segment
+            h0, h1, h2 = _closest(np.float64(b[li, 0]), np.float64(b[li, 1]),
+                                  np.float64(b[li, 2]), np.float64(hb[li, 0]),
+                                  np.float64(hb[li, 1]), np.float64(hb[li, 2]), p0, p1, p2)
+            dl = abs(np.sqrt((p0 - c0) ** 2 + (p1 - c1) ** 2 + (p2 - c2) ** 2) - rad)
+            hr = np.float64(hrad[li])
+            dh = abs(np.sqrt((p0 - h0) ** 2 + (p1 - h1) ** 2 + (p2 - h2) ** 2) - hr)
+            if dh < dl:
+                c0, c1, c2, rad = h0, h1, h2, hr
+        v0, v1, v2 = p0 - c0, p1 - c1, p2 - c2
+        rho = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        if rho <= 1e-12:
+            continue
+        v0, v1, v2 = v0 / rho, v1 / rho, v2 / rho
+        g[i] = inv_n if rho >= rad else -inv_n  # sign(|p - c| - r) / N
+        nrm[0, i], nrm[1, i], nrm[2, i] = v0, v1, v2
+        cxn[0, i] = c1 * v2 - c2 * v1
+        cxn[1, i] = c2 * v0 - c0 * v2
+        cxn[2, i] = c0 * v1 - c1 * v0
+    # each rotational dof: its bone, its world axis (per degree) and the bone's head
+    dof_bone = np.full(nd, -1, np.int64)
+    axis = np.zeros((nd, 3))
+    deg = np.pi / 180.0
+    for bn in range(nl):
+        pb = parent[bn]
+        # F = rot[parent] @ REST_REL[bn] (the root: REST_REL alone), then F @ R of each turn
+        # from the last applied to the first: the axis of a turn is F's column k then.
+        f = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                if pb < 0:
+                    f[i, j] = rest_rel[bn, i, j]
+                else:
+                    f[i, j] = (rot[pb, i, 0] * rest_rel[bn, 0, j] + rot[pb, i, 1]
+                               * rest_rel[bn, 1, j] + rot[pb, i, 2] * rest_rel[bn, 2, j])
+        for step in range(2, -1, -1):
+            k = order[bn, step]
+            d = axis_dof[bn, k]
+            if d < 0:
+                continue
+            dof_bone[d] = bn
+            for i in range(3):
+                axis[d, i] = f[i, k] * deg
+            ang = x[d] * deg
+            c, s = np.cos(ang), np.sin(ang)
+            i1, j1 = (k + 1) % 3, (k + 2) % 3
+            for i in range(3):  # F <- F @ R_k(ang)
+                u, w = f[i, i1], f[i, j1]
+                f[i, i1] = u * c + w * s
+                f[i, j1] = -u * s + w * c
+    # moves[bn, li]: limb li lies below bone bn (or is it)
+    moves = np.zeros((nl, nl), np.bool_)
+    for li in range(nl):
+        j = li
+        while j >= 0:
+            moves[j, li] = True
+            j = parent[j]
+    for col in range(idx.shape[0]):
+        d = idx[col]
+        t_axis = -1
+        for k in range(3):
+            if trans_dof[k] == d:
+                t_axis = k
+        if t_axis >= 0:  # c' = e_k for every limb
+            for i in range(n):
+                jt[col, i] = -g[i] * nrm[t_axis, i]
+            continue
+        bn = dof_bone[d]
+        if bn < 0:
+            for i in range(n):
+                jt[col, i] = 0.0
+            continue
+        w0, w1, w2 = axis[d, 0], axis[d, 1], axis[d, 2]
+        o0, o1, o2 = head[bn, 0], head[bn, 1], head[bn, 2]
+        # n . (w x (c - o)) = w . (c x n) - (w x o) . n
+        q0, q1, q2 = w1 * o2 - w2 * o1, w2 * o0 - w0 * o2, w0 * o1 - w1 * o0
+        mv = moves[bn]
+        for i in range(n):
+            val = (w0 * cxn[0, i] + w1 * cxn[1, i] + w2 * cxn[2, i]
+                   - q0 * nrm[0, i] - q1 * nrm[1, i] - q2 * nrm[2, i])
+            jt[col, i] = -g[i] * val if mv[arg[i]] else 0.0
