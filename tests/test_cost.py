@@ -53,6 +53,10 @@ def test_fk_kernel_matches_model():
     np.testing.assert_allclose(b, b_ref, atol=1e-12)
     np.testing.assert_allclose(fk_kernel.forward_kinematics(params, S.lengths),
                                model.forward_kinematics(params, S), atol=1e-12)
+    # one pose's output joints: the batch's numbers to the bit
+    batch = fk_kernel.forward_kinematics(params, S.lengths)
+    for q, want in zip(params, batch):
+        np.testing.assert_array_equal(fk_kernel.joints_one(q, S.lengths), want)
     # both against the independent reference (4x4 transforms, scipy's Euler angles)
     rot_naive, head_naive = naive.bone_frames(params, S.lengths)
     np.testing.assert_allclose(rot_ref, rot_naive, atol=1e-12)

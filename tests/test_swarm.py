@@ -116,6 +116,19 @@ def test_personal_bests_only_improve():
     assert np.all(s.pbest_f <= np.linspace(0, 1, 10))
 
 
+def test_personal_best_kernel_matches_numpy():
+    """Ties keep the old best; inf costs never win."""
+    rng = np.random.default_rng(9)
+    s = _swarm(40, 7)
+    s.pbest_f = rng.random(40)
+    s.f = np.where(rng.random(40) < 0.3, s.pbest_f, rng.random(40))
+    s.f[:3] = np.inf
+    want_f, want_x = naive.adopt_bests(s.f, s.x, s.pbest_f, s.pbest_x)
+    update_bests(s)
+    np.testing.assert_array_equal(s.pbest_f, want_f)
+    np.testing.assert_array_equal(s.pbest_x, want_x)
+
+
 def test_ring_best_matches_a_plain_loop():
     rng = np.random.default_rng(5)
     f = rng.random(13)

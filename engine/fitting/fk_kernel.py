@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import model
-from .jit import JIT
+from .jit import EXACT, JIT
 
 # Rotation order of every bone as axis indices in the order applied ('XYZ' -> 0, 1, 2).
 ORDER_IDX = np.array([["XYZ".index(c) for c in o] for o in model.ORDER], dtype=np.int64)
@@ -150,3 +150,33 @@ def forward_kinematics(params: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     joints[:, model.HEAD_JOINT] = head
     joints[:, model.TAIL_JOINT] = tail
     return joints
+
+
+@njit(**EXACT)
+def _joints_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof, head_joint,
+                tail_joint, out):
+    """out (10,3): one pose's joints (``forward_kinematics`` of one row, serially; the tails
+    rounded as numpy adds them: no fused multiply-add)."""
+    nl = lengths.shape[0]
+    rot = np.empty((nl, 3, 3))
+    head = np.empty((nl, 3))
+    fk_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot, head)
+    for b in range(nl):  # heads, then tails (a joint that is both takes the tail's)
+        for i in range(3):
+            out[head_joint[b], i] = head[b, i]
+    for b in range(nl):
+        for i in range(3):
+            out[tail_joint[b], i] = head[b, i] + rot[b, i, 1] * lengths[b]
+
+
+_JOINT_ROWS = (np.ascontiguousarray(model.HEAD_JOINT, np.int64),
+               np.ascontiguousarray(model.TAIL_JOINT, np.int64))
+
+
+def joints_one(params: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """``forward_kinematics(params, lengths)[0]`` for one pose (24,) float64, (10,3), without
+    the batch kernel's thread dispatch (a fitted frame's output joints)."""
+    out = np.empty((model.N_JOINT, 3))
+    _joints_one(np.ascontiguousarray(params, dtype=np.float64),
+                np.ascontiguousarray(lengths, dtype=np.float64), *TABLES, *_JOINT_ROWS, out)
+    return out

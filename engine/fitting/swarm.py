@@ -107,6 +107,15 @@ class Bounds:
             raise ValueError("bounds: lo and hi must have one shape with lo <= hi")
         self.vmax = self.vmax_frac * (self.hi - self.lo)
 
+    @classmethod
+    def checked(cls, lo: np.ndarray, hi: np.ndarray, vmax_frac: float) -> Bounds:
+        """Bounds from float64 (D,) arrays the caller has already checked (lo <= hi), as
+        the tracker's per-frame box is: without the constructor's checks."""
+        b = object.__new__(cls)
+        b.lo, b.hi, b.vmax_frac = lo, hi, vmax_frac
+        b.vmax = vmax_frac * (hi - lo)
+        return b
+
 
 def enforce_limits(x: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
     """In place: clip ``x`` into [lo, hi] and zero the velocity that pushed it out."""
@@ -178,10 +187,17 @@ def _step(x, v, pbest, nbest, r1, r2, active, lo, hi, vmax, k, w, c1, c2):
 
 def update_bests(state: SwarmState) -> None:
     """In place: where the new cost ``f`` beats the personal best, adopt ``x``."""
-    better = state.f < state.pbest_f
-    if better.any():
-        state.pbest_f[better] = state.f[better]
-        state.pbest_x[better] = state.x[better]
+    _adopt(state.f, state.x, state.pbest_f, state.pbest_x)
+
+
+@njit(**EXACT)
+def _adopt(f, x, pbest_f, pbest_x):
+    """pbest_f[p], pbest_x[p] = f[p], x[p] where f[p] < pbest_f[p]."""
+    for p in range(f.shape[0]):
+        if f[p] < pbest_f[p]:
+            pbest_f[p] = f[p]
+            for d in range(x.shape[1]):
+                pbest_x[p, d] = x[p, d]
 
 
 def ring_best(

@@ -239,7 +239,7 @@ class Tracker:
         self.limb_hist.append(limb)
         self.cost_hist.append(f)
         self.prev, self.last = self.last, x.copy()
-        joints = fk_kernel.forward_kinematics(x, self.subject.lengths)[0]
+        joints = fk_kernel.joints_one(x, self.subject.lengths)
         iters = int(sum(p["iterations"] for p in log))
         return FrameFit(params=x, joints=joints, cost=float(f), iterations=iters,
                         seconds=time.perf_counter() - t0, mode=mode, phases=log,
@@ -251,7 +251,9 @@ class Tracker:
         m = self.s.root_margin
         lo[:3] = np.maximum(lo[:3], np.asarray(self._fd.lo, np.float64) - m)
         hi[:3] = np.minimum(hi[:3], np.asarray(self._fd.hi, np.float64) + m)
-        return Bounds(lo, hi, vmax_frac=self.s.pso.vmax_frac)
+        if (lo[:3] > hi[:3]).any():  # not from a cloud's own box: let Bounds say so
+            return Bounds(lo, hi, vmax_frac=self.s.pso.vmax_frac)
+        return Bounds.checked(lo, hi, self.s.pso.vmax_frac)
 
     def _eval(self, x: np.ndarray, cs: object = None, thin: bool = False) -> np.ndarray:
         """Costs of poses ``x`` (P, 24) on this frame, or on its thinned points (the

@@ -424,6 +424,12 @@ def pso_update(x, v, pbest, nbest, r1, r2, active, lo, hi, vmax, k, w, c1, c2):
     v[out] = 0.0
 
 
+def adopt_bests(f, x, pbest_f, pbest_x):
+    """Personal bests after an evaluation, as numpy masks: (pbest_f, pbest_x) copies."""
+    better = f < pbest_f
+    return np.where(better, f, pbest_f), np.where(better[:, None], x, pbest_x)
+
+
 def stream_rows(seed, pid, frame, attempt, stream, first, rows, dim):
     """SplitMix64 in Python integers: (P, rows, dim) values of each particle's stream, as
     ``engine.fitting.streams`` documents its keys (frames keyed as frame * 64 + attempt)."""
