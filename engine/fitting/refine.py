@@ -3,9 +3,10 @@
 ``refine(x, f, lo, hi, active, subject, frame, settings, iterations)`` lowers the cost of the
 pose ``x`` (24,) over the ``active`` dofs, within the bounds [lo, hi]; it never raises it.
 Per iteration: the points' residuals of ``engine.fitting.residuals`` (truncated distances
-to their nearest limb) and their forward-difference Jacobian over the active dofs, the min
-over limbs taken at every step (a step re-scores only the limbs it moves; 1 + K poses in one
-parallel kernel call); least squares on them (``WEIGHTING``); a few damped Gauss-Newton
+to their nearest limb) and their Jacobian over the active dofs: in closed form
+(``engine.fitting.jacobian``) for the cylinder cost, else by forward differences with the
+min over limbs taken at every step (a step re-scores only the limbs it moves; 1 + K poses in
+one parallel kernel call); least squares on them (``WEIGHTING``); a few damped Gauss-Newton
 steps (Marquardt scaling), clipped into the bounds and scored by the real cost
 (``engine.fitting.cost.evaluate``, one batched call); the best is kept only if it lowers the
 cost.  With ``chord`` the later iterations reuse the first Jacobian (the chord method:
