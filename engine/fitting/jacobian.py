@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from .data_term import BIG, _limb_distances
-from .fk_kernel import fk_one, segments_f32
+from .fk_kernel import pose_one
 from .jit import JIT
 
 
@@ -43,12 +43,7 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
     nl = lengths.shape[0]
     n = px.shape[0]
     nd = x.shape[0]
-    rot = np.empty((nl, 3, 3))
-    head = np.empty((nl, 3))
-    fk_one(x, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot, head)
-    a = np.empty((nl, 3), np.float32)
-    b = np.empty((nl, 3), np.float32)
-    segments_f32(rot, head, lengths, a, b)
+    rot, head, a, b, _ = pose_one(x, lengths, rest_rel, parent, axis_dof, order, trans_dof)
     r32 = radii.astype(np.float32)
     tau32 = np.float32(tau)
     inv_n = 1.0 / n
