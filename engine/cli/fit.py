@@ -141,9 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tau", type=float, help="cost truncation (metres)")
     p.add_argument("--max-points", type=int, default=FitSettings.max_points,
                    help="points used per frame (random subset above this)")
-    p.add_argument("--swarm-points", type=int, default=FitSettings.swarm_points,
+    p.add_argument("--swarm-points", type=int, default=FitSettings.swarm_points, metavar="N",
                    help="points the swarm of a tracked frame scores (every k-th; its "
-                   "refinement uses all); 0: all")
+                   f"refinement uses all; default {FitSettings.swarm_points}); 0: all")
     p.add_argument("--chunks", type=int, default=1, metavar="K",
                    help="fit K stretches of the sequence in parallel (default 1)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
