@@ -118,7 +118,9 @@ def check_fit1(ok: Checks, out: Path, res: dict, fit1: dict) -> None:
     ok(any(running(s) for s in samples), "fit 1 ran as a modal operator",
        f"modal operators seen: {sorted({m for s in samples for m in s['modal']})}")
     esc_t = esc["t"] if esc else None
-    counts = growth(samples, until=esc_t)
+    # the count at the press itself is the last look while the operator still runs (the
+    # first tick after the bootstrap may key a burst and reach the cancel point at once)
+    counts = growth(samples, until=esc_t) + ([esc["keys"]] if esc else [])
     increases = sum(b > a for a, b in zip(counts, counts[1:]))
     distinct = sorted(set(counts))
     ok(increases >= 2 and 0 < len(distinct) and counts and counts[0] < counts[-1],
