@@ -132,7 +132,7 @@ def test_point_jacobian_matches_numpy(settings):
     near = naive.nearest_limb(poses[[0, 4]], S, frame, settings)
     fore = sk.LIMBS.index("r_wrist")
     other = (near[0] != fore) & (near[1] != fore)
-    # exactly 0 (the normal equations skip zero entries)
+    # exactly 0 (no noise where the point's distance did not change)
     assert (jac[other, 3] == 0).all() and np.abs(jac[~other, 3]).max() > 0
 
 

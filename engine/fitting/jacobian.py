@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .data_term import BIG, _limb_distances
+from .data_term import d2m_one
 from .fk_kernel import pose_one
 from .jit import JIT
 
@@ -43,19 +43,17 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
     nl = lengths.shape[0]
     n = px.shape[0]
     nd = x.shape[0]
-    rot, head, a, b, _ = pose_one(x, lengths, rest_rel, parent, axis_dof, order, trans_dof)
+    rot, head, a, b, rot32 = pose_one(x, lengths, rest_rel, parent, axis_dof, order,
+                                      trans_dof)
     r32 = radii.astype(np.float32)
     tau32 = np.float32(tau)
     inv_n = 1.0 / n
-    # the nearest limb of every point, as the cost kernel finds it
+    # the nearest limb of every point (hands counting as their forearm): the cost kernel's
     best = np.empty(n, np.float32)
     arg = np.zeros(n, np.int64)
-    for i in range(n):
-        best[i] = BIG
-    for li in range(nl):
-        _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2], r32[li],
-                        0, px, py, pz, best, arg, li)
-    hb = np.zeros((nl, 3), np.float32)  # hand tips
+    d2m_one(a, b, r32, hlen, hrad, np.zeros((nl, 3), np.float32), rot32, px, py, pz, 0,
+            tau32, best, arg)
+    hb = np.zeros((nl, 3), np.float32)  # hand tips, as d2m_one places them
     for li in range(nl):
         if hlen[li] > 0.0:
             dx, dy, dz = b[li, 0] - a[li, 0], b[li, 1] - a[li, 1], b[li, 2] - a[li, 2]
@@ -63,8 +61,6 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
             k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
             hb[li, 0], hb[li, 1], hb[li, 2] = b[li, 0] + k * dx, b[li, 1] + k * dy, \
                 b[li, 2] + k * dz
-            _limb_distances(b[li, 0], b[li, 1], b[li, 2], hb[li, 0], hb[li, 1], hb[li, 2],
-                            hrad[li], 0, px, py, pz, best, arg, li)
     # per point: sign(|p - c| - r) / N (0 if clamped), the normal n and c x n
     g = np.zeros(n)
     nrm = np.zeros((3, n))
