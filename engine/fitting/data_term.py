@@ -129,6 +129,41 @@ def _ell_distances(hx, hy, hz, rot, ln, sa, sb, sc, px, py, pz, best, arg, li):
 
 
 @njit(**JIT)
+def hand_tip(a, b, hlen, li):
+    """(x, y, z) float32 of limb li's hand tip: from its tail b along (b - a), hlen[li] long."""
+    dx = b[li, 0] - a[li, 0]
+    dy = b[li, 1] - a[li, 1]
+    dz = b[li, 2] - a[li, 2]
+    ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+    k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
+    return b[li, 0] + k * dx, b[li, 1] + k * dy, b[li, 2] + k * dz
+
+
+@njit(**JIT)
+def limb_into(li, a, b, radii, ell, rot32, kind, px, py, pz, best, arg):
+    """best[i] = min(best[i], D(point i, limb li)) (its elliptic cross-section where
+    ell[li, 0] > 0, cylinder kind); arg[i] = li where it improved (if arg given)."""
+    if kind == 0 and ell[li, 0] > 0.0:
+        dx = b[li, 0] - a[li, 0]
+        dy = b[li, 1] - a[li, 1]
+        dz = b[li, 2] - a[li, 2]
+        _ell_distances(a[li, 0], a[li, 1], a[li, 2], rot32[li],
+                       np.sqrt(dx * dx + dy * dy + dz * dz), ell[li, 0], ell[li, 1],
+                       ell[li, 2], px, py, pz, best, arg, li)
+    else:
+        _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2],
+                        radii[li], kind, px, py, pz, best, arg, li)
+
+
+@njit(**JIT)
+def hand_into(li, a, b, hlen, hrad, kind, px, py, pz, best, arg):
+    """As ``limb_into`` for limb li's hand (hlen[li] > 0), a segment from b to its tip."""
+    tx, ty, tz = hand_tip(a, b, hlen, li)
+    _limb_distances(b[li, 0], b[li, 1], b[li, 2], tx, ty, tz, hrad[li], kind, px, py, pz,
+                    best, arg, li)
+
+
+@njit(**JIT)
 def d2m_one(a, b, radii, hlen, hrad, ell, rot32, px, py, pz, kind, tau, best, arg):
     """Mean over points of min(min_limbs D, tau) for one particle (float64).
 
@@ -142,25 +177,10 @@ def d2m_one(a, b, radii, hlen, hrad, ell, rot32, px, py, pz, kind, tau, best, ar
     for i in range(n):
         best[i] = BIG
     for li in range(a.shape[0]):
-        if kind == 0 and ell[li, 0] > 0.0:
-            dx = b[li, 0] - a[li, 0]
-            dy = b[li, 1] - a[li, 1]
-            dz = b[li, 2] - a[li, 2]
-            _ell_distances(a[li, 0], a[li, 1], a[li, 2], rot32[li],
-                           np.sqrt(dx * dx + dy * dy + dz * dz), ell[li, 0], ell[li, 1],
-                           ell[li, 2], px, py, pz, best, arg, li)
-            continue
-        _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2], radii[li], kind,
-                        px, py, pz, best, arg, li)
+        limb_into(li, a, b, radii, ell, rot32, kind, px, py, pz, best, arg)
     for li in range(a.shape[0]):
         if hlen[li] > 0.0:
-            dx = b[li, 0] - a[li, 0]
-            dy = b[li, 1] - a[li, 1]
-            dz = b[li, 2] - a[li, 2]
-            ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-            k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
-            _limb_distances(b[li, 0], b[li, 1], b[li, 2], b[li, 0] + k * dx, b[li, 1] + k * dy,
-                            b[li, 2] + k * dz, hrad[li], kind, px, py, pz, best, arg, li)
+            hand_into(li, a, b, hlen, hrad, kind, px, py, pz, best, arg)
     total = 0.0
     for i in range(n):
         total += min(best[i], tau)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .data_term import d2m_one
+from .data_term import d2m_one, hand_tip
 from .fk_kernel import pose_one
 from .jit import JIT
 
@@ -56,11 +56,7 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
     hb = np.zeros((nl, 3), np.float32)  # hand tips, as d2m_one places them
     for li in range(nl):
         if hlen[li] > 0.0:
-            dx, dy, dz = b[li, 0] - a[li, 0], b[li, 1] - a[li, 1], b[li, 2] - a[li, 2]
-            ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-            k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
-            hb[li, 0], hb[li, 1], hb[li, 2] = b[li, 0] + k * dx, b[li, 1] + k * dy, \
-                b[li, 2] + k * dz
+            hb[li, 0], hb[li, 1], hb[li, 2] = hand_tip(a, b, hlen, li)
     # per point: sign(|p - c| - r) / N (0 if clamped), the normal n and c x n
     g = np.zeros(n)
     nrm = np.zeros((3, n))

@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import cost
-from .data_term import BIG, _ell_distances, _limb_distances, d2m_one
+from .data_term import BIG, d2m_one, hand_into, limb_into
 from .fk_kernel import pose_one
 from .frame_data import FrameData
 from .jacobian import _analytic_jacobian
@@ -67,24 +67,12 @@ def _residual_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, t
 @njit(**JIT)
 def _limb_raw(li, a, b, r32, ell32, rot32, hlen, hrad, kind, px, py, pz, out):
     """out[i] = D(point i, limb li), its hand included (the nearer of the two)."""
-    m = px.shape[0]
-    for i in range(m):
+    for i in range(px.shape[0]):
         out[i] = BIG
     noarg = np.empty(0, np.int64)
-    dx = b[li, 0] - a[li, 0]
-    dy = b[li, 1] - a[li, 1]
-    dz = b[li, 2] - a[li, 2]
-    ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-    if kind == 0 and ell32[li, 0] > 0.0:
-        _ell_distances(a[li, 0], a[li, 1], a[li, 2], rot32[li], ln, ell32[li, 0],
-                       ell32[li, 1], ell32[li, 2], px, py, pz, out, noarg, li)
-    else:
-        _limb_distances(a[li, 0], a[li, 1], a[li, 2], b[li, 0], b[li, 1], b[li, 2],
-                        r32[li], kind, px, py, pz, out, noarg, li)
+    limb_into(li, a, b, r32, ell32, rot32, kind, px, py, pz, out, noarg)
     if hlen[li] > 0.0:
-        k = hlen[li] / ln if ln > 0.0 else np.float32(0.0)
-        _limb_distances(b[li, 0], b[li, 1], b[li, 2], b[li, 0] + k * dx, b[li, 1] + k * dy,
-                        b[li, 2] + k * dz, hrad[li], kind, px, py, pz, out, noarg, li)
+        hand_into(li, a, b, hlen, hrad, kind, px, py, pz, out, noarg)
 
 
 @njit(parallel=True, **JIT)
