@@ -18,7 +18,6 @@ from engine.fitting.swarm import (
     Bounds,
     PSOParams,
     SwarmState,
-    enforce_limits,
     ring_best,
     update,
     update_bests,
@@ -56,11 +55,19 @@ def test_every_particle_respects_every_limit(seed, kind):
 
 
 def test_limit_hit_zeroes_that_velocity_component():
-    x = np.array([[0.0, 5.0]])
-    v = np.array([[3.0, -1.0]])
-    enforce_limits(x, v, np.array([-1.0, 6.0]), np.array([1.0, 9.0]))
-    np.testing.assert_array_equal(x, [[0.0, 6.0]])
-    np.testing.assert_array_equal(v, [[3.0, 0.0]])
+    # dof 1 is pushed below its bound: put on it, its velocity zeroed; dof 0 moves inside
+    # its bounds and keeps its velocity.
+    s = SwarmState.create(np.zeros((1, 24)), np.arange(1))
+    s.x[0, 1] = 6.5
+    s.v[0, 0], s.v[0, 1] = 0.1, -100.0
+    s.pbest_x[:] = s.x
+    lo, hi = np.full(24, -10.0), np.full(24, 10.0)
+    lo[1] = 6.0
+    ones = np.ones((1, 24))
+    update(s, s.x.copy(), ones, ones, np.ones(24, bool), Bounds(lo, hi), PSOParams())
+    assert s.x[0, 1] == 6.0 and s.v[0, 1] == 0.0
+    assert s.v[0, 0] > 0.0 and s.x[0, 0] == s.v[0, 0]
+    assert np.all(s.v[0, 2:] == 0.0)
 
 
 def test_update_is_the_constricted_pso_step():

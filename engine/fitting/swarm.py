@@ -117,14 +117,6 @@ class Bounds:
         return b
 
 
-def enforce_limits(x: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
-    """In place: clip ``x`` into [lo, hi] and zero the velocity that pushed it out."""
-    out = (x < lo) | (x > hi)
-    if out.any():
-        np.clip(x, lo, hi, out=x)
-        v[out] = 0.0
-
-
 def update(
     state: SwarmState,
     nbest: np.ndarray,
@@ -163,7 +155,7 @@ def update(
 def _step(x, v, pbest, nbest, r1, r2, active, lo, hi, vmax, k, w, c1, c2):
     """In place, per particle p and dof d: v = k (w v + c1 r1 (pbest - x) + c2 r2 (nbest -
     x)) clamped to +-vmax, 0 on inactive dofs; x += v; a coordinate out of [lo, hi] is put
-    on the bound and its velocity zeroed (``enforce_limits``).  ``nbest`` is (P, D), or
+    on the bound and its velocity zeroed.  ``nbest`` is (P, D), or
     (1, D): the same row for every particle."""
     one = nbest.shape[0] == 1
     for p in range(x.shape[0]):
