@@ -56,7 +56,8 @@ def test_problem_moved_to_another_frame_scores_as_one_built_there():
 
 
 @pytest.mark.parametrize("settings", [cost.CostSettings(), cost.CostSettings(hands=False),
-                                      cost.CostSettings(tau=0.04)])
+                                      cost.CostSettings(tau=0.04),
+                                      cost.CostSettings(trunk_aspect=0.7)])
 def test_closed_form_jacobian_matches_central_differences(settings):
     """``engine.fitting.jacobian``: r0 the kernel's residuals to the bit, and the Jacobian as
     central differences of the numpy reference's residuals wherever the point keeps its
@@ -99,7 +100,7 @@ def test_closed_form_is_used_only_where_the_cost_allows_it():
     _, frame = _frame(3, 600)
     assert residuals.Problem(S, frame, cost.CostSettings()).closed_form
     assert not residuals.Problem(S, frame, cost.CostSettings(kind="endpoints")).closed_form
-    assert not residuals.Problem(S, frame, cost.CostSettings(trunk_aspect=0.7)).closed_form
+    assert residuals.Problem(S, frame, cost.CostSettings(trunk_aspect=0.7)).closed_form
 
 
 @pytest.mark.parametrize("settings", [

@@ -1,4 +1,4 @@
-"""The points' residual Jacobian in closed form, for the cylinder cost without elliptic limbs.
+"""The points' residual Jacobian in closed form, for the cylinder cost (elliptic limbs included).
 
 Residual i is ``min(D_i, tau) / N`` with ``D_i = | |p_i - c_i| - r |``, ``c_i`` the
 nearest point of the nearest limb's (or its hand's) segment.  A dof moves that segment
@@ -6,7 +6,10 @@ rigidly: a translation at velocity ``e_k``; an Euler turn of bone j about its wo
 ``w`` through the bone's head ``o``, every limb below j with it (``c' = w x (c - o)``).
 With the unit normal ``n = (p - c) / |p - c|`` (the closest point's own slide along the
 segment is normal to ``n``), ``dD = -sign(|p - c| - r) n . c'``, zero where ``D >= tau``,
-for a point on the axis, and for dofs that do not move the nearest limb.  The min over
+for a point on the axis, and for dofs that do not move the nearest limb.  A limb of
+elliptic cross-section (``engine.fitting.data_term._ell_distances``) has D's gradient
+``G`` in the point instead of ``sign n``: moving the limb rigidly moves the point the
+other way in its frame, so ``dD = -G . (e_k)`` and ``-w . ((p - o) x G)``.  The min over
 limbs is taken at the pose (a step that would change a point's nearest limb is not
 seen; forward differences see it).  One pass over the limbs, then a vectorised loop per
 dof.  Distances and ``r0`` are the cost kernel's own float32 numbers.  Reference: central
@@ -36,10 +39,58 @@ def _closest(ax, ay, az, bx, by, bz, px, py, pz):
 
 
 @njit(**JIT)
+def _ell_gradient(p0, p1, p2, a, b, rot32, ell32, li, hb, hlen, hrad, g, nrm, cxn, i, inv_n):
+    """For point i on elliptic limb li: g[i] = 1 / N, nrm[:, i] = G (D's gradient in the
+    point, world) and cxn[:, i] = p x G; True.  False (nothing written) where the limb's
+    hand is the nearer surface: the capsule rule applies."""
+    h0, h1, h2 = np.float64(a[li, 0]), np.float64(a[li, 1]), np.float64(a[li, 2])
+    v0, v1, v2 = p0 - h0, p1 - h1, p2 - h2
+    rot = rot32[li]
+    lx = v0 * rot[0, 0] + v1 * rot[1, 0] + v2 * rot[2, 0]
+    ly = v0 * rot[0, 1] + v1 * rot[1, 1] + v2 * rot[2, 1]
+    lz = v0 * rot[0, 2] + v1 * rot[1, 2] + v2 * rot[2, 2]
+    dx, dy, dz = b[li, 0] - a[li, 0], b[li, 1] - a[li, 1], b[li, 2] - a[li, 2]
+    ln = np.float64(np.sqrt(dx * dx + dy * dy + dz * dz))
+    ly = ly - min(max(ly, 0.0), ln)  # 0 beside the axis: no derivative along it
+    rho = np.sqrt(lx * lx + ly * ly + lz * lz)
+    sa, sb, sc = np.float64(ell32[li, 0]), np.float64(ell32[li, 1]), np.float64(ell32[li, 2])
+    q = (lx / sa) ** 2 + (ly / sc) ** 2 + (lz / sb) ** 2
+    if q <= 1e-12 or rho <= 1e-12:  # on the axis: D is constant (sb)
+        return True
+    iq = 1.0 / np.sqrt(q)
+    f = rho - rho * iq
+    if hlen[li] > 0.0:
+        c0, c1, c2 = _closest(np.float64(b[li, 0]), np.float64(b[li, 1]),
+                              np.float64(b[li, 2]), np.float64(hb[li, 0]),
+                              np.float64(hb[li, 1]), np.float64(hb[li, 2]), p0, p1, p2)
+        dh = abs(np.sqrt((p0 - c0) ** 2 + (p1 - c1) ** 2 + (p2 - c2) ** 2)
+                 - np.float64(hrad[li]))
+        if dh < abs(f):
+            return False
+    # D = |f|, f = rho (1 - q^-1/2): df = (1 - q^-1/2) drho + rho q^-3/2 dq / 2
+    s = 1.0 if f >= 0.0 else -1.0
+    k1 = s * (1.0 - iq) / rho
+    k2 = s * rho * iq * iq * iq
+    gx = k1 * lx + k2 * lx / (sa * sa)
+    gy = k1 * ly + k2 * ly / (sc * sc)
+    gz = k1 * lz + k2 * lz / (sb * sb)
+    w0 = rot[0, 0] * gx + rot[0, 1] * gy + rot[0, 2] * gz
+    w1 = rot[1, 0] * gx + rot[1, 1] * gy + rot[1, 2] * gz
+    w2 = rot[2, 0] * gx + rot[2, 1] * gy + rot[2, 2] * gz
+    g[i] = inv_n
+    nrm[0, i], nrm[1, i], nrm[2, i] = w0, w1, w2
+    cxn[0, i] = p1 * w2 - p2 * w1
+    cxn[1, i] = p2 * w0 - p0 * w2
+    cxn[2, i] = p0 * w1 - p1 * w0
+    return True
+
+
+@njit(**JIT)
 def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
-                       px, py, pz, tau, hlen, hrad, r0, jt):
+                       px, py, pz, tau, hlen, hrad, ell, r0, jt):
     """r0[i] = min(D_i, tau) / N at pose ``x`` (24,); jt[k, i] = d r_i / d x[idx[k]]
-    (per metre or degree); cylinder kind, no elliptic limb."""
+    (per metre or degree); cylinder kind; ``ell`` (L, 3) the limbs' semi-axes (rows of 0:
+    circular)."""
     nl = lengths.shape[0]
     n = px.shape[0]
     nd = x.shape[0]
@@ -51,8 +102,8 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
     # the nearest limb of every point (hands counting as their forearm): the cost kernel's
     best = np.empty(n, np.float32)
     arg = np.zeros(n, np.int64)
-    d2m_one(a, b, r32, hlen, hrad, np.zeros((nl, 3), np.float32), rot32, px, py, pz, 0,
-            tau32, best, arg)
+    ell32 = ell.astype(np.float32)
+    d2m_one(a, b, r32, hlen, hrad, ell32, rot32, px, py, pz, 0, tau32, best, arg)
     hb = np.zeros((nl, 3), np.float32)  # hand tips, as d2m_one places them
     for li in range(nl):
         if hlen[li] > 0.0:
@@ -71,6 +122,9 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
         c0, c1, c2 = _closest(np.float64(a[li, 0]), np.float64(a[li, 1]), np.float64(a[li, 2]),
                               np.float64(b[li, 0]), np.float64(b[li, 1]), np.float64(b[li, 2]),
                               p0, p1, p2)
+        if ell32[li, 0] > 0.0 and _ell_gradient(p0, p1, p2, a, b, rot32, ell32, li, hb,
+                                                hlen, hrad, g, nrm, cxn, i, inv_n):
+            continue
         rad = np.float64(r32[li])
         if hlen[li] > 0.0:  # the hand, where it is the nearer segment
             h0, h1, h2 = _closest(np.float64(b[li, 0]), np.float64(b[li, 1]),

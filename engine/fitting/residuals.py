@@ -171,9 +171,8 @@ class Problem:
 
     @property
     def closed_form(self) -> bool:
-        """Whether ``point_jacobian_closed`` applies: the cylinder kind, no elliptic limb."""
-        a = self._args
-        return a[_KIND] == 0 and not np.any(a[_HLEN + 2][:, 0] > 0.0)
+        """Whether ``point_jacobian_closed`` applies: the cylinder kind."""
+        return self._args[_KIND] == 0
 
     def point_jacobian_closed(self, x: np.ndarray,
                               idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -184,7 +183,7 @@ class Problem:
         r0 = np.empty(self.n_points)
         jt = np.empty((idx.size, self.n_points))
         _analytic_jacobian(x, np.ascontiguousarray(idx, np.int64), *a[:_KIND],
-                           a[_KIND + 1], a[_HLEN], a[_HLEN + 1], r0, jt)
+                           a[_KIND + 1], *a[_HLEN:_HLEN + 3], r0, jt)
         return r0, jt.T
 
     def point_jacobian(self, x: np.ndarray, idx: np.ndarray,
