@@ -287,8 +287,8 @@ def main(argv: list[str] | None = None) -> int:
         "hierarchical tracking (--track-hierarchical)": FitSettings(track_flat=False),
         "no hands (cost hands=False)": FitSettings(
             cost=dataclasses.replace(base_cost, hands=False)),
-        "elliptic trunk (cost trunk_aspect=0.7)": FitSettings(
-            cost=dataclasses.replace(base_cost, trunk_aspect=0.7)),
+        "circular trunk (cost trunk_aspect=1)": FitSettings(
+            cost=dataclasses.replace(base_cost, trunk_aspect=1.0)),
         "all flat (--flat)": FitSettings(flat=True),
         "local search 8 (--local-search 8)": FitSettings(local_search=8),
         "refined prediction gate 1.1 (--track-gate 1.1)": FitSettings(track_gate=1.1),

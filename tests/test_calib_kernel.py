@@ -98,7 +98,7 @@ def test_problem_heads_top_is_the_fitters_capsule():
 
     subject = model.Subject()
     pose = test_pose(seed=3)
-    pts = sample_surface(pose, subject, 3000, seed=1)
+    pts = sample_surface(pose, subject, 3000, seed=1, trunk_aspect=1.0)  # its circular trunk
     fd = cost.prepare_frame(pts, np.array([[0.0, -3.0, 1.0]]), max_points=3000, seed=0)
     sub = pts.astype(np.float64)
     frame = Frame(0, 0, pts, fd, cKDTree(sub), sub)

@@ -51,8 +51,8 @@ def _sequence(tmp_path: Path, hide_left_arm: bool = False) -> io.Sequence:
     poses = _poses(5)
     clouds = []
     for k, p in enumerate(poses):
-        # the calibration's own surface, the fitter's: the head's top a dome
-        pts = sample_surface(p, SUBJECT, 1500, seed=k, viewpoint=VIEW)
+        # the calibration's own surface: the head's top a dome, a circular trunk
+        pts = sample_surface(p, SUBJECT, 1500, seed=k, viewpoint=VIEW, trunk_aspect=1.0)
         if hide_left_arm:
             a, b = model.segments(p, SUBJECT)
             d = np.stack([_seg_dist(pts, a[0, j], b[0, j]) - SUBJECT.radii[j]

@@ -155,7 +155,8 @@ def test_trunk_is_elliptic_wider_than_deep():
     sa, sb, sc = cost.limb_ellipses(S, s)[0]
     assert sa > S.radii[0] > sb and (sa + sb) / 2 == pytest.approx(S.radii[0])
     assert sb / sa == pytest.approx(0.6) and sc == pytest.approx(S.radii[0])
-    assert not cost.limb_ellipses(S, cost.CostSettings()).any()  # opt-in: circular by default
+    assert cost.limb_ellipses(S, cost.CostSettings())[0, 1] > 0  # elliptic by default (0.8)
+    assert not cost.limb_ellipses(S, cost.CostSettings(trunk_aspect=1.0)).any()
     # points around the middle of the canonical trunk (local X = world X, Z = world -Y)
     a, b = model.segments(model.CANONICAL[None], S)
     ang = np.linspace(0, 2 * np.pi, 60, endpoint=False)

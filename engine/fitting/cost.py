@@ -60,10 +60,11 @@ class CostSettings:
     hands: each forearm continues past the wrist by a hand capsule (:func:`hand_geometry`)
     in the data->model term, so hand points are explained by the hand instead of dragging
     the forearm (and, with hanging arms, the whole body) towards them.
-    trunk_aspect: the trunk's depth / width (1, the default: a circular cylinder); below 1
-    its cross-section is an ellipse whose semi-axes average the subject's trunk radius
-    (:func:`limb_ellipses`), in both terms, for ``kind`` "cylinder" only; opt-in (it
-    misfits clouds of the model's own cylinders).  For hierarchical fitting, give
+    trunk_aspect: the trunk's depth / width (0.8, the default; 1: a circular cylinder);
+    below 1 its cross-section is an ellipse whose semi-axes average the subject's trunk
+    radius (:func:`limb_ellipses`), in both terms, for ``kind`` "cylinder" only.  A
+    circular trunk shows nothing of the trunk's turn about its own axis, which the collars
+    then make up for (docs/benchmarks.md).  For hierarchical fitting, give
     weight only to limbs whose dofs are being fitted (:func:`phase_limb_weights`): a limb
     left at its canonical pose hangs in free space, and its penalty (much the same for
     every candidate of the active dofs, or lower where the idle limb happens to overlap
@@ -76,7 +77,7 @@ class CostSettings:
     samples_per_limb: int = 24
     limb_weights: tuple[float, ...] | None = None
     hands: bool = True
-    trunk_aspect: float = 1.0
+    trunk_aspect: float = 0.8
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:

@@ -1,4 +1,4 @@
-"""Test clouds with known truth: points sampled on the model's own cylinders at a pose.
+"""Test clouds with known truth: points sampled on the model's own surface at a pose.
 
 Used by the tracker and CLI tests (no dependence on the BVH synthesiser): a clean frame
 is the model's surface at a known pose, optionally only the half facing a sensor, with
@@ -10,13 +10,16 @@ from __future__ import annotations
 import numpy as np
 
 from engine import skeleton as sk
-from engine.fitting import model
+from engine.fitting import cost, model
 
 
 def sample_surface(params: np.ndarray, subject: model.Subject, n: int, seed: int = 0,
                    noise: float = 0.0, viewpoint: np.ndarray | None = None,
-                   head_top: str = "dome") -> np.ndarray:
+                   head_top: str = "dome", trunk_aspect: float | None = None) -> np.ndarray:
     """``n`` points (float32 (n,3)) on the limb cylinders of pose ``params`` (24,).
+
+    The trunk's cross-section is the cost's ellipse (``trunk_aspect``, default the cost's
+    own: ``engine.fitting.cost.limb_ellipses``; 1: a circle of the subject's radius).
 
     Points are spread over limbs in proportion to their side area; with a ``viewpoint``
     only surface facing it is kept (a single-sensor cloud).  A capped limb (the head,
@@ -33,6 +36,9 @@ def sample_surface(params: np.ndarray, subject: model.Subject, n: int, seed: int
     lengths = np.array(subject.lengths, dtype=np.float64) if flat else \
         model.surface_lengths(subject)
     r = subject.radii
+    k = cost.CostSettings().trunk_aspect if trunk_aspect is None else float(trunk_aspect)
+    semi = np.stack([r, r], axis=1)  # (L, 2): half-width along local X, half-depth along Z
+    semi[0] = (2.0 * r[0] / (1.0 + k), 2.0 * k * r[0] / (1.0 + k))
     dome = np.where(model.CAPPED & (not flat), r, 0.0)  # dome area 2 pi r^2 = side of r
     area = (lengths + dome) * r
     out = []
@@ -48,9 +54,15 @@ def sample_surface(params: np.ndarray, subject: model.Subject, n: int, seed: int
         normal_local = np.stack([np.cos(ang) * sn, c, np.sin(ang) * sn], axis=1)
         base = np.where(on_dome, lengths[limb], u)
         local = normal_local * r[limb][:, None]
+        side = ~on_dome
+        local[side, 0] = np.cos(ang[side]) * semi[limb[side], 0]
+        local[side, 2] = np.sin(ang[side]) * semi[limb[side], 1]
         local[:, 1] += base
         pts = head[limb] + np.einsum("mij,mj->mi", rot[limb], local)
-        nrm = np.einsum("mij,mj->mi", rot[limb], normal_local)
+        nl = normal_local.copy()  # the ellipse's outward normal on the side
+        nl[side, 0] = np.cos(ang[side]) / semi[limb[side], 0]
+        nl[side, 2] = np.sin(ang[side]) / semi[limb[side], 1]
+        nrm = np.einsum("mij,mj->mi", rot[limb], nl)
         if viewpoint is not None:
             keep = np.einsum("mi,mi->m", nrm, np.asarray(viewpoint) - pts) > 0
             pts = pts[keep]
