@@ -69,6 +69,52 @@ def test_point_on_a_surface_and_rounded_end():
     np.testing.assert_allclose(rnd[0], [0.0, 0.1, 0.2], atol=1e-12)
 
 
+def _frames(axis, rng):
+    """A unit X axis (K,S,3) perpendicular to each segment's axis."""
+    a = np.cross(axis, rng.normal(size=axis.shape))
+    return a / np.linalg.norm(a, axis=2, keepdims=True)
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_elliptic_side_matches_numpy(seed):
+    pts, axis, head, lengths, radii, lo, hi = _case(seed)
+    rng = np.random.default_rng(seed + 100)
+    across = _frames(axis, rng)
+    aspect = np.where(rng.random(axis.shape[1]) < 0.5, 0.6, 1.0)
+    aspect[0] = 0.8
+    got = calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
+                                      lengths, radii, lo, hi, 0.002, across=across,
+                                      aspect=aspect)
+    want = naive.calib_data_distances(pts, axis, head, lengths, radii, lo, hi, 0.002,
+                                      across=across, aspect=aspect)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(got[1], want[1])
+    circle = calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
+                                         lengths, radii, lo, hi, 0.002)
+    assert not np.allclose(got[0], circle[0])
+
+
+def test_point_on_an_elliptic_side_is_at_zero():
+    """The fitter's ellipse (half-width 2r/(1+k) along X, k times that along X x axis): its
+    points are at 0; the circle of radius r is not on it."""
+    axis = np.array([[[0.0, 1.0, 0.0]]])
+    across = np.array([[[1.0, 0.0, 0.0]]])
+    head = np.zeros((1, 1, 3))
+    lengths, radii, k = np.array([1.0]), np.array([0.1]), 0.8
+    sa = 2 * 0.1 / (1 + k)
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    # X x Y = Z: the depth axis is world z here
+    on = np.stack([sa * np.cos(ang), np.full(12, 0.5), k * sa * np.sin(ang)], axis=1)[None]
+    no = np.array([False])
+    d = calib_kernel.data_distances(on[..., 0], on[..., 1], on[..., 2], axis, head, lengths,
+                                    radii, no, no, 1e-6, across=across,
+                                    aspect=np.array([k]))[0]
+    np.testing.assert_allclose(d, 0.0, atol=1e-12)
+    circ = calib_kernel.data_distances(on[..., 0], on[..., 1], on[..., 2], axis, head,
+                                       lengths, radii, no, no, 1e-6)[0]
+    assert np.abs(circ).max() > 0.005
+
+
 def test_bad_shapes_are_refused():
     pts, axis, head, lengths, radii, lo, hi = _case(1)
     with pytest.raises(ValueError, match="axis, head"):
@@ -77,6 +123,13 @@ def test_bad_shapes_are_refused():
     with pytest.raises(ValueError, match="lengths"):
         calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
                                     lengths[:3], radii, lo, hi, 0.002)
+    with pytest.raises(ValueError, match="across"):
+        calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
+                                    lengths, radii, lo, hi, 0.002,
+                                    aspect=np.full(axis.shape[1], 0.8))
+    with pytest.raises(ValueError, match="aspect"):
+        calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
+                                    lengths, radii, lo, hi, 0.002, aspect=np.zeros(3))
     with pytest.raises(ValueError, match="softmin"):
         calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
                                     lengths, radii, lo, hi, 0.0)
@@ -98,7 +151,7 @@ def test_problem_heads_top_is_the_fitters_capsule():
 
     subject = model.Subject()
     pose = test_pose(seed=3)
-    pts = sample_surface(pose, subject, 3000, seed=1, trunk_aspect=1.0)  # its circular trunk
+    pts = sample_surface(pose, subject, 3000, seed=1)
     fd = cost.prepare_frame(pts, np.array([[0.0, -3.0, 1.0]]), max_points=3000, seed=0)
     sub = pts.astype(np.float64)
     frame = Frame(0, 0, pts, fd, cKDTree(sub), sub)

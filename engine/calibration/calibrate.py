@@ -37,17 +37,10 @@ def _scaled(scale: float) -> model.Subject:
     return model.Subject(lengths=DEF_LEN * scale, radii=DEF_RAD * scale)
 
 
-# The calibration's surface has a circular trunk (its kernel knows each segment's axis, not
-# its frame), so the poses it starts from are fitted on the same surface; the lengths it
-# returns are scored on the fitter's own cost (``cost.CostSettings()``).
-POSE_COST = cost.CostSettings(trunk_aspect=1.0)
-
-
 def _tracker(subject: model.Subject, s: CalibrationSettings, viewpoints, seed_offset: int = 0):
     # Hierarchical tracking (not the fitter's flat default): calibration is offline, and
     # flat tracking misses the clean-cloud length test.
-    fs = FitSettings(particles=s.particles, seed=s.seed + seed_offset, starts=2, track_flat=False,
-                     cost=POSE_COST)
+    fs = FitSettings(particles=s.particles, seed=s.seed + seed_offset, starts=2, track_flat=False)
     return Tracker(subject, fs, viewpoints=viewpoints)
 
 
@@ -58,7 +51,7 @@ def _track_stretch(sequence, positions: list[int], cand: list[Frame], scale: flo
     {position: FrameFit} of the candidates."""
     known = {c.index: c.points for c in cand}  # read already
     span = [i for i in positions if cand[0].index <= i <= cand[-1].index]
-    tr = Tracker(_scaled(scale), FitSettings(seed=s.seed, cost=POSE_COST), viewpoints=viewpoints)
+    tr = Tracker(_scaled(scale), FitSettings(seed=s.seed), viewpoints=viewpoints)
     out = {}
     for i in span:
         points = known.get(i)
@@ -213,7 +206,7 @@ def calibrate(
     lengths, radii, sc_now, poses = prob.unpack(x)
     subject = model.Subject(lengths=np.clip(lengths, *sk.LENGTH_BOUNDS),
                             radii=np.clip(radii, *sk.RADIUS_BOUNDS))
-    settings_c = POSE_COST  # the same surface as cost_initial (the candidates' fits)
+    settings_c = cost.CostSettings()
     cal_cost = [float(cost.evaluate(poses[k], subject, c.fd, settings_c)[0])
                 for k, c in enumerate(chosen)]
     hand_len, hand_rad = prob.hand(x)

@@ -21,13 +21,17 @@ from ..fitting.jit import JIT
 def data_distances(
     px: np.ndarray, py: np.ndarray, pz: np.ndarray, axis: np.ndarray, head: np.ndarray,
     lengths: np.ndarray, radii: np.ndarray, round_lo: np.ndarray, round_hi: np.ndarray,
-    softmin: float,
+    softmin: float, across: np.ndarray | None = None, aspect: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Soft-minimum distance of every point to the segments' surfaces, and the nearest one.
 
     px, py, pz (K,N) float64 point coordinates; axis, head (K,S,3) each segment's unit
     axis and start; lengths, radii (S,); round_lo, round_hi (S,) bool: that end is a
     sphere of the segment's radius about the joint instead of a flat disc's rim.
+    ``aspect`` (S,) (default all 1: circles) gives a segment below 1 an elliptic side, the
+    fitter's (``engine.fitting.cost.limb_ellipses``): half-width 2 r / (1 + k) along
+    ``across`` (K,S,3, each segment's unit X axis), half-depth k times that along X x axis,
+    its radial distance ``rho - rho / sqrt(q)`` as the fitter's kernel has it.
     Returns soft (K,N) float64 (``dmin - t log sum exp(-(d - dmin)/t)``) and arg (K,N)
     int64 (index of the nearest segment).
     """
@@ -50,15 +54,26 @@ def data_distances(
             raise ValueError(f"{name} must be ({s},); got {a.shape}")
     if not softmin > 0:
         raise ValueError(f"softmin must be > 0; got {softmin}")
+    aspect = np.ones(s) if aspect is None else np.ascontiguousarray(aspect, dtype=np.float64)
+    if aspect.shape != (s,) or not np.all((aspect > 0.0) & (aspect <= 1.0)):
+        raise ValueError(f"aspect must be ({s},) in (0, 1]; got {aspect!r}")
+    if np.any(aspect < 1.0):
+        if across is None or np.shape(across) != axis.shape:
+            raise ValueError("across must be (K,S,3) like axis where an aspect is below 1")
+        across = np.ascontiguousarray(across, dtype=np.float64)
+    else:
+        across = np.zeros_like(axis)
+    deep = np.ascontiguousarray(np.cross(across, axis))
     soft = np.empty(px.shape)
     arg = np.empty(px.shape, dtype=np.int64)
     _kernel(px, py, pz, axis, head, lengths, radii, round_lo, round_hi, float(softmin),
-            soft, arg)
+            across, deep, aspect, soft, arg)
     return soft, arg
 
 
 @numba.njit(parallel=True, **JIT)
-def _kernel(px, py, pz, axis, head, lengths, radii, round_lo, round_hi, t, soft, arg):
+def _kernel(px, py, pz, axis, head, lengths, radii, round_lo, round_hi, t, across, deep,
+            aspect, soft, arg):
     k, n = px.shape
     s = lengths.shape[0]
     for idx in numba.prange(k * n):
@@ -82,7 +97,16 @@ def _kernel(px, py, pz, axis, head, lengths, radii, round_lo, round_hi, t, soft,
                 e = along - ln
                 dj = abs(np.sqrt(rho2 + e * e) - r)
             else:
-                radial = np.sqrt(rho2) - r
+                if aspect[j] < 1.0:  # elliptic side: the fitter's radial distance
+                    k = aspect[j]
+                    sa = 2.0 * r / (1.0 + k)
+                    lx = dx * across[f, j, 0] + dy * across[f, j, 1] + dz * across[f, j, 2]
+                    lz = dx * deep[f, j, 0] + dy * deep[f, j, 1] + dz * deep[f, j, 2]
+                    rp = np.sqrt(rho2)
+                    q = (lx / sa) ** 2 + (lz / (k * sa)) ** 2
+                    radial = rp - rp / np.sqrt(q) if q > 1e-24 else -k * sa
+                else:
+                    radial = np.sqrt(rho2) - r
                 past = max(max(-along, along - ln), 0.0)
                 dj = np.sqrt(radial * radial + past * past)
             d[j] = dj

@@ -82,6 +82,12 @@ class JointProblem:
         self.round_lo |= fitter_hand
         self.round_hi |= fitter_hand
         self.fixed[[HAND_LEN, HAND_RAD]] = not (s.hands and s.free_hands)
+        # The fitter's trunk cross-section (cost.limb_ellipses): an ellipse of aspect k
+        # whose half-width and half-depth average the radius; every other segment round.
+        self.aspect = np.ones(self.n_seg)
+        self.aspect[0] = cost.CostSettings().trunk_aspect
+        k = self.aspect
+        self.semi_x, self.semi_z = 2.0 / (1.0 + k), 2.0 * k / (1.0 + k)  # times the radius
 
     # -- packing -------------------------------------------------------------------
     def pack(self, lengths: np.ndarray, radii: np.ndarray, scale: float,
@@ -181,16 +187,21 @@ class JointProblem:
         ``engine.calibration.kernel``; its numpy reference ``tests/support/naive.py``.
         """
         return data_distances(self.px, self.py, self.pz, rot[:, :, :, 1], head, lengths,
-                               radii, self.round_lo, self.round_hi, self.s.softmin)
+                               radii, self.round_lo, self.round_hi, self.s.softmin,
+                               across=rot[:, :, :, 0], aspect=self.aspect)
 
     def model_penalties(self, rot, head, lengths, radii) -> list[np.ndarray]:
         """Per frame, the free-space penalty (metres) of every sample x view (flat)."""
-        nrm = (self.sc[None, None, :, None] * rot[:, :, None, :, 0]
-               + self.ss[None, None, :, None] * rot[:, :, None, :, 2])   # (K,9,S,3)
+        nl = lengths.shape[0]
+        ax = (radii * self.semi_x[:nl])[None, :, None, None]
+        az = (radii * self.semi_z[:nl])[None, :, None, None]
+        cx = self.sc[None, None, :, None] * rot[:, :, None, :, 0]
+        cz = self.ss[None, None, :, None] * rot[:, :, None, :, 2]
+        nrm = cx / ax + cz / az  # the side's outward normal, unnormalised (K,9,S,3)
         q = (head[:, :, None, :]
              + (self.st[None, None, :, None] * lengths[None, :, None, None])
              * rot[:, :, None, :, 1]
-             + radii[None, :, None, None] * nrm)                            # (K,9,S,3)
+             + ax * cx + az * cz)                                           # (K,9,S,3)
         out = []
         for k, f in enumerate(self.frames):
             cams, depth = f.fd.cams, f.fd.depth

@@ -100,7 +100,7 @@ class CalibrationResult:
     frames: list[int]              # frame numbers of the chosen frames
     poses: np.ndarray              # (K,24) their fitted poses, metres and degrees
     scale: float                   # global scale of the proportion prior
-    cost_initial: float            # mean cost (calibrate.POSE_COST), chosen frames, default x scale
+    cost_initial: float            # mean engine cost of the chosen frames, default x scale
     cost_calibrated: float         # the same with the calibrated subject
     seconds: float
     source: str = ""

@@ -338,14 +338,28 @@ def render_model_cloud(params, subject, viewpoint, n=1500, rng=None, noise=0.0, 
 # ------------------------------------------------ calibration data term (engine.calibration.kernel)
 
 
-def calib_data_distances(pts, axis, head, lengths, radii, round_lo, round_hi, t):
+def calib_data_distances(pts, axis, head, lengths, radii, round_lo, round_hi, t,
+                         across=None, aspect=None):
     """Soft-min distance (K,N) of points pts (K,N,3) to S segments (axis, head (K,S,3),
     lengths, radii (S,)), flat-ended cylinders whose ends flagged in round_lo / round_hi are
-    spheres of the radius about the joint; and the nearest segment (K,N)."""
+    spheres of the radius about the joint; a segment with aspect k < 1 has an elliptic
+    side, half-width a = 2 r / (1 + k) along ``across`` (K,S,3) and half-depth k a along
+    across x axis, radial distance rho (1 - 1 / sqrt((x/a)^2 + (z/ka)^2)); and the nearest
+    segment (K,N)."""
     ap = pts[:, :, None, :] - head[:, None, :, :]                      # (K,N,S,3)
     along = np.einsum("knlc,klc->knl", ap, axis)
     rho2 = np.maximum(np.einsum("knlc,knlc->knl", ap, ap) - along ** 2, 0.0)
     radial = np.sqrt(rho2) - radii[None, None, :]
+    if aspect is not None and np.any(np.asarray(aspect) < 1.0):
+        k = np.asarray(aspect, float)
+        sa = 2.0 * radii / (1.0 + k)
+        x = np.einsum("knlc,klc->knl", ap, across)
+        z = np.einsum("knlc,klc->knl", ap, np.cross(across, axis))
+        q = (x / sa) ** 2 + (z / (k * sa)) ** 2
+        rho = np.sqrt(rho2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ell = np.where(q > 1e-24, rho - rho / np.sqrt(q), -k * sa)
+        radial = np.where(k < 1.0, ell, radial)
     past = np.maximum(np.maximum(-along, along - lengths[None, None, :]), 0.0)
     d = np.sqrt(radial ** 2 + past ** 2)
     below = np.abs(np.sqrt(rho2 + along ** 2) - radii[None, None, :])
