@@ -126,10 +126,9 @@ def test_evaluate_matches_numpy(seed, kind, weight, samples, views, n, limb_w, h
     limbs = cost.evaluate_limbs(params, S, frame, s)
     # a point whose two nearest limbs are equally near (to float32 precision) may go to
     # either: compare per limb only the particles without such ties
-    a, b = naive.segments(params, S.lengths)
-    rot, _ = naive.bone_frames(params, S.lengths)
-    d = np.sort(naive.limb_distances(a, b, S.radii, frame.points, kind, naive.hand_geometry(S, hands),
-                                     (naive.limb_ellipses(S, kind, aspect), rot)), axis=2)
+    # (on the cost's own surface: the head's capsule stops short of its tip joint)
+    _, _, _, d = naive._geometry(params, naive.surface_subject(S), frame, s)
+    d = np.sort(d, axis=2)
     clear = ((d[:, :, 1] - d[:, :, 0]) > 1e-5 * (1 + d[:, :, 0])).all(axis=1)
     np.testing.assert_allclose(limbs[clear], naive.evaluate_limbs(params, S, frame, s)[clear],
                                rtol=1e-4, atol=1e-6)
