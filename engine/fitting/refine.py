@@ -43,7 +43,7 @@ RETRIES = 2
 WEIGHTING = "plain"  # or "irls" (weights 1 / max(r, EPS): squares matching the L1-like mean)
 M2D_IN_STEP = False  # the limbs' model->data residuals in the step (always in the cost test)
 # The points' Jacobian: "closed" (engine.fitting.jacobian, where the cost allows it: the
-# cylinder kind without elliptic limbs) or "forward" differences.
+# cylinder kind, elliptic limbs included) or "forward" differences.
 JACOBIAN = "closed"
 
 
