@@ -98,13 +98,13 @@ def _kernel(px, py, pz, axis, head, lengths, radii, round_lo, round_hi, t, acros
                 dj = abs(np.sqrt(rho2 + e * e) - r)
             else:
                 if aspect[j] < 1.0:  # elliptic side: the fitter's radial distance
-                    k = aspect[j]
-                    sa = 2.0 * r / (1.0 + k)
+                    sa = 2.0 * r / (1.0 + aspect[j])
+                    sb = aspect[j] * sa
                     lx = dx * across[f, j, 0] + dy * across[f, j, 1] + dz * across[f, j, 2]
                     lz = dx * deep[f, j, 0] + dy * deep[f, j, 1] + dz * deep[f, j, 2]
                     rp = np.sqrt(rho2)
-                    q = (lx / sa) ** 2 + (lz / (k * sa)) ** 2
-                    radial = rp - rp / np.sqrt(q) if q > 1e-24 else -k * sa
+                    q = (lx / sa) ** 2 + (lz / sb) ** 2
+                    radial = rp - rp / np.sqrt(q) if q > 1e-24 else -sb
                 else:
                     radial = np.sqrt(rho2) - r
                 past = max(max(-along, along - ln), 0.0)

@@ -86,8 +86,7 @@ class JointProblem:
         # whose half-width and half-depth average the radius; every other segment round.
         self.aspect = np.ones(self.n_seg)
         self.aspect[0] = cost.CostSettings().trunk_aspect
-        k = self.aspect
-        self.semi_x, self.semi_z = 2.0 / (1.0 + k), 2.0 * k / (1.0 + k)  # times the radius
+        self.semi_x, self.semi_z = cost.ellipse_semi_axes(1.0, self.aspect)  # x the radius
 
     # -- packing -------------------------------------------------------------------
     def pack(self, lengths: np.ndarray, radii: np.ndarray, scale: float,

@@ -38,7 +38,8 @@ from .model import Subject
 from .model_term import kernel_model_to_data, limb_samples, m2d_one
 
 __all__ = [
-    "KINDS", "CostSettings", "FrameData", "evaluate", "evaluate_limbs", "hand_geometry",
+    "KINDS", "CostSettings", "FrameData", "ellipse_semi_axes", "evaluate", "evaluate_limbs",
+    "hand_geometry",
     "kernel_data_to_model", "kernel_model_to_data", "limb_ellipses", "limb_samples",
     "phase_limb_weights", "prepare_frame", "virtual_viewpoint",
 ]
@@ -146,9 +147,15 @@ def limb_ellipses(subject: Subject, settings: CostSettings) -> np.ndarray:
     k = float(settings.trunk_aspect)
     if settings.kind == "cylinder" and k < 1.0:
         r = float(subject.radii[0])
-        a = 2.0 * r / (1.0 + k)
-        ell[0] = (a, k * a, r)
+        ell[0] = (*ellipse_semi_axes(r, k), r)
     return ell
+
+
+def ellipse_semi_axes(r, k):
+    """(half-width, half-depth) of the ellipse of aspect ``k`` (depth / width) whose
+    semi-axes average ``r``: 2 r / (1 + k) and k times that (numbers or arrays)."""
+    a = 2.0 * r / (1.0 + k)
+    return a, k * a
 
 
 def phase_limb_weights(phase: int) -> tuple[float, ...]:

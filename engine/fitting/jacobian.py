@@ -119,12 +119,12 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
             continue
         li = arg[i]
         p0, p1, p2 = np.float64(px[i]), np.float64(py[i]), np.float64(pz[i])
-        c0, c1, c2 = _closest(np.float64(a[li, 0]), np.float64(a[li, 1]), np.float64(a[li, 2]),
-                              np.float64(b[li, 0]), np.float64(b[li, 1]), np.float64(b[li, 2]),
-                              p0, p1, p2)
         if ell32[li, 0] > 0.0 and _ell_gradient(p0, p1, p2, a, b, rot32, ell32, li, hb,
                                                 hlen, hrad, g, nrm, cxn, i, inv_n):
             continue
+        c0, c1, c2 = _closest(np.float64(a[li, 0]), np.float64(a[li, 1]), np.float64(a[li, 2]),
+                              np.float64(b[li, 0]), np.float64(b[li, 1]), np.float64(b[li, 2]),
+                              p0, p1, p2)
         rad = np.float64(r32[li])
         if hlen[li] > 0.0:  # the hand, where it is the nearer segment
             h0, h1, h2 = _closest(np.float64(b[li, 0]), np.float64(b[li, 1]),
