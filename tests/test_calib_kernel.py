@@ -81,6 +81,7 @@ def test_elliptic_side_matches_numpy(seed):
     rng = np.random.default_rng(seed + 100)
     across = _frames(axis, rng)
     aspect = np.where(rng.random(axis.shape[1]) < 0.5, 0.6, 1.0)
+    aspect[-1] = 1.25  # deeper than wide, the head's (its rounded ends elliptic caps)
     aspect[0] = 0.8
     got = calib_kernel.data_distances(pts[..., 0], pts[..., 1], pts[..., 2], axis, head,
                                       lengths, radii, lo, hi, 0.002, across=across,

@@ -65,15 +65,17 @@ def test_fk_kernel_matches_model():
     np.testing.assert_allclose(b_ref, naive.segments(params, S.lengths)[1], atol=1e-12)
 
 
-@pytest.mark.parametrize("hands, kind, aspect", [(True, "cylinder", 1.0), (False, "cylinder", 0.6),
-                                                 (True, "endpoints", 0.5)])
-def test_hand_and_trunk_geometry_match_numpy(hands, kind, aspect):
+@pytest.mark.parametrize("hands, kind, aspect, head", [
+    (True, "cylinder", 1.0, (1.0, 0.0)), (False, "cylinder", 0.6, (1.25, 0.25)),
+    (True, "cylinder", 0.8, (0.8, -0.3)), (True, "endpoints", 0.5, (1.25, 0.25))])
+def test_hand_trunk_and_head_geometry_match_numpy(hands, kind, aspect, head):
     subject = model.Subject(lengths=S.lengths * 1.1, radii=S.radii * 0.9)
-    s = cost.CostSettings(kind=kind, hands=hands, trunk_aspect=aspect)
+    s = cost.CostSettings(kind=kind, hands=hands, trunk_aspect=aspect, head_aspect=head[0],
+                          head_forward=head[1])
     for got, want in zip(cost.hand_geometry(subject, s), naive.hand_geometry(subject, hands)):
         np.testing.assert_allclose(got, want, atol=1e-15)
     np.testing.assert_allclose(cost.limb_ellipses(subject, s),
-                               naive.limb_ellipses(subject, kind, aspect), atol=1e-15)
+                               naive.limb_ellipses(subject, kind, aspect, *head), atol=1e-15)
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -151,11 +153,12 @@ def test_model_to_data_kernel_matches_numpy(scene):
 # ----------------------------------------------------------------- behaviour
 def test_trunk_is_elliptic_wider_than_deep():
     s = cost.CostSettings(model_weight=0.0, hands=False, trunk_aspect=0.6)
-    sa, sb, sc = cost.limb_ellipses(S, s)[0]
+    sa, sb, sc, off = cost.limb_ellipses(S, s)[0]
+    assert off == 0.0
     assert sa > S.radii[0] > sb and (sa + sb) / 2 == pytest.approx(S.radii[0])
     assert sb / sa == pytest.approx(0.6) and sc == pytest.approx(S.radii[0])
     assert cost.limb_ellipses(S, cost.CostSettings())[0, 1] > 0  # elliptic by default (0.8)
-    assert not cost.limb_ellipses(S, cost.CostSettings(trunk_aspect=1.0)).any()
+    assert not cost.limb_ellipses(S, cost.CostSettings(trunk_aspect=1.0))[0].any()
     # points around the middle of the canonical trunk (local X = world X, Z = world -Y)
     a, b = model.segments(model.CANONICAL[None], S)
     ang = np.linspace(0, 2 * np.pi, 60, endpoint=False)
@@ -167,6 +170,30 @@ def test_trunk_is_elliptic_wider_than_deep():
     assert cost.evaluate(model.CANONICAL, S, frame, circle)[0] > 0.01
     with pytest.raises(ValueError, match="trunk_aspect"):
         cost.CostSettings(trunk_aspect=0.1)
+
+
+def test_head_is_deeper_than_wide_and_forward_of_its_bone():
+    s = cost.CostSettings(model_weight=0.0, hands=False)
+    h = sk.LIMBS.index("head")
+    sa, sb, sc, off = cost.limb_ellipses(S, s)[h]
+    r = S.radii[h]
+    assert sb > r > sa and sb / sa == pytest.approx(1.25) and (sa + sb) / 2 == pytest.approx(r)
+    assert off == pytest.approx(0.25 * r) and sc == pytest.approx(r)
+    # a ring around the canonical head's capsule segment (local X = world X, Z = world -Y),
+    # centred forward of the bone: the default head explains it, a round centred one not
+    surf = model.surface_lengths(S)
+    a, _ = model.segments(model.CANONICAL[None], S)
+    ang = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    mid = a[0, h] + np.array([0.0, -off, 0.5 * surf[h]])
+    pts = mid + np.stack([sa * np.cos(ang), -sb * np.sin(ang), np.zeros_like(ang)], axis=1)
+    frame = cost.prepare_frame(pts.astype(np.float32), VIEW[None])
+    only_head = dataclasses.replace(s, limb_weights=None)
+    assert cost.evaluate_limbs(model.CANONICAL, S, frame, only_head)[0, h] < 1e-5
+    round_centred = dataclasses.replace(s, head_aspect=1.0, head_forward=0.0)
+    assert cost.evaluate_limbs(model.CANONICAL, S, frame, round_centred)[0, h] > 0.005
+    for bad in ({"head_aspect": 3.0}, {"head_forward": 2.0}, {"head_aspect": "1"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            cost.CostSettings(**bad)
 
 
 def test_hand_points_are_explained_by_the_hand_and_count_as_the_forearms():

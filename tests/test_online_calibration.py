@@ -133,7 +133,7 @@ def test_fit_without_subject_starts_at_once_and_decides(tmp_path):
     assert defaults <= set(c)
     # The record's calibration is the calibrated candidate of the lowest held-out cost.
     if sub["kept"] in calibrated:
-        assert sub["kept"] == min(calibrated, key=c.get)
+        assert sub["kept"] == min(calibrated & set(c), key=c.get)  # those that competed
         assert sub["calibration"]["lengths"] == sub["lengths"]
     best = min(c, key=c.get)
     header = online.name_of(1.0)

@@ -157,12 +157,8 @@ def test_residual_kernel_matches_numpy(settings, views):
     np.testing.assert_allclose(got.sum(axis=1), cost.evaluate(params, S, frame, settings),
                                rtol=1e-9, atol=1e-12)
     # the correspondences, where the two nearest limbs are not tied to float32 precision
-    surface = naive.surface_subject(S).lengths          # the head's capsule as the cost's
-    a, b = naive.segments(params, surface)
-    rot, _ = naive.bone_frames(params, surface)
-    d = np.sort(naive.limb_distances(
-        a, b, S.radii, frame.points, settings.kind, naive.hand_geometry(S, settings.hands),
-        (naive.limb_ellipses(S, settings.kind, settings.trunk_aspect), rot)), axis=2)
+    # the head's capsule as the cost's: capped, elliptic, forward of its bone
+    d = np.sort(naive._geometry(params, naive.surface_subject(S), frame, settings)[3], axis=2)
     clear = (d[:, :, 1] - d[:, :, 0]) > 1e-5 * (1 + d[:, :, 0])
     assert clear.mean() > 0.9
     np.testing.assert_array_equal(arg[clear], naive.nearest_limb(params, S, frame, settings)[clear])

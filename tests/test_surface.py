@@ -41,7 +41,8 @@ def test_cost_sees_the_dome_end_at_the_head_top():
     d = rng.normal(size=(400, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     dome = end + r * d[d @ axis > 0]                          # the cost's top dome
-    s = cost.CostSettings(model_weight=0.0, hands=False)
+    # a round head on its bone (the default head is deeper than wide and forward of it)
+    s = cost.CostSettings(model_weight=0.0, hands=False, head_aspect=1.0, head_forward=0.0)
     assert cost.evaluate(p, S, cost.prepare_frame(dome, VIEW[None]), s)[0] < 1e-6
     assert np.max((dome - neck) @ axis) <= np.linalg.norm(top - neck) + 1e-9
     # a point half a radius above the head-top joint is that far from the surface (the

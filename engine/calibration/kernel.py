@@ -28,10 +28,12 @@ def data_distances(
     px, py, pz (K,N) float64 point coordinates; axis, head (K,S,3) each segment's unit
     axis and start; lengths, radii (S,); round_lo, round_hi (S,) bool: that end is a
     sphere of the segment's radius about the joint instead of a flat disc's rim.
-    ``aspect`` (S,) (default all 1: circles) gives a segment below 1 an elliptic side, the
-    fitter's (``engine.fitting.cost.limb_ellipses``): half-width 2 r / (1 + k) along
-    ``across`` (K,S,3, each segment's unit X axis), half-depth k times that along X x axis,
-    its radial distance ``rho - rho / sqrt(q)`` as the fitter's kernel has it.
+    ``aspect`` (S,) (default all 1: circles) gives a segment of another aspect k an
+    elliptic side, the fitter's (``engine.fitting.cost.limb_ellipses``): half-width
+    2 r / (1 + k) along ``across`` (K,S,3, each segment's unit X axis), half-depth k times
+    that along X x axis, its radial distance ``rho - rho / sqrt(q)`` as the fitter's kernel
+    has it; a rounded end of such a segment is the half-ellipsoid of those semi-axes and r
+    along the axis (the fitter's elliptic cap).
     Returns soft (K,N) float64 (``dmin - t log sum exp(-(d - dmin)/t)``) and arg (K,N)
     int64 (index of the nearest segment).
     """
@@ -55,11 +57,11 @@ def data_distances(
     if not softmin > 0:
         raise ValueError(f"softmin must be > 0; got {softmin}")
     aspect = np.ones(s) if aspect is None else np.ascontiguousarray(aspect, dtype=np.float64)
-    if aspect.shape != (s,) or not np.all((aspect > 0.0) & (aspect <= 1.0)):
-        raise ValueError(f"aspect must be ({s},) in (0, 1]; got {aspect!r}")
-    if np.any(aspect < 1.0):
+    if aspect.shape != (s,) or not np.all((aspect > 0.0) & (aspect <= 3.0)):
+        raise ValueError(f"aspect must be ({s},) in (0, 3]; got {aspect!r}")
+    if np.any(aspect != 1.0):
         if across is None or np.shape(across) != axis.shape:
-            raise ValueError("across must be (K,S,3) like axis where an aspect is below 1")
+            raise ValueError("across must be (K,S,3) like axis where an aspect is not 1")
         across = np.ascontiguousarray(across, dtype=np.float64)
     else:
         across = np.zeros_like(axis)
@@ -91,17 +93,24 @@ def _kernel(px, py, pz, axis, head, lengths, radii, round_lo, round_hi, t, acros
             rho2 = max(dx * dx + dy * dy + dz * dz - along * along, 0.0)
             r = radii[j]
             ln = lengths[j]
-            if along < 0.0 and round_lo[j]:
-                dj = abs(np.sqrt(rho2 + along * along) - r)
-            elif along > ln and round_hi[j]:
-                e = along - ln
-                dj = abs(np.sqrt(rho2 + e * e) - r)
+            elliptic = aspect[j] != 1.0
+            sa = 2.0 * r / (1.0 + aspect[j])
+            sb = aspect[j] * sa
+            lx = 0.0
+            lz = 0.0
+            if elliptic:
+                lx = dx * across[f, j, 0] + dy * across[f, j, 1] + dz * across[f, j, 2]
+                lz = dx * deep[f, j, 0] + dy * deep[f, j, 1] + dz * deep[f, j, 2]
+            e = along if along < 0.0 else along - ln  # past the nearer end, if rounded
+            if (along < 0.0 and round_lo[j]) or (along > ln and round_hi[j]):
+                if elliptic:  # the fitter's elliptic cap
+                    rp = np.sqrt(rho2 + e * e)
+                    q = (lx / sa) ** 2 + (e / r) ** 2 + (lz / sb) ** 2
+                    dj = abs(rp - rp / np.sqrt(q)) if q > 1e-24 else sb
+                else:
+                    dj = abs(np.sqrt(rho2 + e * e) - r)
             else:
-                if aspect[j] < 1.0:  # elliptic side: the fitter's radial distance
-                    sa = 2.0 * r / (1.0 + aspect[j])
-                    sb = aspect[j] * sa
-                    lx = dx * across[f, j, 0] + dy * across[f, j, 1] + dz * across[f, j, 2]
-                    lz = dx * deep[f, j, 0] + dy * deep[f, j, 1] + dz * deep[f, j, 2]
+                if elliptic:  # elliptic side: the fitter's radial distance
                     rp = np.sqrt(rho2)
                     q = (lx / sa) ** 2 + (lz / sb) ** 2
                     radial = rp - rp / np.sqrt(q) if q > 1e-24 else -sb

@@ -7,7 +7,8 @@
   explained by its nearest limb, truncated at ``tau`` so an outlier costs at most ``tau``.
   Each forearm may carry a hand capsule (``hands``) and the trunk an elliptic
   cross-section (``trunk_aspect``): nuisance geometry without dofs.  The head's capsule
-  ends at the head-top joint (``model.surface_lengths``, ``skeleton.CAPPED_LIMBS``).
+  ends at the head-top joint (``model.surface_lengths``, ``skeleton.CAPPED_LIMBS``), is
+  deeper than wide (``head_aspect``) and sits forward of the neck's axis (``head_forward``).
 * model -> data (ours, ``engine.fitting.model_term``): surface samples facing a sensor pay
   for lying in free space in front of the frame's depth buffers (``engine.fitting.frame_data``);
   the mean over limbs x samples x views, in ``[0, tau]`` like the data term.
@@ -65,7 +66,15 @@ class CostSettings:
     below 1 its cross-section is an ellipse whose semi-axes average the subject's trunk
     radius (:func:`limb_ellipses`), in both terms, for ``kind`` "cylinder" only.  A
     circular trunk shows nothing of the trunk's turn about its own axis, which the collars
-    then make up for (docs/benchmarks.md).  For hierarchical fitting, give
+    then make up for (docs/benchmarks.md).
+    head_aspect: the head's depth / width (1.25: a head is deeper, glabella to back of the
+    skull, than it is broad; 1: round), semi-axes averaging the head's radius as for the
+    trunk; cylinder kind only.
+    head_forward: how far, in head radii, the head's surface sits forward of the bone from
+    the skull base to the head top (0.25): the face and most of the skull lie in front of
+    the neck.  A round head centred on its bone is nearly a sphere a few centimetres above
+    its pivot, so the cost tipped it forward until its middle met the face, 20-35 deg off
+    (docs/benchmarks.md, "The head's shape").  For hierarchical fitting, give
     weight only to limbs whose dofs are being fitted (:func:`phase_limb_weights`): a limb
     left at its canonical pose hangs in free space, and its penalty (much the same for
     every candidate of the active dofs, or lower where the idle limb happens to overlap
@@ -79,6 +88,8 @@ class CostSettings:
     limb_weights: tuple[float, ...] | None = None
     hands: bool = True
     trunk_aspect: float = 0.8
+    head_aspect: float = 1.25
+    head_forward: float = 0.25
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -97,6 +108,11 @@ class CostSettings:
             raise ValueError(f"hands must be True or False; got {self.hands!r}")
         if not (real(self.trunk_aspect) and 0.3 <= self.trunk_aspect <= 1.0):
             raise ValueError(f"trunk_aspect must be in [0.3, 1]; got {self.trunk_aspect!r}")
+        if not (real(self.head_aspect) and 0.5 <= self.head_aspect <= 2.0):
+            raise ValueError(f"head_aspect must be in [0.5, 2]; got {self.head_aspect!r}")
+        if not (real(self.head_forward) and -1.0 <= self.head_forward <= 1.0):
+            raise ValueError(f"head_forward must be in [-1, 1] head radii; got "
+                             f"{self.head_forward!r}")
         if self.limb_weights is not None:
             w = self.limb_weights
             if (not isinstance(w, (tuple, list, np.ndarray)) or len(w) != model.N_LIMB
@@ -133,21 +149,33 @@ def hand_geometry(subject: Subject, settings: CostSettings) -> tuple[np.ndarray,
     return hlen, hrad
 
 
-def limb_ellipses(subject: Subject, settings: CostSettings) -> np.ndarray:
-    """Per-limb semi-axes (X left-right, Z front-back, Y on the end caps), (9,3) float64;
-    rows of 0 are circular limbs.
+HEAD = LIMBS.index("head")
 
-    Only the trunk (for ``kind`` "cylinder" and ``trunk_aspect`` < 1): half-width
+
+def limb_ellipses(subject: Subject, settings: CostSettings) -> np.ndarray:
+    """Per-limb surface shape, (9,4) float64: semi-axes (X left-right, Z front-back, Y on the
+    end caps), 0 for a circular limb, and the surface's offset along the bone's local Z
+    (forward, metres), 0 for a limb centred on its bone.
+
+    For ``kind`` "cylinder" only.  The trunk (``trunk_aspect`` < 1): half-width
     a = 2 r / (1 + k), half-depth k a (so (a + b) / 2 is the subject's trunk radius r, which
     subject files give as the mean of the torso's half-width and half-depth), caps r.
     Anthropometry: adult chest depth / chest breadth ~0.7 (ANSUR II: chest breadth ~33 cm,
-    chest depth ~24 cm for men, ~30 / ~23 cm for women).
+    chest depth ~24 cm for men, ~30 / ~23 cm for women).  The head likewise with
+    ``head_aspect`` (head length / head breadth ~1.25: ~19.5 / ~15.5 cm, ANSUR II), moved
+    ``head_forward`` of its radius forward.
     """
-    ell = np.zeros((model.N_LIMB, 3))
+    ell = np.zeros((model.N_LIMB, 4))
+    if settings.kind != "cylinder":
+        return ell
     k = float(settings.trunk_aspect)
-    if settings.kind == "cylinder" and k < 1.0:
+    if k < 1.0:
         r = float(subject.radii[0])
-        ell[0] = (*ellipse_semi_axes(r, k), r)
+        ell[0, :3] = (*ellipse_semi_axes(r, k), r)
+    r = float(subject.radii[HEAD])
+    if settings.head_aspect != 1.0:
+        ell[HEAD, :3] = (*ellipse_semi_axes(r, float(settings.head_aspect)), r)
+    ell[HEAD, 3] = float(settings.head_forward) * r
     return ell
 
 
@@ -223,7 +251,7 @@ def _evaluate_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, t
     nolimb = np.empty(0)
     for p in prange(params.shape[0]):
         rot, head, a, b, rot32 = pose_one(params[p], lengths, rest_rel, parent, axis_dof,
-                                          order, trans_dof)
+                                          order, trans_dof, ell)
         best = np.empty(n, np.float32)
         cost = d2m_one(a, b, r32, hlen, hrad, ell32, rot32, px, py, pz, kind, tau32, best, noarg)
         if use_m2d:
@@ -250,7 +278,7 @@ def _evaluate_limbs_batch(params, lengths, radii, rest_rel, parent, axis_dof, or
     use_m2d = norm > 0 and np.any(m2d_w != 0.0)
     for p in prange(params.shape[0]):
         rot, head, a, b, rot32 = pose_one(params[p], lengths, rest_rel, parent, axis_dof,
-                                          order, trans_dof)
+                                          order, trans_dof, ell)
         best = np.empty(n, np.float32)
         arg = np.zeros(n, np.int64)
         d2m_one(a, b, r32, hlen, hrad, ell32, rot32, px, py, pz, kind, tau32, best, arg)

@@ -106,9 +106,11 @@ def segments_f32(rot, head, lengths, a, b):
 
 
 @njit(**JIT)
-def pose_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof):
-    """One particle's bone frames and limb segments, as every cost kernel needs them:
-    (rot (L,3,3), head (L,3) float64; a, b (L,3) float32 limb ends; rot as float32)."""
+def pose_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof, ell):
+    """One particle's bone frames and limb surface segments, as every cost kernel needs
+    them: (rot (L,3,3), head (L,3) float64; a, b (L,3) float32 limb ends; rot as float32).
+    ``ell`` (L,4) is ``cost.limb_ellipses``: a limb's segment lies ``ell[li, 3]`` along its
+    bone's local Z (forward) from the bone itself."""
     nl = lengths.shape[0]
     rot = np.empty((nl, 3, 3))
     head = np.empty((nl, 3))
@@ -116,6 +118,13 @@ def pose_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof):
     a = np.empty((nl, 3), np.float32)
     b = np.empty((nl, 3), np.float32)
     segments_f32(rot, head, lengths, a, b)
+    for li in range(nl):
+        off = ell[li, 3]
+        if off != 0.0:
+            for i in range(3):
+                a[li, i] = np.float32(head[li, i] + rot[li, i, 2] * off)
+                b[li, i] = np.float32(head[li, i] + rot[li, i, 1] * lengths[li]
+                                      + rot[li, i, 2] * off)
     return rot, head, a, b, rot.astype(np.float32)
 
 

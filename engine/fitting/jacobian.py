@@ -95,7 +95,7 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
     n = px.shape[0]
     nd = x.shape[0]
     rot, head, a, b, rot32 = pose_one(x, lengths, rest_rel, parent, axis_dof, order,
-                                      trans_dof)
+                                      trans_dof, ell)
     r32 = radii.astype(np.float32)
     tau32 = np.float32(tau)
     inv_n = 1.0 / n

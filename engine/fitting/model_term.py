@@ -54,7 +54,8 @@ def m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, lw, p
     weighted by ``lw[li]`` (a limb of weight 0 is skipped); ``per_limb`` (L,) receives each
     limb's weighted sum when it has length > 0.  A limb with ``ell[li, 0] > 0`` (cylinder
     kind) is elliptic: its samples sit at head + st L Y + ell0 sc X + ell1 ss Z, normal
-    ell1 sc X + ell0 ss Z (the ellipse's outward normal, unnormalised).
+    ell1 sc X + ell0 ss Z (the ellipse's outward normal, unnormalised); every sample of a
+    limb moves ``ell[li, 3]`` along Z (the surface's axis forward of the bone).
     """
     nv = cams.shape[0]
     h = depth.shape[1]
@@ -73,12 +74,13 @@ def m2d_one(rot, head, lengths, radii, kind, st, sc, ss, cams, depth, tau, lw, p
         elliptic = kind == 0 and ell.shape[0] > 0 and ell[li, 0] > 0.0
         sa = ell[li, 0] if elliptic else r
         sb = ell[li, 1] if elliptic else r
+        off = ell[li, 3] if ell.shape[0] > 0 else 0.0  # the surface's axis, forward of the bone
         for c in range(nv):
             # the bone's axes and head in this camera's coordinates (u right, v down, w
             # forward from the sensor), so a sample costs one small affine map
-            ox = head[li, 0] - cams[c, 0]
-            oy = head[li, 1] - cams[c, 1]
-            oz = head[li, 2] - cams[c, 2]
+            ox = head[li, 0] + rot[li, 0, 2] * off - cams[c, 0]
+            oy = head[li, 1] + rot[li, 1, 2] * off - cams[c, 1]
+            oz = head[li, 2] + rot[li, 2, 2] * off - cams[c, 2]
             mx = ox * cams[c, 3] + oy * cams[c, 4] + oz * cams[c, 5]
             my = ox * cams[c, 6] + oy * cams[c, 7] + oz * cams[c, 8]
             mz = ox * cams[c, 9] + oy * cams[c, 10] + oz * cams[c, 11]

@@ -44,7 +44,7 @@ def _residual_batch(params, lengths, radii, rest_rel, parent, axis_dof, order, t
     inv_n = 1.0 / n
     for p in prange(params.shape[0]):
         rot, head, a, b, rot32 = pose_one(params[p], lengths, rest_rel, parent, axis_dof,
-                                          order, trans_dof)
+                                          order, trans_dof, ell)
         best = np.empty(n, np.float32)
         arg = np.zeros(n if want_arg else 0, np.int64)
         d2m_one(a, b, r32, hlen, hrad, ell32, rot32, px, py, pz, kind, tau32, best, arg)
@@ -89,7 +89,7 @@ def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order
     ell32 = ell.astype(np.float32)
     inv_n = 1.0 / n
     _, _, a0, b0, rot0 = pose_one(params[0], lengths, rest_rel, parent, axis_dof, order,
-                                  trans_dof)
+                                  trans_dof, ell)
     d0 = np.empty((nl, n), np.float32)
     for li in range(nl):
         _limb_raw(li, a0, b0, r32, ell32, rot0, hlen, hrad, kind, px, py, pz, d0[li])
@@ -102,7 +102,7 @@ def _point_jacobian(params, h, lengths, radii, rest_rel, parent, axis_dof, order
         r0[i] = t0[i] * inv_n
     for k in prange(params.shape[0] - 1):
         _, _, a, b, rot32 = pose_one(params[1 + k], lengths, rest_rel, parent, axis_dof,
-                                     order, trans_dof)
+                                     order, trans_dof, ell)
         best = np.empty(n, np.float32)
         tmp = np.empty(n, np.float32)
         for i in range(n):

@@ -84,14 +84,21 @@ def hand_geometry(subject, hands=True):
     return hlen, hrad
 
 
-def limb_ellipses(subject, kind="cylinder", aspect=1.0):
-    """Semi-axes (L,3) (X, Z, end caps); only the trunk, for the cylinder kind and aspect < 1:
-    half-width a and half-depth aspect * a averaging the trunk radius r, caps r."""
-    semi = np.zeros((N_LIMB, 3))
-    if kind == "cylinder" and aspect < 1.0:
-        r = subject.radii[0]
-        a = 2.0 * r / (1.0 + aspect)
-        semi[0] = a, aspect * a, r
+def limb_ellipses(subject, kind="cylinder", aspect=1.0, head_aspect=1.0, head_forward=0.0):
+    """(L,4): semi-axes (X, Z, end caps) and the forward offset along the bone's Z, cylinder
+    kind only.  The trunk for aspect < 1 and the head for head_aspect != 1: half-width a and
+    half-depth aspect * a averaging the limb's radius r, caps r; the head's surface
+    head_forward * r forward of its bone."""
+    semi = np.zeros((N_LIMB, 4))
+    if kind != "cylinder":
+        return semi
+    h = sk.LIMBS.index("head")
+    for li, k in ((0, aspect), (h, head_aspect)):
+        if k != 1.0 and (li == h or k < 1.0):
+            r = subject.radii[li]
+            a = 2.0 * r / (1.0 + k)
+            semi[li, :3] = a, k * a, r
+    semi[h, 3] = head_forward * subject.radii[h]
     return semi
 
 
@@ -176,6 +183,8 @@ def model_to_data_samples(rot, head, subject, frame, count, tau, kind="cylinder"
         x = (t[None, :] - 0.5) * length
         rho = r * np.sqrt(np.clip(1 - (x / semi) ** 2, 0, None))
     x, y, z = rot[..., :, 0], rot[..., :, 1], rot[..., :, 2]  # (P,L,3) bone axes in world
+    if semi is not None and kind == "cylinder":  # each limb's surface moved along its Z
+        head = head + z * np.asarray(semi)[None, :, 3, None]
     n_l = subject.lengths.shape[0]
     cx, cz = rho * c[None, :], rho * s[None, :]  # (L,S) offsets along X and Z
     ncx, ncz = np.broadcast_to(c, (n_l, count)).copy(), np.broadcast_to(s, (n_l, count)).copy()
@@ -231,7 +240,10 @@ def _geometry(params, subject, frame, settings):
     a, b = segments(params, subject.lengths)
     rot, head = bone_frames(params, subject.lengths)
     pts = np.stack([frame.px, frame.py, frame.pz], axis=1)
-    semi = limb_ellipses(subject, settings.kind, settings.trunk_aspect)
+    semi = limb_ellipses(subject, settings.kind, settings.trunk_aspect, settings.head_aspect,
+                         settings.head_forward)
+    shift = rot[..., :, 2] * semi[None, :, 3, None]  # (P,L,3): each surface along its Z
+    a, b = a + shift, b + shift
     d = limb_distances(a, b, subject.radii, pts, settings.kind,
                        hand_geometry(subject, settings.hands), (semi, rot))
     return rot, head, semi, d
@@ -273,10 +285,13 @@ def evaluate_limbs(params, subject, frame, settings):
 
 
 def render_model_cloud(params, subject, viewpoint, n=1500, rng=None, noise=0.0, pixel=0.004,
-                       shape="capsule"):
+                       shape="capsule", head=(1.25, 0.25)):
     """A single-sensor cloud of the model's limbs as seen from ``viewpoint``.
 
     ``shape`` "capsule" (the cylinder cost's limb) or "spheroid" (the endpoints cost's).
+    ``head`` (aspect, forward) for capsules: the head's capsule stretched to the semi-axes
+    of that depth / width averaging its radius and moved forward by forward * radius along
+    its bone's Z (the cylinder cost's default head; (1, 0) a plain capsule).
     Dense random samples on every limb surface, z-buffered
     in a pinhole image of ``pixel`` metres at 2 m (only the nearest sample per pixel
     survives: the visible surface), then ``n`` of them chosen, plus Gaussian noise.
@@ -285,6 +300,8 @@ def render_model_cloud(params, subject, viewpoint, n=1500, rng=None, noise=0.0, 
     subject = surface_subject(subject)
     a, b = segments(params, subject.lengths)
     a, b = a[0], b[0]
+    rot = bone_frames(params, subject.lengths)[0][0]
+    h = sk.LIMBS.index("head")
     pts = []
     for li in range(a.shape[0]):
         r = subject.radii[li]
@@ -305,7 +322,15 @@ def render_model_cloud(params, subject, viewpoint, n=1500, rng=None, noise=0.0, 
         p_side = a[li] + t[:, None] * axis + r * radial
         p_cap = np.where(along[:, None] > 0, b[li], a[li]) + r * d
         if shape == "capsule":
-            pts.append(np.where(side[:, None], p_side, p_cap))
+            q = np.where(side[:, None], p_side, p_cap)
+            if li == h and tuple(head) != (1.0, 0.0):
+                k = head[0]
+                local = (q - a[li]) @ rot[li]  # the bone's X, Y, Z
+                local[:, 0] *= 2.0 / (1.0 + k)
+                local[:, 2] *= 2.0 * k / (1.0 + k)
+                local[:, 2] += head[1] * r
+                q = a[li] + local @ rot[li].T
+            pts.append(q)
         else:  # unit sphere stretched to semi-axes (s/2, r, r) about the midpoint
             semi = np.sqrt(length**2 + 4 * r**2) / 2
             pts.append((a[li] + b[li]) / 2 + along[:, None] * semi * e + r * (d - along[:, None] * e))
@@ -342,15 +367,17 @@ def calib_data_distances(pts, axis, head, lengths, radii, round_lo, round_hi, t,
                          across=None, aspect=None):
     """Soft-min distance (K,N) of points pts (K,N,3) to S segments (axis, head (K,S,3),
     lengths, radii (S,)), flat-ended cylinders whose ends flagged in round_lo / round_hi are
-    spheres of the radius about the joint; a segment with aspect k < 1 has an elliptic
+    spheres of the radius about the joint; a segment with aspect k != 1 has an elliptic
     side, half-width a = 2 r / (1 + k) along ``across`` (K,S,3) and half-depth k a along
-    across x axis, radial distance rho (1 - 1 / sqrt((x/a)^2 + (z/ka)^2)); and the nearest
-    segment (K,N)."""
+    across x axis, radial distance rho (1 - 1 / sqrt((x/a)^2 + (z/ka)^2)), and its rounded
+    ends are half-ellipsoids (a, k a, r along the axis); and the nearest segment (K,N)."""
     ap = pts[:, :, None, :] - head[:, None, :, :]                      # (K,N,S,3)
     along = np.einsum("knlc,klc->knl", ap, axis)
     rho2 = np.maximum(np.einsum("knlc,knlc->knl", ap, ap) - along ** 2, 0.0)
     radial = np.sqrt(rho2) - radii[None, None, :]
-    if aspect is not None and np.any(np.asarray(aspect) < 1.0):
+    below = np.abs(np.sqrt(rho2 + along ** 2) - radii[None, None, :])
+    beyond = np.abs(np.sqrt(rho2 + (along - lengths[None, None, :]) ** 2) - radii[None, None, :])
+    if aspect is not None and np.any(np.asarray(aspect) != 1.0):
         k = np.asarray(aspect, float)
         sa = 2.0 * radii / (1.0 + k)
         x = np.einsum("knlc,klc->knl", ap, across)
@@ -359,11 +386,18 @@ def calib_data_distances(pts, axis, head, lengths, radii, round_lo, round_hi, t,
         rho = np.sqrt(rho2)
         with np.errstate(divide="ignore", invalid="ignore"):
             ell = np.where(q > 1e-24, rho - rho / np.sqrt(q), -k * sa)
-        radial = np.where(k < 1.0, ell, radial)
+            radial = np.where(k != 1.0, ell, radial)
+            for name, e in (("below", along), ("beyond", along - lengths[None, None, :])):
+                # the elliptic cap: semi-axes sa, k sa across and r along the axis
+                rc = np.sqrt(rho2 + e ** 2)
+                qc = q + (e / radii) ** 2
+                cap = np.where(qc > 1e-24, np.abs(rc - rc / np.sqrt(qc)), k * sa)
+                if name == "below":
+                    below = np.where(k != 1.0, cap, below)
+                else:
+                    beyond = np.where(k != 1.0, cap, beyond)
     past = np.maximum(np.maximum(-along, along - lengths[None, None, :]), 0.0)
     d = np.sqrt(radial ** 2 + past ** 2)
-    below = np.abs(np.sqrt(rho2 + along ** 2) - radii[None, None, :])
-    beyond = np.abs(np.sqrt(rho2 + (along - lengths[None, None, :]) ** 2) - radii[None, None, :])
     d = np.where(round_lo & (along < 0.0), below, d)
     d = np.where(round_hi & (along > lengths[None, None, :]), beyond, d)
     arg = np.argmin(d, axis=2)

@@ -15,11 +15,14 @@ from engine.fitting import cost, model
 
 def sample_surface(params: np.ndarray, subject: model.Subject, n: int, seed: int = 0,
                    noise: float = 0.0, viewpoint: np.ndarray | None = None,
-                   head_top: str = "dome", trunk_aspect: float | None = None) -> np.ndarray:
+                   head_top: str = "dome", trunk_aspect: float | None = None,
+                   head_shape: tuple[float, float] | None = None) -> np.ndarray:
     """``n`` points (float32 (n,3)) on the limb cylinders of pose ``params`` (24,).
 
     The trunk's cross-section is the cost's ellipse (``trunk_aspect``, default the cost's
-    own: ``engine.fitting.cost.limb_ellipses``; 1: a circle of the subject's radius).
+    own: ``engine.fitting.cost.limb_ellipses``; 1: a circle of the subject's radius), and
+    so is the head's (``head_shape`` (aspect, forward in radii), default the cost's; (1, 0): a
+    round head on its bone).
 
     Points are spread over limbs in proportion to their side area; with a ``viewpoint``
     only surface facing it is kept (a single-sensor cloud).  A capped limb (the head,
@@ -39,6 +42,12 @@ def sample_surface(params: np.ndarray, subject: model.Subject, n: int, seed: int
     k = cost.CostSettings().trunk_aspect if trunk_aspect is None else float(trunk_aspect)
     semi = np.stack([r, r], axis=1)  # (L, 2): half-width along local X, half-depth along Z
     semi[0] = (2.0 * r[0] / (1.0 + k), 2.0 * k * r[0] / (1.0 + k))
+    d = cost.CostSettings()
+    kh, fwd = (d.head_aspect, d.head_forward) if head_shape is None else head_shape
+    h = sk.LIMBS.index("head")
+    semi[h] = (2.0 * r[h] / (1.0 + kh), 2.0 * kh * r[h] / (1.0 + kh))
+    shift = np.zeros(len(sk.LIMBS))
+    shift[h] = fwd * r[h]  # along the bone's local Z (forward)
     dome = np.where(model.CAPPED & (not flat), r, 0.0)  # dome area 2 pi r^2 = side of r
     area = (lengths + dome) * r
     out = []
@@ -57,7 +66,10 @@ def sample_surface(params: np.ndarray, subject: model.Subject, n: int, seed: int
         side = ~on_dome
         local[side, 0] = np.cos(ang[side]) * semi[limb[side], 0]
         local[side, 2] = np.sin(ang[side]) * semi[limb[side], 1]
+        local[on_dome, 0] *= semi[limb[on_dome], 0] / r[limb[on_dome]]  # an elliptic dome
+        local[on_dome, 2] *= semi[limb[on_dome], 1] / r[limb[on_dome]]
         local[:, 1] += base
+        local[:, 2] += shift[limb]
         pts = head[limb] + np.einsum("mij,mj->mi", rot[limb], local)
         nl = normal_local.copy()  # the ellipse's outward normal on the side
         nl[side, 0] = np.cos(ang[side]) / semi[limb[side], 0]
