@@ -97,12 +97,15 @@ def _fk_batch(params, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot
 
 
 @njit(**JIT)
-def segments_f32(rot, head, lengths, a, b):
-    """Limb heads/tails of one particle as float32 (L,3) each."""
+def segments_f32(rot, head, lengths, ell, a, b):
+    """Limb surface segments of one particle as float32 (L,3) each: a bone's head and tail,
+    moved ``ell[li, 3]`` along its local Z (``cost.limb_ellipses``)."""
     for li in range(head.shape[0]):
+        off = ell[li, 3]
         for i in range(3):
-            a[li, i] = np.float32(head[li, i])
-            b[li, i] = np.float32(head[li, i] + rot[li, i, 1] * lengths[li])
+            start = head[li, i] + rot[li, i, 2] * off
+            a[li, i] = np.float32(start)
+            b[li, i] = np.float32(start + rot[li, i, 1] * lengths[li])
 
 
 @njit(**JIT)
@@ -117,14 +120,7 @@ def pose_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof, ell):
     fk_one(q, lengths, rest_rel, parent, axis_dof, order, trans_dof, rot, head)
     a = np.empty((nl, 3), np.float32)
     b = np.empty((nl, 3), np.float32)
-    segments_f32(rot, head, lengths, a, b)
-    for li in range(nl):
-        off = ell[li, 3]
-        if off != 0.0:
-            for i in range(3):
-                a[li, i] = np.float32(head[li, i] + rot[li, i, 2] * off)
-                b[li, i] = np.float32(head[li, i] + rot[li, i, 1] * lengths[li]
-                                      + rot[li, i, 2] * off)
+    segments_f32(rot, head, lengths, ell, a, b)
     return rot, head, a, b, rot.astype(np.float32)
 
 

@@ -89,8 +89,8 @@ def _ell_gradient(p0, p1, p2, a, b, rot32, ell32, li, hb, hlen, hrad, g, nrm, cx
 def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
                        px, py, pz, tau, hlen, hrad, ell, r0, jt):
     """r0[i] = min(D_i, tau) / N at pose ``x`` (24,); jt[k, i] = d r_i / d x[idx[k]]
-    (per metre or degree); cylinder kind; ``ell`` (L, 3) the limbs' semi-axes (rows of 0:
-    circular)."""
+    (per metre or degree); cylinder kind; ``ell`` (L, 4) ``cost.limb_ellipses`` (semi-axes,
+    rows of 0 circular, and each surface's forward offset)."""
     nl = lengths.shape[0]
     n = px.shape[0]
     nd = x.shape[0]
