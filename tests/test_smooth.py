@@ -133,6 +133,21 @@ def test_gaps_are_not_bridged():
     assert np.abs(bridged[18:22] - out[18:22]).max() > 5.0
 
 
+def test_a_strided_take_is_one_run_and_its_gaps_still_break_it():
+    # A take fitted at every third source frame (frame numbers 0, 3, 6, ...) is continuous:
+    # smoothed exactly as the same records numbered 0, 1, 2, ...
+    raw = noisy(wave_sequence(40))
+    strided = np.arange(40) * 3
+    out = smooth.smooth_params(raw, 0.6, frames=strided)
+    np.testing.assert_allclose(out, smooth.smooth_params(raw, 0.6), atol=1e-12)
+    assert np.abs(out - raw).max() > 0.1  # it did smooth
+    # One missing record (a step of 6 in a step-3 take) is a gap, as in a consecutive take.
+    gapped = np.r_[np.arange(20) * 3, 63 + np.arange(20) * 3]
+    assert smooth.runs(gapped) == [slice(0, 20), slice(20, 40)]
+    assert smooth.frame_step(gapped) == 3
+    assert smooth.frame_step(np.array([7])) == 1
+
+
 def test_strength_zero_and_bad_input():
     raw = noisy(wave_sequence(10))
     np.testing.assert_array_equal(smooth.smooth_params(raw, 0.0), raw)

@@ -10,7 +10,8 @@ lowers.
 Both filter the parameter curves, never joint positions, so the skeleton stays rigid.
 Angles are unwrapped first and wrapped back after; every result is clipped to the joint
 limits (``engine.fitting.model.LO/HI``), so no dof is pushed past its limit.  Runs of
-consecutive frame numbers are filtered separately: a gap (skipped frames) is not bridged.
+frame numbers at the take's regular step (1, or a stride) are filtered separately: a gap
+(skipped frames) is not bridged.
 ``error_curve`` gives per frame the fit's cost, how far the smoothing moved its joints, and
 a robust outlier flag on both.  The command is ``python -m engine smooth`` (docs/blender.md).
 """
@@ -136,12 +137,25 @@ def one_euro_cutoff(strength: float) -> float:
     return math.exp(lw + strength * (ls - lw))
 
 
+def frame_step(frames: np.ndarray) -> int:
+    """The take's regular step between frame numbers: the most common positive difference
+    (the smallest of equally common ones); 1 for fewer than two frames.  A take fitted at
+    every third source frame (``--stride 3``) has step 3, and is no less continuous."""
+    d = np.diff(np.asarray(frames))
+    d = d[d > 0]
+    if d.size == 0:
+        return 1
+    steps, counts = np.unique(d, return_counts=True)
+    return int(steps[np.argmax(counts)])
+
+
 def runs(frames: np.ndarray) -> list[slice]:
-    """Slices of consecutive frame numbers (a gap starts a new run)."""
+    """Slices of frame numbers one regular step apart (``frame_step``); a gap (a step longer
+    than that, or a frame number out of order) starts a new run."""
     frames = np.asarray(frames)
     if frames.size == 0:
         return []
-    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    breaks = np.flatnonzero(np.diff(frames) != frame_step(frames)) + 1
     edges = [0, *breaks.tolist(), frames.size]
     return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
 
@@ -156,7 +170,8 @@ def smooth_params(
 ) -> np.ndarray:
     """Smoothed copy of ``params`` (F, 24) in metres/degrees, always within the limits.
 
-    ``frames`` (F,) are the frame numbers (gaps are not bridged; default: consecutive);
+    ``frames`` (F,) are the frame numbers (gaps beyond the regular step are not bridged;
+    default: consecutive);
     ``fps`` matters only to ``"one_euro"`` (default 30).
     """
     strength = _check_strength(strength)
