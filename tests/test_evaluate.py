@@ -59,7 +59,8 @@ def test_synth_no_noise_and_stride(tmp_path):
     assert evaluate.main(["synth", str(bvh), "--out", str(out), "--stride", "2",
                           "--no-noise", "--points", "0"]) == 0
     seq = io.open_sequence(out / "cloud.npz")
-    assert list(seq.frames) == [0, 2, 4] and seq.fps == pytest.approx(1 / 0.066)
+    # Every second source frame, numbered as in the source: fps is the source's rate.
+    assert list(seq.frames) == [0, 2, 4] and seq.fps == pytest.approx(1 / 0.033)
     settings = json.loads(str(np.load(out / "truth.npz")["settings"]))
     assert all(v == 0 for k, v in settings["faults"].items() if k != "hole_radius")
 

@@ -266,3 +266,26 @@ def test_iteration_yields_errors_as_values(tmp_path):
     kinds = [type(x).__name__ for x in eio.open_sequence(path)]
     assert kinds == ["Frame", "InputError", "Frame"]
     assert issubclass(eio.UnitError, InputError)
+
+
+def test_fps_counts_frame_numbers_not_records():
+    """A take of every third source frame keeps its source rate: its first second is the
+    records numbered below 30, and so are the calibration's stretch and window."""
+    from types import SimpleNamespace
+
+    from engine.calibration import online
+    from engine.calibration.frames import stretch
+    from engine.cli.fit import calibration_stretch
+    from engine.io.sequence import leading_count
+
+    strided = np.arange(60) * 3                       # 6 s of source frames at 30 fps
+    assert leading_count(strided, 1.0, 30.0) == 10
+    assert leading_count(np.arange(60), 1.0, 30.0) == 30
+    assert leading_count(strided, 1.0, None) == 10    # 30 frame numbers/s where unknown
+    assert leading_count(strided, 100.0, 30.0) == 60
+    assert leading_count(strided, 0.001, 30.0) == 1
+    assert leading_count(np.array([], np.int64), 1.0, 30.0) == 0
+    seq = SimpleNamespace(frames=strided, fps=30.0, source="t.npz")
+    assert stretch(seq, None, 3.0) == list(range(30))
+    assert online.window(seq, list(range(60)), 3.0) == list(range(40))
+    assert calibration_stretch(seq, list(range(60))) == (0, 88)

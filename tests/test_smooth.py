@@ -146,6 +146,10 @@ def test_a_strided_take_is_one_run_and_its_gaps_still_break_it():
     assert smooth.runs(gapped) == [slice(0, 20), slice(20, 40)]
     assert smooth.frame_step(gapped) == 3
     assert smooth.frame_step(np.array([7])) == 1
+    # fps counts frame numbers: the causal filter runs at fps / step records per second.
+    one = smooth.smooth_params(raw, 0.6, method="one_euro", fps=30.0, frames=strided)
+    np.testing.assert_allclose(one, smooth.smooth_params(raw, 0.6, method="one_euro", fps=10.0),
+                               atol=1e-12)
 
 
 def test_strength_zero_and_bad_input():

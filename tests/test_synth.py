@@ -189,6 +189,12 @@ def test_cloud_and_truth_agree_on_real_motion(shared_mocap, tmp_path):
 
         seq = io.open_sequence(out / "cloud.npz")
         truth = np.load(out / "truth.npz")["joints"]
+        # Frame numbers keep the source's (0, 40, 80) and so does the rate they count at.
+        assert list(seq.frames) == [0, 40, 80]
+        from engine.io import bvh
+
+        assert seq.fps == pytest.approx(bvh.load(path).fps)
+        assert float(np.load(out / "truth.npz")["fps"]) == pytest.approx(seq.fps)
         heads = [sk.JOINTS.index(b["head_joint"]) for b in sk.BONES]
         tails = [sk.JOINTS.index(b["name"]) for b in sk.BONES]
         for k in range(len(seq)):

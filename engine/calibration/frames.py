@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from ..fitting import cost
 from ..fitting.frames import select
+from ..io.sequence import leading_count
 from .settings import CalibrationSettings
 
 
@@ -31,13 +32,11 @@ class Frame:
 
 def stretch(seq, frames: tuple[int | None, int | None] | None, seconds: float) -> list[int]:
     """Positions of the frames to calibrate from: ``frames`` (numbers, B exclusive) or the
-    first ``seconds`` of the sequence (90 frames if its rate is unknown)."""
+    first ``seconds`` of the sequence by its frame numbers (at 30 per second if its rate is
+    unknown)."""
     if frames is not None:  # the fit's own --frames rule
         return select(seq, frames, seq.source)
-    nums = np.asarray(seq.frames)
-    fps = seq.fps if seq.fps else 30.0
-    n = max(1, int(round(seconds * fps)))
-    return list(range(min(n, len(nums))))
+    return list(range(leading_count(seq.frames, seconds, seq.fps)))
 
 
 def spread_pick(positions: list[int], k: int) -> list[int]:

@@ -29,6 +29,7 @@ from ..fitting import model
 from ..fitting.comm import SerialComm
 from ..fitting.settings import FitSettings
 from ..fitting.tracker import Tracker
+from ..io.sequence import leading_count
 from .layout import DEF_LEN, DEF_RAD
 from .settings import CalibrationSettings
 
@@ -46,8 +47,7 @@ def scaled(scale: float) -> model.Subject:
 
 def window(seq, todo: list[int], seconds: float) -> list[int]:
     """Positions of the validation window: the calibration stretch and ``AFTER`` s more."""
-    fps = seq.fps if seq.fps else 30.0
-    return todo[:max(1, int(round((seconds + AFTER) * fps)))]
+    return todo[:leading_count(seq.frames[todo], seconds + AFTER, seq.fps)]
 
 
 def mean_cost(seq, positions: list[int], subject: model.Subject, settings: FitSettings,

@@ -29,6 +29,7 @@ from ..fitting.comm import SerialComm, get_comm
 from ..fitting.frames import select
 from ..fitting.settings import FitSettings, OptionError, from_options, with_cost
 from ..fitting.tracker import Tracker
+from ..io.sequence import leading_count
 from .common import (
     Parser,
     UsageError,
@@ -222,8 +223,8 @@ def calibration_stretch(seq, todo: list[int]) -> tuple[int, int] | None:
     if not todo:
         return None
     nums = seq.frames[todo]
-    n = max(1, int(round(CalibrationSettings().seconds * (seq.fps or 30.0))))
-    return int(nums[0]), int(nums[min(n, len(nums)) - 1]) + 1
+    n = leading_count(nums, CalibrationSettings().seconds, seq.fps)
+    return int(nums[0]), int(nums[n - 1]) + 1
 
 
 def start_subject(args, seq, todo: list[int], settings: FitSettings, reopen, comm):

@@ -190,7 +190,7 @@ def prepare(bvh_path: str | Path, frames=None, stride: int = 1,
     else:
         floor = float(posed.joints[:, 0, 2].min()) - 0.9     # no legs: hips 0.9 m up
     posed, toes = _raised(posed, toes, -floor)
-    return motion, rmap, replace(posed, fps=motion.fps / stride), toes
+    return motion, rmap, posed, toes  # posed.fps: the source rate (frame numbers/s)
 
 
 def make_room(posed: Posed, toes: dict, opts: RoomOptions) -> Room:

@@ -44,7 +44,7 @@ def synth_bvh(bvh_path: str | Path, out: str | Path, *, frames: str | FrameRange
                          synth.Faults() if faults is None else faults, seed, points, legs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    fps = motion.fps / stride
+    fps = motion.fps  # frame numbers per second: a stride keeps the source numbers
     counts: list[int] = []
 
     def clouds():

@@ -172,7 +172,8 @@ def smooth_params(
 
     ``frames`` (F,) are the frame numbers (gaps beyond the regular step are not bridged;
     default: consecutive);
-    ``fps`` matters only to ``"one_euro"`` (default 30).
+    ``fps`` (frame numbers per second, default 30) matters only to ``"one_euro"``, which
+    filters at ``fps / frame_step(frames)`` records per second.
     """
     strength = _check_strength(strength)
     if method not in METHODS:
@@ -190,6 +191,8 @@ def smooth_params(
     if strength == 0.0 or p.shape[0] < 2:
         return model.clip(p)
     out = np.empty_like(p)
+    # Records per second: ``fps`` counts frame numbers, and a strided take's step is > 1.
+    rate = (30.0 if fps is None else float(fps)) / frame_step(frames)
     for run in runs(frames):
         seg = p[run].copy()
         # Unwrap angles so a crossing of +-180 is a small step, not a full turn.
@@ -197,7 +200,7 @@ def smooth_params(
         if method == "savgol":
             seg = savgol(seg, savgol_window(strength))
         else:
-            seg = one_euro(seg, 30.0 if fps is None else float(fps), one_euro_cutoff(strength))
+            seg = one_euro(seg, rate, one_euro_cutoff(strength))
         out[run] = seg
     # Periodic dofs back into their [LO, LO + 360) turn; then every dof into its limits.
     lo = model.LO[PERIODIC]

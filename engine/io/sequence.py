@@ -17,6 +17,21 @@ from ..errors import InputError
 from .checks import UnitError, validate_points
 
 OPEN_CHECK_FRAMES = 5  # frames open_sequence tries when looking for a first readable one
+DEFAULT_FPS = 30.0     # frame numbers per second where a sequence does not say
+
+
+def leading_count(numbers, seconds: float, fps: float | None) -> int:
+    """How many of the leading frame ``numbers`` fall within ``seconds`` of the first, at
+    ``fps`` frame numbers per second (``DEFAULT_FPS`` if None); at least 1 (0 if empty).
+
+    A sequence's ``fps`` counts frame numbers, not records: a take of every third source
+    frame (numbers 0, 3, 6, ...) keeps its source rate, and its first second is 10 records.
+    """
+    numbers = np.asarray(numbers)
+    if numbers.size == 0:
+        return 0
+    span = seconds * (fps if fps else DEFAULT_FPS)
+    return max(1, int(np.count_nonzero(numbers - numbers[0] < span - 1e-9)))
 
 
 @dataclass
