@@ -443,6 +443,20 @@ def test_frame_cache_is_bounded(tmp_path):
     assert cache.points(str(path), 99) is None
 
 
+def test_a_strided_cloud_holds_each_frame_until_the_next(tmp_path):
+    """Frame numbers 0, 3, 6, ...: scene frames 1 and 2 show frame 0's points (no flicker
+    while scrubbing); a gap (a missing record) and the frames past the end show none."""
+    numbers = np.r_[0, 3, 6, 12, 15]                  # 9 is missing: a gap
+    clouds = [np.full((5, 3), n, np.float32) + [0, 0, 1] for n in numbers]
+    path = tmp_path / "strided.npz"
+    _write_npz(path, clouds, frames=numbers)
+    cache = cloud_io.FrameCache(capacity=4)
+    shown = [cache.points(str(path), f) for f in range(-1, 18)]
+    assert [None if p is None else int(p[0, 0]) for p in shown] == [
+        None, 0, 0, 0, 3, 3, 3, 6, 6, 6, None, None, None, 12, 12, 12, 15, None, None]
+    assert cache.sequence(str(path)).step == 3
+
+
 def test_stored_npz_member_is_sliced_not_loaded(tmp_path):
     """A stored points.npy is read from the file frame by frame, never loaded at open."""
     base = np.random.default_rng(2).normal(0, 0.3, (1000, 3)).astype(np.float32)

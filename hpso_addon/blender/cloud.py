@@ -48,7 +48,8 @@ def resolved_path(obj: bpy.types.Object) -> str:
 def show_frame(obj: bpy.types.Object, frame: int, *, force: bool = False) -> int:
     """Put sequence frame ``frame``'s points into the object's mesh; returns the count.
 
-    A frame the sequence does not have shows no points.
+    Between two frames of a strided sequence the earlier one is shown; a frame outside the
+    sequence or in a gap shows no points (``core.cloud.CloudSequence.shown_at``).
     """
     if not force and obj.get(SHOWN_PROP) == frame:
         return len(obj.data.vertices)

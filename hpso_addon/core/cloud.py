@@ -33,6 +33,7 @@ class CloudSequence:
         self._seq = seq
         self.frames = [int(f) for f in seq.frames]
         self._index = {f: i for i, f in enumerate(self.frames)}
+        self._step: int | None = None
         self.fps = seq.fps
         vp = seq.viewpoints
         self.viewpoints = (np.zeros((0, 3), np.float32) if vp is None
@@ -58,6 +59,25 @@ class CloudSequence:
         """Position of sequence frame number ``frame``, or None when it is not in the file."""
         return self._index.get(int(frame))
 
+    def shown_at(self, frame: int) -> int | None:
+        """Position of the frame to show at scene frame ``frame``: that frame, or between two
+        frames of a strided sequence (numbers 0, 3, 6, ...) the earlier one, held for one
+        regular step; None outside the sequence and in a gap."""
+        index = self.index_of(frame)
+        if index is not None or not self.frames:
+            return index
+        k = int(np.searchsorted(self.frames, int(frame), side="right")) - 1
+        if k < 0 or k == len(self.frames) - 1:
+            return None
+        return k if int(frame) - self.frames[k] < self.step else None
+
+    @property
+    def step(self) -> int:
+        """The regular step between frame numbers (``engine.fitting.smooth.frame_step``)."""
+        if self._step is None:
+            self._step = engine_module("fitting.smooth").frame_step(np.array(self.frames))
+        return self._step
+
 
 def open_sequence(path: str | Path) -> CloudSequence:
     """Open a packed ``.npz``, a folder of frame files, or one frame file."""
@@ -80,9 +100,10 @@ class FrameCache:
         return seq
 
     def points(self, path: str, frame: int) -> np.ndarray | None:
-        """Points of sequence frame number ``frame`` (None if the file has no such frame)."""
+        """Points to show at frame number ``frame`` (``CloudSequence.shown_at``: between the
+        frames of a strided sequence the earlier one; None where there is none)."""
         seq = self.sequence(path)
-        index = seq.index_of(frame)
+        index = seq.shown_at(frame)
         if index is None:
             return None
         key = (path, index)
