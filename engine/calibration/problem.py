@@ -85,11 +85,10 @@ class JointProblem:
         # The fitter's trunk and head cross-sections (cost.limb_ellipses): ellipses of
         # aspect k whose half-width and half-depth average the radius, the head's surface
         # forward of its bone by a share of its radius; every other segment round.
-        cs = cost.CostSettings()
+        self.cost_settings = cs = cost.CostSettings()
         self.aspect = np.ones(self.n_seg)
         self.aspect[0] = cs.trunk_aspect
         self.aspect[cost.HEAD] = cs.head_aspect
-        self.head_forward = cs.head_forward
         self.semi_x, self.semi_z = cost.ellipse_semi_axes(1.0, self.aspect)  # x the radius
 
     # -- packing -------------------------------------------------------------------
@@ -153,13 +152,13 @@ class JointProblem:
 
         A limb's segment is its capsule's as the fitter's cost has it
         (``model.surface_lengths``: a capped limb's side stops a radius short of its tail
-        joint, and ``round_hi`` domes it; the head's starts ``head_forward`` of its radius
-        forward of the neck's top, along the bone's Z)."""
+        joint, and ``round_hi`` domes it; each surface moved along its bone's Z by the
+        fitter's offset, ``cost.limb_ellipses``: the head's forward of the neck's top)."""
         lengths, radii, scale, poses = self.unpack(x)
         subject = model.Subject(lengths=lengths, radii=radii)
         rot, head = model.bone_frames(poses, subject)  # (K,9,3,3), (K,9,3)
-        h = cost.HEAD
-        head[:, h] += rot[:, h, :, 2] * (self.head_forward * radii[h])
+        offset = cost.limb_ellipses(subject, self.cost_settings)[:, 3]  # (9,) metres
+        head = head + rot[:, :, :, 2] * offset[None, :, None]
         surface = model.surface_lengths(subject)
         if not self.s.hands:
             return surface, radii, scale, poses, rot, head
