@@ -7,6 +7,9 @@ vectorised min/sum reductions) but not the no-NaN/no-inf assumptions: the public
 reject NaN/inf, and the kernels' sentinels are finite, so comparisons stay exact.
 ``cache=True`` keeps compiled kernels on disk; the model's table always enters a kernel as
 arrays, never as numba globals, so the cache cannot hide a change to ``engine.skeleton``.
+A cached kernel is stamped with one digest over every kernel module of the engine
+(``kernel_sources``), not numba's stamp of its own file: a kernel compiles its callees in
+(``cost`` inlines ``fk_kernel.pose_one``), so a change to any kernel file recompiles them all.
 ``cache_is_cold`` says whether kernels will compile rather than load (the fit's "compiling"
 status record).  ``threads_for`` runs a block of small kernel calls on one thread: waking
 numba's sleeping threads costs more than a small batch saves (docs/benchmarks.md).
@@ -15,10 +18,72 @@ numba's sleeping threads costs more than a small batch saves (docs/benchmarks.md
 from __future__ import annotations
 
 import contextlib
+import hashlib
 from collections.abc import Iterator
+from pathlib import Path
 
 JIT = dict(nogil=True, cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
 EXACT = dict(nogil=True, cache=True)  # no fastmath: no contraction into FMA
+
+# The engine package: every kernel module lives under it.
+PACKAGE = Path(__file__).resolve().parents[1]
+
+
+def kernel_sources(root: Path = PACKAGE) -> list[Path]:
+    """The kernel modules under ``root``: the ``.py`` files that use numba's ``njit``."""
+    return sorted(
+        p for p in root.rglob("*.py") if "__pycache__" not in p.parts and b"njit" in p.read_bytes()
+    )
+
+
+def sources_digest(paths: list[Path]) -> str:
+    """SHA-256 over the files' names and contents, in the order given."""
+    h = hashlib.sha256()
+    for path in paths:
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _stamp_with_all_sources() -> None:
+    """Make numba's cache locators stamp engine kernels with ``sources_digest`` of every
+    kernel module, so a cached kernel whose callee changed is compiled again.  Outside the
+    engine package numba's own locators apply; if numba's internals moved, they apply
+    everywhere (each kernel then keyed by its own file, as numba does)."""
+    try:
+        from numba.core import caching
+
+        bases = (
+            caching.UserProvidedCacheLocator,
+            caching.InTreeCacheLocator,
+            caching.UserWideCacheLocator,
+        )
+        locators = caching.CacheImpl._locator_classes
+    except (ImportError, AttributeError):
+        return
+    if any(getattr(cls, "_hpso", False) for cls in locators):
+        return
+    digest = sources_digest(kernel_sources())
+
+    def stamped(base):
+        class Locator(base):
+            _hpso = True
+
+            def get_source_stamp(self):
+                return ("hpso-kernels", digest)
+
+            @classmethod
+            def from_function(cls, py_func, py_file):
+                if not Path(py_file).resolve().is_relative_to(PACKAGE):
+                    return None
+                return super().from_function(py_func, py_file)
+
+        Locator.__name__ = Locator.__qualname__ = "Engine" + base.__name__
+        return Locator
+
+    locators[:0] = [stamped(base) for base in bases]
+
+
+_stamp_with_all_sources()
 
 # Batches of fewer poses than this run on one thread (``threads_for``).
 SERIAL_BELOW = 64
