@@ -244,6 +244,10 @@ class EngineRun:
     """
 
     POLL_SECONDS = 0.05
+    # After the process exits, how long its stderr/stdout readers may take to reach the end
+    # of the pipes (a launcher's last lines; a busy machine).  Normally the pipes close with
+    # the process; only a child it left running holds them open this long.
+    DRAIN_SECONDS = 10.0
 
     def __init__(
         self,
@@ -329,7 +333,7 @@ class EngineRun:
             if self.process is not None and self.process.stdin is not None:
                 self.process.stdin.close()  # the engine has exited: free the pipe
             for t in self._drains:  # its last words (a launcher's banner) before "done"
-                t.join(timeout=2.0)
+                t.join(timeout=self.DRAIN_SECONDS)
             self._done.set()
 
     # -- state ---------------------------------------------------------------------------
