@@ -135,11 +135,11 @@ def test_gaps_are_not_bridged():
 
 def test_a_strided_take_is_one_run_and_its_gaps_still_break_it():
     # A take fitted at every third source frame (frame numbers 0, 3, 6, ...) is continuous:
-    # smoothed exactly as the same records numbered 0, 1, 2, ...
+    # smoothed exactly as the same records numbered 0, 1, 2, ... at a third of the rate.
     raw = noisy(wave_sequence(40))
     strided = np.arange(40) * 3
     out = smooth.smooth_params(raw, 0.6, frames=strided)
-    np.testing.assert_allclose(out, smooth.smooth_params(raw, 0.6), atol=1e-12)
+    np.testing.assert_allclose(out, smooth.smooth_params(raw, 0.6, fps=10.0), atol=1e-12)
     assert np.abs(out - raw).max() > 0.1  # it did smooth
     # One missing record (a step of 6 in a step-3 take) is a gap, as in a consecutive take.
     gapped = np.r_[np.arange(20) * 3, 63 + np.arange(20) * 3]
@@ -243,3 +243,16 @@ def test_sample_wave_truth_with_noise():
     assert j_out < 0.5 * j_raw
     assert e_out <= e_raw + 0.003
     assert (out >= model.LO).all() and (out <= model.HI).all()
+
+
+def test_the_savgol_window_spans_the_same_time_at_any_rate():
+    # 30 records/s: the documented 5..15 records (1/6 s .. 1/2 s)
+    assert [smooth.savgol_window(x) for x in (0.01, 0.5, 1.0)] == [5, 11, 15]
+    assert smooth.savgol_window(1.0, 60.0) == 29 and smooth.savgol_window(0.5, 60.0) == 21
+    assert smooth.savgol_window(1.0, 10.0) == 5  # never fewer than 5: order 2 must smooth
+    raw = noisy(wave_sequence(60))
+    fast = smooth.smooth_params(raw, 1.0, fps=60.0)
+    slow = smooth.smooth_params(raw, 1.0, fps=30.0)
+    assert np.abs(fast - slow).max() > 0.1  # the window follows the rate
+    np.testing.assert_allclose(smooth.smooth_params(raw, 1.0, fps=30.0, frames=np.arange(60) * 2),
+                               smooth.smooth_params(raw, 1.0, fps=15.0), atol=1e-12)

@@ -2,8 +2,9 @@
 
 Numpy only (no scipy, no numba): the Blender add-on runs it inside Blender's own Python.
 One ``strength`` knob in [0, 1] (0 = off) for two filters: ``"savgol"`` (default, offline),
-a centred order-2 Savitzky-Golay filter whose window grows from 5 to 15 frames (its weights
-are checked against ``scipy.signal.savgol_filter`` in ``tests/test_smooth.py``), and
+a centred order-2 Savitzky-Golay filter whose window grows from 1/6 s to 1/2 s (5 to 15
+records at 30 a second, never fewer than 5; its weights are checked against
+``scipy.signal.savgol_filter`` in ``tests/test_smooth.py``), and
 ``"one_euro"`` (causal), Casiez et al.'s One Euro filter, whose minimum cut-off the strength
 lowers.
 
@@ -31,7 +32,10 @@ from . import model
 
 METHODS = ("savgol", "one_euro")
 SG_ORDER = 2
-SG_MIN_HALF, SG_MAX_HALF = 2, 7  # windows of 5 .. 15 frames
+# The window's span (s) at strength -> 0 and 1; never fewer records than SG_MIN_WINDOW.
+SG_SECONDS = (5.0 / 30.0, 15.0 / 30.0)
+SG_MIN_WINDOW = 5  # the smallest window in which an order-2 fit smooths at all
+DEFAULT_RATE = 30.0  # records per second when a take does not say
 # One Euro minimum cut-off (Hz) at strength -> 0 and 1, and its speed coefficient.
 OE_CUTOFF_WEAK, OE_CUTOFF_STRONG = 8.0, 0.4
 OE_BETA = 0.02
@@ -125,9 +129,14 @@ def _check_strength(strength: float) -> float:
     return float(strength)
 
 
-def savgol_window(strength: float) -> int:
-    """The Savitzky-Golay window (odd, frames) for a strength in (0, 1]."""
-    half = SG_MIN_HALF + round(strength * (SG_MAX_HALF - SG_MIN_HALF))
+def savgol_window(strength: float, rate: float = DEFAULT_RATE) -> int:
+    """The Savitzky-Golay window (odd, records) for a strength in (0, 1] at ``rate`` records
+    per second: the span ``SG_SECONDS`` interpolates, in records, at least ``SG_MIN_WINDOW``.
+    So a strength smooths over the same time at any frame rate (15 records at 30/s, 5 at
+    10/s for strength 1)."""
+    lo, hi = SG_SECONDS
+    records = (lo + strength * (hi - lo)) * rate
+    half = max(SG_MIN_WINDOW // 2, round((records - 1.0) / 2.0))
     return 2 * half + 1
 
 
@@ -172,8 +181,9 @@ def smooth_params(
 
     ``frames`` (F,) are the frame numbers (gaps beyond the regular step are not bridged;
     default: consecutive);
-    ``fps`` (frame numbers per second, default 30) matters only to ``"one_euro"``, which
-    filters at ``fps / frame_step(frames)`` records per second.
+    ``fps`` (frame numbers per second, default 30): both filters work at
+    ``fps / frame_step(frames)`` records per second (the Savitzky-Golay window spans a
+    time, the One Euro cut-offs are in Hz).
     """
     strength = _check_strength(strength)
     if method not in METHODS:
@@ -192,13 +202,13 @@ def smooth_params(
         return model.clip(p)
     out = np.empty_like(p)
     # Records per second: ``fps`` counts frame numbers, and a strided take's step is > 1.
-    rate = (30.0 if fps is None else float(fps)) / frame_step(frames)
+    rate = (DEFAULT_RATE if fps is None else float(fps)) / frame_step(frames)
     for run in runs(frames):
         seg = p[run].copy()
         # Unwrap angles so a crossing of +-180 is a small step, not a full turn.
         seg[:, model.IS_ANGLE] = np.unwrap(seg[:, model.IS_ANGLE], period=360.0, axis=0)
         if method == "savgol":
-            seg = savgol(seg, savgol_window(strength))
+            seg = savgol(seg, savgol_window(strength, rate))
         else:
             seg = one_euro(seg, rate, one_euro_cutoff(strength))
         out[run] = seg
