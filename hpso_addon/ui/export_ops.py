@@ -148,7 +148,7 @@ class HPSO_OT_smooth(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     strength: FloatProperty(name="Strength", default=0.5, min=0.0, max=1.0,
-                            description="0 = off; 1 = strongest (15-frame Savitzky-Golay window)")
+                            description="0 = off; 1 = strongest (a half-second Savitzky-Golay window)")
     method: EnumProperty(name="Filter", default="savgol", items=(
         ("savgol", "Savitzky-Golay", "Centred, keeps peaks; for finished takes"),
         ("one_euro", "One Euro", "Causal, speed-adaptive; as a live stream would be")))
