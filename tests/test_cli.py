@@ -57,7 +57,9 @@ def test_fit_writes_header_frames_skips_and_end(seq, tmp_path):
     assert h["dofs"] == list(sk.DOF_NAMES) and h["joints"] == list(sk.JOINTS)
     assert h["limits"]["lo"] == sk.limits()[0] and h["frames_total"] == 8
     assert h["settings"]["particles"] == 24 and h["fps"] == 15.0
-    kinds = [(r["type"], r.get("frame")) for r in recs[1:-1]]
+    # a "compiling" status comes first when the kernels are not cached yet (a run alone)
+    assert all(r["state"] == "compiling" for r in recs if r["type"] == "status")
+    kinds = [(r["type"], r.get("frame")) for r in recs[1:-1] if r["type"] != "status"]
     assert kinds == [("frame", 100), ("frame", 102), ("skip", 104), ("skip", 106),
                      ("frame", 108), ("frame", 110), ("frame", 112), ("frame", 114)]
     skips = [r for r in recs if r["type"] == "skip"]

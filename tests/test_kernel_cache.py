@@ -1,7 +1,8 @@
-"""numba's disk cache cannot serve a kernel compiled against an older callee.
+"""numba's disk cache cannot serve a kernel compiled against an older callee or constant.
 
-A kernel compiles its callees in (``cost`` inlines ``fk_kernel.pose_one``), so the cache of
-every engine kernel is stamped with a digest over all kernel modules (``engine.fitting.jit``).
+A kernel compiles its callees and the globals it reads in (``cost`` inlines
+``fk_kernel.pose_one``), so the cache of every engine kernel is stamped with a digest over
+all kernel modules and the engine modules they import (``engine.fitting.jit``).
 """
 
 from __future__ import annotations
@@ -20,10 +21,11 @@ CALLER = """
 from numba import njit
 from .jit import JIT
 from .probe_callee import value
+from .probe_constants import OFFSET
 
 @njit(**JIT)
 def caller():
-    return value() + 1
+    return value() + OFFSET
 """
 
 CALLEE = """
@@ -56,14 +58,17 @@ def test_a_changed_callee_recompiles_its_cached_caller(tmp_path):
     fitting = tree / "engine" / "fitting"
     (fitting / "probe_caller.py").write_text(CALLER)
     (fitting / "probe_callee.py").write_text(CALLEE.format(1))
+    (fitting / "probe_constants.py").write_text("OFFSET = 1\n")  # no kernel in it
     assert _run(tree) == "2"
     assert list((fitting / "__pycache__").glob("probe_caller.caller-*.nbi")), "nothing cached"
     assert _run(tree) == "2"  # loaded from the cache
     (fitting / "probe_callee.py").write_text(CALLEE.format(5))  # the caller's file unchanged
     assert _run(tree) == "6"
+    (fitting / "probe_constants.py").write_text("OFFSET = 3\n")  # a global it compiled in
+    assert _run(tree) == "8"
 
 
-def test_the_digest_covers_every_kernel_module_and_nothing_else():
+def test_the_digest_covers_the_kernel_modules_and_what_they_import():
     sources = jit.kernel_sources()
     names = {p.relative_to(jit.PACKAGE).as_posix() for p in sources}
     assert {
@@ -72,7 +77,8 @@ def test_the_digest_covers_every_kernel_module_and_nothing_else():
         "calibration/kernel.py",
         "scene/kernels.py",
     } <= names
-    assert "skeleton.py" not in names and "cli/fit.py" not in names
+    assert {"skeleton.py", "fitting/model.py"} <= names  # what the kernels import
+    assert "cli/fit.py" not in names and "fitting/run.py" not in names
     from engine.fitting import cost
 
     stamp = cost._evaluate_batch._cache._impl.locator.get_source_stamp()

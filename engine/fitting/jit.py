@@ -7,9 +7,10 @@ vectorised min/sum reductions) but not the no-NaN/no-inf assumptions: the public
 reject NaN/inf, and the kernels' sentinels are finite, so comparisons stay exact.
 ``cache=True`` keeps compiled kernels on disk; the model's table always enters a kernel as
 arrays, never as numba globals, so the cache cannot hide a change to ``engine.skeleton``.
-A cached kernel is stamped with one digest over every kernel module of the engine
-(``kernel_sources``), not numba's stamp of its own file: a kernel compiles its callees in
-(``cost`` inlines ``fk_kernel.pose_one``), so a change to any kernel file recompiles them all.
+A cached kernel is stamped with one digest over every kernel module of the engine and the
+modules they import (``kernel_sources``), not numba's stamp of its own file: a kernel
+compiles its callees and the globals it reads in (``cost`` inlines ``fk_kernel.pose_one``),
+so a change to any of those files recompiles them all.
 ``cache_is_cold`` says whether kernels will compile rather than load (the fit's "compiling"
 status record).  ``threads_for`` runs a block of small kernel calls on one thread: waking
 numba's sleeping threads costs more than a small batch saves (docs/benchmarks.md).
@@ -29,11 +30,43 @@ EXACT = dict(nogil=True, cache=True)  # no fastmath: no contraction into FMA
 PACKAGE = Path(__file__).resolve().parents[1]
 
 
+def _engine_imports(path: Path, root: Path) -> set[Path]:
+    """The files under ``root`` that ``path`` imports relatively (``from .x import y``,
+    ``from .. import x``): the engine's imports are all relative (docs/development.md)."""
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_bytes(), str(path))):
+        if not (isinstance(node, ast.ImportFrom) and node.level):
+            continue
+        base = path.parent
+        for _ in range(node.level - 1):
+            base = base.parent
+        mod = base.joinpath(*node.module.split(".")) if node.module else base
+        names = [mod / a.name for a in node.names] + [mod]
+        for m in names:
+            for f in (m.with_suffix(".py"), m / "__init__.py"):
+                if f.is_file() and f.resolve().is_relative_to(root):
+                    out.add(f.resolve())
+    return out
+
+
 def kernel_sources(root: Path = PACKAGE) -> list[Path]:
-    """The kernel modules under ``root``: the ``.py`` files that use numba's ``njit``."""
-    return sorted(
-        p for p in root.rglob("*.py") if "__pycache__" not in p.parts and b"njit" in p.read_bytes()
-    )
+    """The kernel modules under ``root`` (the ``.py`` files that use numba's ``njit``) and
+    every engine module they import, directly or not: whatever a kernel can read when it
+    compiles (a callee, a constant)."""
+    todo = [
+        p.resolve()
+        for p in root.rglob("*.py")
+        if "__pycache__" not in p.parts and b"njit" in p.read_bytes()
+    ]
+    seen = set(todo)
+    while todo:
+        for dep in _engine_imports(todo.pop(), root.resolve()):
+            if dep not in seen:
+                seen.add(dep)
+                todo.append(dep)
+    return sorted(seen)
 
 
 def sources_digest(paths: list[Path]) -> str:
