@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -30,21 +31,26 @@ EXACT = dict(nogil=True, cache=True)  # no fastmath: no contraction into FMA
 PACKAGE = Path(__file__).resolve().parents[1]
 
 
-def _engine_imports(path: Path, root: Path) -> set[Path]:
-    """The files under ``root`` that ``path`` imports relatively (``from .x import y``,
-    ``from .. import x``): the engine's imports are all relative (docs/development.md)."""
-    import ast
+# ``from .x import a, b`` / ``from .. import (x, y)``: the relative dots, the module, the names.
+_RELATIVE_IMPORT = re.compile(
+    rb"^[ \t]*from[ \t]+(\.+)([\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[^\n]*)", re.MULTILINE
+)
 
+
+def _engine_imports(path: Path, source: bytes, root: Path) -> set[Path]:
+    """The files under ``root`` that ``path`` (its text ``source``) imports relatively
+    (``from .x import y``, ``from .. import x``): the engine's imports are all relative
+    (docs/development.md).  A text scan, not a parse, to keep the engine's start-up short;
+    an import named in a docstring only adds a file to the digest."""
     out = set()
-    for node in ast.walk(ast.parse(path.read_bytes(), str(path))):
-        if not (isinstance(node, ast.ImportFrom) and node.level):
-            continue
+    for dots, module, names in _RELATIVE_IMPORT.findall(source):
         base = path.parent
-        for _ in range(node.level - 1):
+        for _ in range(len(dots) - 1):
             base = base.parent
-        mod = base.joinpath(*node.module.split(".")) if node.module else base
-        names = [mod / a.name for a in node.names] + [mod]
-        for m in names:
+        mod = base.joinpath(*module.decode().split(".")) if module else base
+        words = names.strip(b"()").replace(b"\n", b" ").split(b",")
+        candidates = [mod] + [mod / w.split()[0].decode() for w in words if w.split()]
+        for m in candidates:
             for f in (m.with_suffix(".py"), m / "__init__.py"):
                 if f.is_file() and f.resolve().is_relative_to(root):
                     out.add(f.resolve())
@@ -55,14 +61,13 @@ def kernel_sources(root: Path = PACKAGE) -> list[Path]:
     """The kernel modules under ``root`` (the ``.py`` files that use numba's ``njit``) and
     every engine module they import, directly or not: whatever a kernel can read when it
     compiles (a callee, a constant)."""
-    todo = [
-        p.resolve()
-        for p in root.rglob("*.py")
-        if "__pycache__" not in p.parts and b"njit" in p.read_bytes()
-    ]
+    root = root.resolve()
+    text = {p.resolve(): p.read_bytes() for p in root.rglob("*.py") if "__pycache__" not in p.parts}
+    todo = [p for p, source in text.items() if b"njit" in source]
     seen = set(todo)
     while todo:
-        for dep in _engine_imports(todo.pop(), root.resolve()):
+        path = todo.pop()
+        for dep in _engine_imports(path, text[path], root):
             if dep not in seen:
                 seen.add(dep)
                 todo.append(dep)
