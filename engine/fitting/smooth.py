@@ -158,13 +158,15 @@ def frame_step(frames: np.ndarray) -> int:
     return int(steps[np.argmax(counts)])
 
 
-def runs(frames: np.ndarray) -> list[slice]:
-    """Slices of frame numbers one regular step apart (``frame_step``); a gap (a step longer
-    than that, or a frame number out of order) starts a new run."""
+def runs(frames: np.ndarray, step: int | None = None) -> list[slice]:
+    """Slices of frame numbers one regular step apart (``step``, default
+    ``frame_step(frames)``); a gap (a step longer than that, or a frame number out of
+    order) starts a new run."""
     frames = np.asarray(frames)
     if frames.size == 0:
         return []
-    breaks = np.flatnonzero(np.diff(frames) != frame_step(frames)) + 1
+    step = frame_step(frames) if step is None else step
+    breaks = np.flatnonzero(np.diff(frames) != step) + 1
     edges = [0, *breaks.tolist(), frames.size]
     return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
 
@@ -202,8 +204,9 @@ def smooth_params(
         return model.clip(p)
     out = np.empty_like(p)
     # Records per second: ``fps`` counts frame numbers, and a strided take's step is > 1.
-    rate = (DEFAULT_RATE if fps is None else float(fps)) / frame_step(frames)
-    for run in runs(frames):
+    step = frame_step(frames)
+    rate = (DEFAULT_RATE if fps is None else float(fps)) / step
+    for run in runs(frames, step):
         seg = p[run].copy()
         # Unwrap angles so a crossing of +-180 is a small step, not a full turn.
         seg[:, model.IS_ANGLE] = np.unwrap(seg[:, model.IS_ANGLE], period=360.0, axis=0)

@@ -26,14 +26,16 @@ InputError = errors.InputError
 
 class CloudSequence:
     """``engine.io.Sequence`` as the add-on uses it: ``path``, ``frames`` (frame numbers),
-    ``fps`` (or None), ``viewpoints`` ((C, 3) float32, possibly empty), ``read``, ``index_of``."""
+    ``fps`` (or None), ``step`` (the regular step between frame numbers), ``viewpoints`` ((C, 3)
+    float32, possibly empty), ``read``, ``index_of``, ``shown_at``."""
 
     def __init__(self, seq):
         self.path = Path(seq.source)
         self._seq = seq
         self.frames = [int(f) for f in seq.frames]
         self._index = {f: i for i, f in enumerate(self.frames)}
-        self._step: int | None = None
+        # The regular step between frame numbers (``engine.fitting.smooth.frame_step``).
+        self.step = engine_module("fitting.smooth").frame_step(np.array(self.frames))
         self.fps = seq.fps
         vp = seq.viewpoints
         self.viewpoints = (np.zeros((0, 3), np.float32) if vp is None
@@ -70,13 +72,6 @@ class CloudSequence:
         if k < 0 or k == len(self.frames) - 1:
             return None
         return k if int(frame) - self.frames[k] < self.step else None
-
-    @property
-    def step(self) -> int:
-        """The regular step between frame numbers (``engine.fitting.smooth.frame_step``)."""
-        if self._step is None:
-            self._step = engine_module("fitting.smooth").frame_step(np.array(self.frames))
-        return self._step
 
 
 def open_sequence(path: str | Path) -> CloudSequence:
