@@ -23,7 +23,6 @@ about 5 minutes a take on one core.  Not in ``make bench``: it is a diagnosis
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
@@ -88,16 +87,10 @@ def model_surface(params: np.ndarray, subject: model.Subject, seed: int) -> np.n
     return np.vstack(parts)
 
 
-def subject_of(path: Path) -> model.Subject:
-    return model.Subject.from_mapping(json.loads(path.read_text()), str(path))
-
-
 def fitted(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(frame numbers, params (F,24)) of a fit's latest records."""
-    recs = [wire.decode(line) for line in path.read_text().splitlines() if line.strip()]
-    latest = {r["frame"]: r["params"] for r in recs if r["type"] == "frame"}
-    numbers = np.array(sorted(latest))
-    return numbers, np.array([latest[n] for n in numbers])
+    """(frame numbers, params (F,24)) of a fit's latest records (``engine.wire.load``)."""
+    _, frames = wire.load(str(path))
+    return np.array([f["frame"] for f in frames]), np.array([f["params"] for f in frames])
 
 
 def render(take: Path, fit: Path, subject: model.Subject, out: Path, surface: str,
@@ -144,7 +137,7 @@ def one_take(name: str, take: Path, work: Path, seed: int) -> dict:
     cal = work / "calibrated.json"
     engine("calibrate", str(take / "cloud.npz"), "-o", str(cal), "--seed", str(seed),
            "--threads", "1", "-q")
-    c = subject_of(cal)
+    c = model.Subject.load(cal)
     e_cal = mean_error(take, cal, work / "fit_calibrated.jsonl", seed)
     bias = {}
     for surface in ("model", "body"):
@@ -153,11 +146,11 @@ def one_take(name: str, take: Path, work: Path, seed: int) -> dict:
         back = work / surface / "calibrated.json"
         engine("calibrate", str(cloud), "-o", str(back), "--seed", str(seed), "--threads", "1",
                "-q")
-        bias[surface] = subject_of(back).lengths - c.lengths
+        bias[surface] = model.Subject.load(back).lengths - c.lengths
     corrected = model.Subject(lengths=np.clip(c.lengths - bias["body"], *sk.LENGTH_BOUNDS),
                               radii=c.radii)
     corrected.save(work / "corrected.json")
-    t = subject_of(take / "subject.json")
+    t = model.Subject.load(take / "subject.json")
     return {
         "name": name,
         "calibrated": 1e3 * (c.lengths - t.lengths),
@@ -183,10 +176,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", metavar="DIR", help="keep the takes, renders and fits here")
     args = ap.parse_args(argv)
-    bvhs = sorted(SHARED.rglob("*.bvh"))[:args.files] if SHARED.is_dir() else []
+    bvhs = sorted(SHARED.rglob("*.bvh")) if SHARED.is_dir() else []
     if not bvhs:
         print(f"bench_shape_bias: {SHARED} holds no BVH file: only the sample is run",
               file=sys.stderr)
+    bvhs = bvhs[:args.files]
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep or tmp)
         takes = [("wave (sample)", ROOT / "sample_scenes" / "wave")]
