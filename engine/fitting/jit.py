@@ -10,7 +10,9 @@ arrays, never as numba globals, so the cache cannot hide a change to ``engine.sk
 A cached kernel is stamped with one digest over every kernel module of the engine and the
 modules they import (``kernel_sources``), not numba's stamp of its own file: a kernel
 compiles its callees and the globals it reads in (``cost`` inlines ``fk_kernel.pose_one``),
-so a change to any of those files recompiles them all.
+so a change to any of those files recompiles them all.  The callees linked into a kernel
+are private to it, so a kernel gives the same numbers compiled in this process as loaded
+from the cache (``_keep_linked_callees_private``).
 ``cache_is_cold`` says whether kernels will compile rather than load (the fit's "compiling"
 status record).  ``threads_for`` runs a block of small kernel calls on one thread: waking
 numba's sleeping threads costs more than a small batch saves (docs/benchmarks.md).
@@ -122,6 +124,51 @@ def _stamp_with_all_sources() -> None:
 
 
 _stamp_with_all_sources()
+
+# The mangled prefix of every engine function's symbol: ``_ZN6engine`` for ``engine.*``.
+_ROOT_PACKAGE = __name__.rsplit(".", 2)[0]
+
+
+def _keep_linked_callees_private() -> None:
+    """Give the callees numba links into an engine kernel internal linkage, so the kernel
+    always runs its own copy of them.  numba links a callee in as a ``linkonce_odr`` (weak)
+    definition (a parallel loop's body as ``weak_odr``), and the JIT resolves a weak symbol
+    to whichever definition it loaded first: right after compiling, the callee's own
+    library (optimised once); from the cache, the kernel's copy (optimised again inside the
+    kernel's module).  Under fastmath the two differ in the last bits, so a kernel compiled
+    in this process gave other numbers than the same kernel loaded from disk
+    (docs/development.md).  Outside the engine, and if numba's internals moved, numba's own
+    linkage applies."""
+    try:
+        import llvmlite.binding as ll
+        from numba.core import codegen
+        from numba.core.itanium_mangler import mangle_identifier
+
+        library = codegen.CPUCodeLibrary
+        optimize = library._optimize_final_module
+    except (ImportError, AttributeError):
+        return
+    if getattr(optimize, "_hpso", False):
+        return
+    prefix = "_ZN" + "".join(mangle_identifier(p) for p in _ROOT_PACKAGE.split("."))
+    # the definitions another library's may stand in for (a parallel loop's wrapper is weak)
+    replaceable = {ll.Linkage.linkonce_odr, ll.Linkage.linkonce_any, ll.Linkage.weak_odr,
+                   ll.Linkage.weak_any}
+
+    def _optimize_final_module(self):
+        functions = list(self._final_module.functions)
+        if any(fn.name.startswith(prefix) and fn.linkage == ll.Linkage.external
+               and not fn.is_declaration for fn in functions):
+            for fn in functions:
+                if not fn.is_declaration and fn.linkage in replaceable:
+                    fn.linkage = ll.Linkage.internal
+        optimize(self)
+
+    _optimize_final_module._hpso = True
+    library._optimize_final_module = _optimize_final_module
+
+
+_keep_linked_callees_private()
 
 # Batches of fewer poses than this run on one thread (``threads_for``).
 SERIAL_BELOW = 64
