@@ -470,3 +470,24 @@ def test_cli_object_npz_no_traceback_in_a_real_process(tmp_path):
     assert run.stderr.strip().splitlines() == [
         f"error: {path}: 'offsets': holds an object array; refusing to unpickle it (save numbers)"]
     assert not (tmp_path / "UNPICKLED").exists()
+
+
+def test_cli_no_fittable_frame_without_subject_is_one_line(tmp_path, capsys):
+    """Without --subject (the subject calibrated beside the fit), a take none of whose
+    frames can be fitted ends as with --no-calibrate: one line naming the file, and records
+    that read back (the decision among candidates that fitted nothing keeps the default)."""
+    from engine import wire
+    from engine.cli import fit as cli
+
+    path = tmp_path / "nan.npy"
+    np.save(path, np.full((100, 3), np.nan, np.float32))
+    out = tmp_path / "out.jsonl"
+    code = cli.main([str(path), "--output", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1, err
+    assert err == f"error: {path}: not one of its 1 frames could be fitted (1 skipped: see " \
+                  "the skip records)", err
+    records = [wire.decode(line) for line in out.read_text().splitlines()]
+    subject = next(r for r in records if r["type"] == "subject")
+    assert subject["kept"] == "header" and subject["costs"] == {}
+    assert "no held-out frame fitted" in subject["note"]

@@ -85,7 +85,8 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
     stretch (frame numbers, B exclusive).  The fit started with the unscaled default
     ("header"); another candidate is kept only if its held-out mean cost is lower by
     ``MARGIN``.  Returns {"kept": "header" | a candidate's name, "subject": its json,
-    "source": str, "costs": {name: mean cost}, "held_out": n, "calibration": the subject
+    "source": str, "costs": {name: mean cost} (the candidates that fitted a held-out frame;
+    the header kept if it fitted none), "held_out": n, "calibration": the subject
     json of the calibration of the lowest held-out cost (the first if none was compared) or
     None, "note": str, "seconds": float}."""
     from .calibrate import calibrate  # scipy: only when used
@@ -130,12 +131,21 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
                    seconds=time.perf_counter() - t0)
         return out
     vs = dataclasses.replace(settings, seed=seed)
-    costs, n = {}, 0
+    costs, n, unfitted = {}, 0, []
     for name, subject in subjects.items():
-        costs[name], n = mean_cost(opener()[0], positions, subject, vs, held)
+        cost, count = mean_cost(opener()[0], positions, subject, vs, held)
+        if count:
+            costs[name], n = cost, count
+        else:
+            unfitted.append(name)
+    if unfitted:
+        failed += f"no held-out frame fitted with {', '.join(unfitted)}; "
+    if header not in costs:  # nothing to beat: the lengths the fit started with stay
+        out.update(note=f"{failed}{header} kept", seconds=time.perf_counter() - t0)
+        return out
     out["costs"], out["held_out"] = costs, n
     best = min(costs, key=costs.get)
-    calibrated = [k for k in results if np.isfinite(costs[k])]
+    calibrated = [k for k in results if k in costs]
     if calibrated:  # the calibration reported: the best calibrated one
         out["calibration"] = results[min(calibrated, key=costs.get)].to_json()
     if best != header and costs[best] < (1.0 - MARGIN) * costs[header]:
