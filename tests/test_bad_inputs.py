@@ -491,3 +491,25 @@ def test_cli_no_fittable_frame_without_subject_is_one_line(tmp_path, capsys):
     subject = next(r for r in records if r["type"] == "subject")
     assert subject["kept"] == "header" and subject["costs"] == {}
     assert "no held-out frame fitted" in subject["note"]
+
+
+def test_garbage_truth_and_depth_npy_name_what_they_are_not(tmp_path):
+    """np.load reads a file with no npz/npy magic as a pickle and says "pickled data";
+    the readers say what the file is not, and never unpickle."""
+    from engine.errors import InputError
+    from engine.evaluation import score
+    from engine.io.depth import read_depth
+
+    truth = tmp_path / "truth.npz"
+    truth.write_bytes(b"garbage")
+    with pytest.raises(InputError, match="not a valid npz \\(zip\\) archive"):
+        score.load_truth(truth)
+    depth = tmp_path / "depth.npy"
+    depth.write_bytes(b"garbage")
+    with pytest.raises(InputError, match="not a valid .npy array") as info:
+        read_depth(depth)
+    assert "pickle" not in str(info.value)
+    obj = tmp_path / "obj.npy"
+    np.save(obj, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(InputError, match="refusing to unpickle"):
+        read_depth(obj)

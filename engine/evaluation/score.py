@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +35,8 @@ def load_truth(path: str | Path) -> Truth:
     """Read and validate a truth file (never unpickles)."""
     src = str(path)
     try:
+        if not zipfile.is_zipfile(path):  # np.load would try a pickle and say so
+            raise InputError(src, "not a valid npz (zip) archive — truncated or corrupt?")
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:

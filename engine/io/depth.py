@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .npy import read_array
 
 
 def read_intrinsics(path: str | Path) -> np.ndarray:
@@ -49,10 +50,7 @@ def read_depth(path: str | Path, units: str | None = None) -> np.ndarray:
     if not path.exists():
         raise InputError(src, "no such file")
     if path.suffix.lower() == ".npy":
-        try:
-            img = np.load(path, allow_pickle=False)
-        except ValueError as exc:
-            raise InputError(src, f"not a plain numeric .npy ({exc})") from None
+        img = read_array(path)
         default = "mm"
     elif path.suffix.lower() == ".mat":
         from scipy.io import loadmat

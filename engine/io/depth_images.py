@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .npy import read_array
 from .sequence import Frame, Frames
 
 INTRINSICS = "intrinsics.json"
@@ -127,12 +128,7 @@ def read_depth_image(path: str | os.PathLike, intr: Intrinsics) -> np.ndarray:
             raise InputError(src, "32-bit PNG values outside 0..65535, expected 16-bit depth")
         scale = intr.depth_scale
     elif p.suffix.lower() == ".npy":
-        try:
-            img = np.load(p, allow_pickle=False)
-        except FileNotFoundError:
-            raise InputError(src, "no such file") from None
-        except (ValueError, OSError, EOFError) as exc:
-            raise InputError(src, f"not a plain numeric .npy ({str(exc).splitlines()[0]})") from None
+        img = read_array(p)
         if img.ndim != 2 or img.dtype.kind not in "fiu":
             raise InputError(src, f"expected a 2-D numeric depth array, got {img.dtype} {img.shape}")
         scale = 1.0 if img.dtype.kind == "f" else intr.depth_scale  # float arrays are metres

@@ -58,6 +58,12 @@ def coords_from_array(arr: np.ndarray, src: str, what: str = "array") -> np.ndar
 
 def read_npy(path: Path) -> np.ndarray:
     """The coordinates of one ``.npy`` as (N,3) in the file's dtype, without unpickling."""
+    return coords_from_array(read_array(path), str(path))
+
+
+def read_array(path: Path) -> np.ndarray:
+    """The numeric array of one ``.npy`` (read-only), without unpickling; a file that is
+    not one, or is truncated, is an ``InputError`` naming the problem."""
     src = str(path)
     try:
         fh = open(path, "rb")
@@ -78,6 +84,5 @@ def read_npy(path: Path) -> np.ndarray:
             raise InputError(
                 src, f"truncated .npy: shape {shape} needs {need} bytes of data, file has {len(data)}"
             )
-    arr = np.frombuffer(data, dtype=dtype, count=count).reshape(shape, order="F" if fortran else "C")
-    return coords_from_array(arr, src)
+    return np.frombuffer(data, dtype=dtype, count=count).reshape(shape, order="F" if fortran else "C")
 
