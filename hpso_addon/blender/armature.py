@@ -108,9 +108,19 @@ def build_armature(
 
 
 def subject_of(obj: bpy.types.Object) -> dict | None:
-    """The subject stored on a rig built by ``build_armature`` (None if absent)."""
+    """The subject stored on a rig built by ``build_armature`` (None if absent); a
+    ``ValueError`` naming the rig if the property was edited into something else."""
     text = obj.get(SUBJECT_PROP)
-    return json.loads(text) if isinstance(text, str) else None
+    if not isinstance(text, str):
+        return None
+    try:
+        subject = json.loads(text)
+    except ValueError:
+        subject = None
+    if not (isinstance(subject, dict) and isinstance(subject.get("lengths"), dict)):
+        raise ValueError(f"{obj.name}: its '{SUBJECT_PROP}' property is not a subject (JSON "
+                         "with limb lengths); add the HPSO armature again")
+    return subject
 
 
 def is_rig(obj: bpy.types.Object | None) -> bool:

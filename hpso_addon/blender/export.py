@@ -25,6 +25,7 @@ rig's current action (no NLA strips, no other actions), axes and units per prese
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
@@ -79,7 +80,27 @@ def _check_target(filepath: str | Path, suffix: str) -> Path:
         raise ExportError(f"{path}: expected a {suffix} file name")
     if not path.parent.is_dir():
         raise ExportError(f"{path}: folder {path.parent} does not exist")
+    if path.is_dir():
+        raise ExportError(f"{path}: is a folder, expected a file name")
+    if not os.access(path if path.exists() else path.parent, os.W_OK):
+        raise ExportError(f"{path}: cannot write there (permission denied)")
     return path
+
+
+def _exporter(path: Path, what: str, call) -> set[str]:
+    """Run Blender's exporter ``call()``; what it raises (a write that failed: disk full, a
+    device, a folder gone) as one ``ExportError`` line naming the file."""
+    try:
+        return call()
+    except (OSError, RuntimeError) as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        raise ExportError(f"{path}: {what} failed: {lines[-1] if lines else exc}") from None
+
+
+def _check_animated(arm_obj, report: Report) -> None:
+    if keyed_range(arm_obj) is None:
+        _say(report, "WARNING", f"{arm_obj.name} has no keyed animation: the file holds its "
+                                "rest pose only")
 
 
 def keyed_range(arm_obj) -> tuple[int, int] | None:
@@ -152,7 +173,10 @@ def export_bvh(
     if up not in ("Y", "Z"):
         raise ExportError(f"BVH up axis must be 'Y' or 'Z', got {up!r}")
     path = _check_target(filepath, ".bvh")
+    if not arm_obj.data.bones:
+        raise ExportError(f"{arm_obj.name}: no bones to export")
     start, end = _frame_range(context, arm_obj, frame_start, frame_end)
+    _check_animated(arm_obj, report)
     # The object's placement goes into the copy's rest; a uniform object scale (a rig
     # imported in centimetres under a 0.01 object, say) into the exporter's scale.
     placement, obj_scale = _rigid(arm_obj.matrix_world)
@@ -164,7 +188,7 @@ def export_bvh(
         with context.temp_override(
             object=tmp, active_object=tmp, selected_objects=[tmp], selected_editable_objects=[tmp]
         ):
-            result = bpy.ops.export_anim.bvh(
+            result = _exporter(path, "Blender's BVH exporter", lambda: bpy.ops.export_anim.bvh(
                 filepath=str(path),
                 check_existing=False,
                 global_scale=BVH_SCALES[scale] * obj_scale,
@@ -172,7 +196,7 @@ def export_bvh(
                 frame_end=end,
                 rotate_mode="NATIVE",
                 root_transform_only=True,
-            )
+            ))
     if "FINISHED" not in result:
         raise ExportError(f"{path}: Blender's BVH exporter did not finish ({result})")
     fps = context.scene.render.fps / context.scene.render.fps_base
@@ -210,11 +234,12 @@ def export_fbx(
     deform = [b.name for b in arm_obj.data.bones if b.use_deform]
     if not deform:
         raise ExportError(f"{arm_obj.name}: no deform bones to export")
+    _check_animated(arm_obj, report)
     with _scene_range(context.scene, start, end), context.temp_override(
         object=arm_obj, active_object=arm_obj, selected_objects=[arm_obj],
         selected_editable_objects=[arm_obj],
     ):
-        result = bpy.ops.export_scene.fbx(
+        result = _exporter(path, "Blender's FBX exporter", lambda: bpy.ops.export_scene.fbx(
             filepath=str(path),
             check_existing=False,
             use_selection=True,
@@ -239,7 +264,7 @@ def export_fbx(
             path_mode="AUTO",
             batch_mode="OFF",
             **FBX_PRESETS[preset],
-        )
+        ))
     if "FINISHED" not in result:
         raise ExportError(f"{path}: Blender's FBX exporter did not finish ({result})")
     _say(report, "INFO", f"FBX ({preset}): {path.name}, frames {start}-{end}, {len(deform)} bones")

@@ -7,6 +7,9 @@ run there).  ``step`` keys the records that have arrived in batches (``keying.ke
 within a time budget, so an engine failure keeps every frame keyed so far.  ``stop()``
 (Esc, Cancel) keys nothing more from that moment: the engine is ended in the background, the
 frames it wrote and were not keyed stay in its output file (``stop_message`` says where).
+A frame that cannot be keyed (a bone renamed or deleted meanwhile, the armature deleted, a
+record outside the joint limits) stops the session the same way, as its ``fault``: the
+frames keyed before it stay, and ``failure()`` names the frame and the problem.
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ from pathlib import Path
 
 import bpy
 
-from ..core import client, requirements
+from ..core import client, fit_file, requirements
 from ..core.commands import FitOptions, engine_command
+from ..core.engine_link import wire
 from . import keying
 from .armature import subject_of
 
@@ -111,6 +115,7 @@ class FitSession:
         self._backlog: list[dict] = []  # records read from the engine, not yet handled
         self._keyed: set[int] = set()  # frame numbers keyed (a refitted frame is keyed again)
         self.stopped_at: float | None = None  # time.monotonic() of stop()
+        self.fault: str | None = None  # why keying stopped the session (``_key``)
         self.keyed_at_stop: int | None = None
         self.last_key_at: float | None = None  # time.monotonic() of the last key
         self.key_seconds = 0.0  # time spent keying
@@ -157,10 +162,24 @@ class FitSession:
         self._key(frames)
 
     def _key(self, frames: list[dict]) -> None:
-        if not frames:
+        if not frames or self.stopped_at is not None:
             return
+        for i, rec in enumerate(frames):
+            problem = fit_file.frame_problem(rec)
+            if problem is not None:
+                self._key(frames[:i])
+                self._fail(f"frame {rec['frame']}: {problem}")
+                return
         t = time.monotonic()
-        keying.key_records(self.arm_obj, frames)
+        try:
+            missing = keying.missing_bones(self.arm_obj)
+            if missing:
+                raise KeyError(missing[0])
+            keying.key_records(self.arm_obj, frames)
+        except Exception as exc:  # noqa: BLE001 - the rig changed under the fit: say so, stop
+            self._fail(f"cannot key frames {frames[0]['frame']}-{frames[-1]['frame']}: "
+                       f"{_keying_problem(self.arm_obj, exc)}")
+            return
         self.last_key_at = time.monotonic()
         self.key_seconds += self.last_key_at - t
         self.frames += frames
@@ -192,6 +211,11 @@ class FitSession:
             self.warnings += _subject_mismatch(subject_of(self.arm_obj), rec.get("lengths"))
         elif kind == "error":
             self.errors.append(rec.get("message", "engine error"))
+
+    def _fail(self, message: str) -> None:
+        """Stop keying for good (as ``stop``), with ``message`` as the session's failure."""
+        self.fault = message
+        self.stop()
 
     def cancel(self) -> None:
         """End the engine and wait for it (keys what arrives meanwhile on the next step)."""
@@ -251,7 +275,10 @@ class FitSession:
                 f"frames/s, error {cost}  (Esc to stop)")
 
     def failure(self) -> str | None:
-        """The run's error message, or None if it succeeded (or was cancelled)."""
+        """The run's error message (the keying's ``fault`` first), or None if it succeeded
+        (or was cancelled)."""
+        if self.fault is not None:
+            return self.fault
         if self.run.cancelled or self.stopped_at is not None:
             return None
         message = None
@@ -272,6 +299,18 @@ class FitSession:
             else:
                 message += f'; fix: "{python}" -m pip install {requirements.install_args()}'
         return message
+
+
+def _keying_problem(arm_obj, exc: Exception) -> str:
+    """One line for what keying raised: the rig deleted or changed, else the error."""
+    try:
+        name = arm_obj.name
+    except ReferenceError:
+        return "the armature was deleted"
+    if isinstance(exc, KeyError):
+        return (f"{name} has no bone or channel {exc.args[0]!r} (renamed or deleted?); "
+                "add the HPSO armature again")
+    return f"{name}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
 
 
 def _subject_mismatch(rig_subject: dict | None, engine_lengths: object) -> list[str]:
@@ -345,8 +384,10 @@ def run_fit(
 
 
 def key_jsonl(arm_obj: bpy.types.Object, jsonl_path: str | os.PathLike) -> list[dict]:
-    """Key every frame of a JSONL file an engine wrote earlier; returns the frame records."""
-    frames = [r for r in client.read_jsonl(jsonl_path) if r.get("type") == "frame"]
+    """Key every frame of a JSONL file an engine wrote earlier (checked whole first:
+    ``fit_file.read`` raises ``FitFileError`` and nothing is keyed); returns the frame
+    records keyed, the latest of each frame number."""
+    _, frames = wire.latest(fit_file.read(jsonl_path))
     keying.key_records(arm_obj, frames)
     return frames
 

@@ -34,6 +34,12 @@ def _specs(arm_obj: bpy.types.Object) -> list[rig.BoneSpec]:
     return _SPEC_CACHE[key]
 
 
+def missing_bones(arm_obj: bpy.types.Object) -> list[str]:
+    """The rig's bones that are not on ``arm_obj`` any more (renamed or deleted)."""
+    bones = arm_obj.pose.bones
+    return [spec.name for spec in _specs(arm_obj) if spec.name not in bones]
+
+
 def apply_params(arm_obj: bpy.types.Object, params: list[float]) -> None:
     """Pose the rig (no keys) from 24 values in degrees and metres."""
     for name, ch in rig.pose_channels(params, _specs(arm_obj)).items():

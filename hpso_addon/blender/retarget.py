@@ -226,7 +226,9 @@ def retarget(
     ``scale`` overrides the proportion ratio for the root translation; ``root_mode``:
     ``"first_frame"`` (moves relative to the first frame, from the target's rest place),
     ``"rest"`` (relative to the source's rest root) or ``"none"`` (no translation).
-    A new action (``action_name``, default "<target>_retarget") receives the keys.
+    A new action (``action_name``, default "<target>_retarget") receives the keys; the
+    target's own action, if it had one, keeps a fake user (it stays in the file, to put
+    back from the Action Editor) and is named in the report.
     """
     if not isinstance(bone_map, BoneMap):
         bone_map = load_map(bone_map)
@@ -255,6 +257,11 @@ def retarget(
         raise RetargetError(f"frame range {start}..{end} is empty")
     k = proportion(src_obj, tgt_obj, bone_map) if scale is None else float(scale)
 
+    for obj in (src_obj, tgt_obj):
+        if abs(obj.matrix_world.determinant()) < 1e-12:
+            raise RetargetError(f"{obj.name}: its object transform has a zero scale (not "
+                                "invertible); apply or reset its scale first")
+
     scene = context.scene
     view_layer = context.view_layer
     src_root = next(b for b in src_obj.data.bones if b.parent is None)
@@ -275,6 +282,9 @@ def retarget(
 
     # A fresh action on the target, so the source's keys elsewhere stay untouched.
     tgt_ad = tgt_obj.animation_data or tgt_obj.animation_data_create()
+    own = tgt_ad.action
+    if own is not None:
+        own.use_fake_user = True  # not lost when the file is saved without a user of it
     action = bpy.data.actions.new(action_name or f"{tgt_obj.name}_retarget")
     tgt_ad.action = action
     for bone_name, values in bone_map.properties.items():
@@ -327,6 +337,8 @@ def retarget(
     n = len(pairs)
     msg = (f"retargeted {src_obj.name} -> {tgt_obj.name} ({bone_map.name}): frames "
            f"{start}-{end}, {n} bones, proportion {k:.3f}")
+    if own is not None and own != action:
+        msg += f"; its own action {own.name!r} is kept (fake user)"
     if report is not None:
         report({"INFO"}, msg)
     else:

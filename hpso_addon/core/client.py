@@ -241,6 +241,9 @@ class EngineRun:
     """One engine process: start, ``poll()`` records, ``cancel()``; or replay a file.
 
     ``argv`` None replays ``output_path`` (an earlier run's JSONL) through the same queue.
+    An earlier file at ``output_path`` is moved aside (``previous_path``) while the engine
+    starts, so no line of it is taken for this run's; it is put back if the engine ends
+    without writing a file of its own (it refused its options or input), else removed.
     """
 
     POLL_SECONDS = 0.05
@@ -259,6 +262,8 @@ class EngineRun:
     ):
         self.argv = argv
         self.output_path = Path(output_path)
+        self.previous_path = self.output_path.with_name(self.output_path.name + ".previous")
+        self._moved_aside = False
         self.cwd = Path(cwd)
         self.env = engine_env(python=python_of(argv)) if env is None else env
         self.process: subprocess.Popen | None = None
@@ -281,21 +286,27 @@ class EngineRun:
     def start(self) -> EngineRun:
         self.started_at = time.monotonic()
         if self.argv is not None:
-            if self.output_path.exists():
-                self.output_path.unlink()  # never mistake an old run's lines for this one's
             self.output_path.parent.mkdir(parents=True, exist_ok=True)
+            if self.output_path.is_file():  # never mistake an old run's lines for this one's
+                os.replace(self.output_path, self.previous_path)
+                self._moved_aside = True
             kwargs: dict = {}
             if os.name == "posix":
                 kwargs["start_new_session"] = True  # its own group: cancel reaches mpi ranks
             else:
                 kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
-            self.process = subprocess.Popen(
-                # stdin: a pipe we never write to; it closes when this process ends, however
-                # it ends, so an engine started with --parent-watch never outlives Blender.
-                self.argv, cwd=self.cwd, env=self.env, stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                encoding="utf-8", errors="replace", **kwargs,
-            )
+            try:
+                self.process = subprocess.Popen(
+                    # stdin: a pipe we never write to; it closes when this process ends,
+                    # however it ends, so an engine started with --parent-watch never
+                    # outlives Blender.
+                    self.argv, cwd=self.cwd, env=self.env, stdin=subprocess.PIPE,
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                    encoding="utf-8", errors="replace", **kwargs,
+                )
+            except BaseException:
+                self._settle_previous()
+                raise
             for stream, tail, name in ((self.process.stderr, self._stderr, "hpso-stderr"),
                                        (self.process.stdout, self._stdout, "hpso-stdout")):
                 t = threading.Thread(target=self._drain, args=(stream, tail), name=name,
@@ -332,9 +343,23 @@ class EngineRun:
             follower.close()
             if self.process is not None and self.process.stdin is not None:
                 self.process.stdin.close()  # the engine has exited: free the pipe
+            self._settle_previous()
             for t in self._drains:  # its last words (a launcher's banner) before "done"
                 t.join(timeout=self.DRAIN_SECONDS)
             self._done.set()
+
+    def _settle_previous(self) -> None:
+        """The earlier file back where it was if this run wrote none, else dropped."""
+        if not self._moved_aside:
+            return
+        try:
+            if self.output_path.exists():
+                self.previous_path.unlink(missing_ok=True)
+            else:
+                os.replace(self.previous_path, self.output_path)
+        except OSError:
+            pass  # it stays at previous_path
+        self._moved_aside = False
 
     # -- state ---------------------------------------------------------------------------
     @property

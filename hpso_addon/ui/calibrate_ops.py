@@ -1,6 +1,8 @@
 """Calibrate Subject: a modal operator over ``blender.calibrate`` (the engine's calibrate
 command on the imported sequence; the subject it writes fills the settings and rebuilds the
-rig, keys kept).  A timer polls the engine so Blender stays responsive; Esc stops it."""
+rig, keys kept).  From the UI a timer polls the engine so Blender stays responsive; Esc
+stops it.  ``execute`` (scripts, ``blender --background``, where modal timers never fire)
+waits for the engine in the call."""
 
 from __future__ import annotations
 
@@ -19,16 +21,17 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
 
     _timer = None
 
-    def invoke(self, context, event):
+    def _start(self, context) -> bool:
+        """Start the engine (reported and False if it cannot start)."""
         from ..blender import calibrate
 
         s = context.scene.hpso
         if calibrate.ACTIVE["proc"] is not None:
             self.report({"ERROR"}, "A calibration is already running")
-            return {"CANCELLED"}
+            return False
         if s.cloud is None:
             self.report({"ERROR"}, "Import a point-cloud sequence first (File > Import)")
-            return {"CANCELLED"}
+            return False
         self.output = calibrate.output_path(context)
         argv = calibrate.command(context, self.output)
         self.log = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
@@ -37,14 +40,34 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
         except OSError as exc:
             self.log.close()
             self.report({"ERROR"}, f"Cannot start the engine: {exc}")
-            return {"CANCELLED"}
+            return False
         s.status = "Calibrating the subject..."
+        return True
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        if not self._start(context):
+            return {"CANCELLED"}
         self._timer = context.window_manager.event_timer_add(0.25, window=context.window)
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        return self.invoke(context, None)
+        from ..blender import calibrate
+
+        if not self._start(context):
+            return {"CANCELLED"}
+        proc = calibrate.ACTIVE["proc"]
+        try:
+            code = proc.wait()
+        except BaseException:  # KeyboardInterrupt in a script: no engine left running
+            calibrate.release(proc)
+            proc.terminate()
+            calibrate.ACTIVE["proc"] = None
+            self.log.close()
+            raise
+        return self._complete(context, proc, code)
 
     def modal(self, context, event):
         from ..blender import calibrate
@@ -59,6 +82,12 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
         if code is None:
             return {"PASS_THROUGH"}
         context.window_manager.event_timer_remove(self._timer)
+        return self._complete(context, proc, code)
+
+    def _complete(self, context, proc, code: int):
+        """The engine has exited with ``code``: apply its subject, or report its error."""
+        from ..blender import calibrate
+
         calibrate.release(proc)
         calibrate.ACTIVE["proc"] = None
         self.log.seek(0)

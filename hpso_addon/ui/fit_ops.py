@@ -87,18 +87,12 @@ class _FitBase:
         if problem is not None:
             self.report({"ERROR"}, problem)
             return {"CANCELLED"}
-        session = self._session(context).start()
-        ACTIVE.update(session=session, cancel=False)
         try:
-            while session.step():
-                if ACTIVE["cancel"]:
-                    session.stop()
-                time.sleep(0.02)
-        finally:
-            ACTIVE.update(session=None, cancel=False, last=session)
-        result = self._finish(context, session)
-        _cleanup(session)
-        return result
+            session = self._session(context).start()
+        except (OSError, ValueError) as exc:
+            self.report({"ERROR"}, f"cannot start the engine: {exc}")
+            return {"CANCELLED"}
+        return _run_sync(self, context, session)
 
     # -- modal (the UI) ------------------------------------------------------------------
     def invoke(self, context, event):
@@ -126,6 +120,34 @@ class _FitBase:
 
     def _finish(self, context, session):
         return _finish(self, context, session)
+
+
+def _run_sync(op, context, session):
+    """Drive a started session to its end in this call (scripts, --background)."""
+    ACTIVE.update(session=session, cancel=False)
+    try:
+        while _step(session):
+            if ACTIVE["cancel"]:
+                session.stop()
+            time.sleep(0.02)
+    except BaseException:  # KeyboardInterrupt in a script: no engine left running
+        session.stop()
+        raise
+    finally:
+        ACTIVE.update(session=None, cancel=False, last=session)
+    result = op._finish(context, session)
+    _cleanup(session)
+    return result
+
+
+def _step(session, seconds: float | None = None) -> bool:
+    """``session.step``; anything it raises ends the session as its failure (the engine
+    stopped, the frames keyed so far kept) instead of leaving a fit that never ends."""
+    try:
+        return session.step(seconds=seconds)
+    except Exception as exc:  # noqa: BLE001 - one report instead of a wedged add-on
+        session._fail(f"{type(exc).__name__}: {exc}")
+        return session.step()
 
 
 def _begin(op, context, session, status: str) -> None:
@@ -161,7 +183,7 @@ def _modal(op, context, event):
     now = time.monotonic()
     budget = min(KEY_SECONDS_MAX, max(KEY_SECONDS, 0.25 * (now - op.ticked_at)))
     op.ticked_at = now
-    alive = session.step(seconds=budget)
+    alive = _step(session, seconds=budget)
     if not alive:
         return _end(op, context, session)
     _show(op, context, session)
@@ -225,9 +247,11 @@ def _finish(op, context, session):
     s = context.scene.hpso
     message = session.failure()
     if message is not None:
-        hint = _resume_hint(context)
+        engine = session.run.argv is not None
+        hint = _resume_hint(context) if engine else ""
         s.status = f"failed after {session.done} frames: {message}{hint}"
-        op.report({"ERROR"}, f"Engine: {message} ({session.done} frames kept{hint})")
+        said = "Engine: " if engine and session.fault is None else ""
+        op.report({"ERROR"}, f"{said}{message} ({session.done} frames kept{hint})")
         return {"CANCELLED"}
     if session.stopped_at is not None or session.run.cancelled:
         s.status = session.stop_message(_resume_hint(context))
@@ -342,12 +366,25 @@ class HPSO_OT_key_jsonl(bpy.types.Operator):
                 context.window_manager.fileselect_add(self)
                 return {"RUNNING_MODAL"}
             return self.execute(context)
-        from ..blender import fit
-
-        session = fit.FitSession(context.scene.hpso.armature, None, output_path=self.filepath,
-                                 replay=True).start()
+        session = self._replay(context)
+        if session is None:
+            return {"CANCELLED"}
         _begin(self, context, session, f"keying {self.filepath}...")
         return _run_modal(self, context)
+
+    def _replay(self, context):
+        """The file checked whole (nothing keyed from a damaged one), then its session
+        started; None (reported) if the check fails."""
+        from ..blender import fit
+        from ..core import fit_file
+
+        try:
+            fit_file.read(self.filepath)
+        except fit_file.FitFileError as exc:
+            self.report({"ERROR"}, str(exc))
+            return None
+        return fit.FitSession(context.scene.hpso.armature, None, output_path=self.filepath,
+                              replay=True).start()
 
     def modal(self, context, event):
         return _modal(self, context, event)
@@ -356,16 +393,15 @@ class HPSO_OT_key_jsonl(bpy.types.Operator):
         return _finish(self, context, session)
 
     def execute(self, context):
-        from ..blender import fit
-        from ..core.engine_link import wire
-
-        try:
-            frames = fit.key_jsonl(context.scene.hpso.armature, self.filepath)
-        except (OSError, wire.WireError) as exc:
-            self.report({"ERROR"}, f"{self.filepath}: {exc}")
+        """The file browser's path, scripts, --background: the modal's keying, in this call
+        (the same checks, counts and warnings)."""
+        if ACTIVE["session"] is not None:
+            self.report({"ERROR"}, "A fit is already running; cancel it first")
             return {"CANCELLED"}
-        self.report({"INFO"}, f"Keyed {len(frames)} frames")
-        return {"FINISHED"}
+        session = self._replay(context)
+        if session is None:
+            return {"CANCELLED"}
+        return _run_sync(self, context, session)
 
 
 class HPSO_OT_check_engine(bpy.types.Operator):

@@ -72,7 +72,11 @@ class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
         layout.prop(s, "armature")
         layout.prop(s, "enforce_limits")
         if is_rig(s.armature):
-            subject = subject_of(s.armature) or {}
+            try:
+                subject = subject_of(s.armature) or {}
+            except ValueError as exc:  # edited by hand: say so where the lengths would be
+                layout.label(text=str(exc), icon="ERROR")
+                subject = {}
             lengths, radii = subject.get("lengths", {}), subject.get("radii", {})
             grid = layout.grid_flow(row_major=True, columns=3, align=True)
             for name in lengths:
