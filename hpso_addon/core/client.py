@@ -16,6 +16,7 @@ drains the queue whenever it likes: ``poll()`` never blocks.
 
 from __future__ import annotations
 
+import errno
 import os
 import queue
 import re
@@ -286,6 +287,9 @@ class EngineRun:
     def start(self) -> EngineRun:
         self.started_at = time.monotonic()
         if self.argv is not None:
+            if self.output_path.is_dir():
+                raise IsADirectoryError(errno.EISDIR, "is a folder, expected a .jsonl file",
+                                        str(self.output_path))
             self.output_path.parent.mkdir(parents=True, exist_ok=True)
             if self.output_path.is_file():  # never mistake an old run's lines for this one's
                 os.replace(self.output_path, self.previous_path)

@@ -96,7 +96,8 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
         s = context.scene.hpso
         if code != 0:
             s.status = "Calibration failed"
-            self.report({"ERROR"}, lines[-1] if lines else f"engine exited with {code}")
+            said = lines[-1].removeprefix("error: ") if lines else f"engine exited with {code}"
+            self.report({"ERROR"}, said)
             return {"CANCELLED"}
         try:
             s.status = calibrate.apply_result(context, self.output)

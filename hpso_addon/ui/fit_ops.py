@@ -51,6 +51,17 @@ def _check_ready(op, context) -> bool:
     if not is_rig(s.armature):
         op.report({"ERROR"}, "Add an HPSO armature first")
         return False
+    from ..blender.keying import missing_bones
+
+    try:
+        missing = missing_bones(s.armature)
+    except ValueError as exc:  # its subject property edited into something else
+        op.report({"ERROR"}, str(exc))
+        return False
+    if missing:
+        op.report({"ERROR"}, f"{s.armature.name} has no bone(s) {missing} (renamed or "
+                             "deleted?); add the HPSO armature again")
+        return False
     return True
 
 
@@ -261,7 +272,10 @@ def _finish(op, context, session):
         op.report({"WARNING"}, warning)
     skipped = f", {len(session.skipped)} skipped" if session.skipped else ""
     s.status = f"done: {session.done} frames{skipped}"
-    op.report({"INFO"}, f"Keyed {session.done} frames{skipped}")
+    if session.done == 0:
+        op.report({"WARNING"}, f"Keyed 0 frames: {session.output_path} holds no frame record")
+    else:
+        op.report({"INFO"}, f"Keyed {session.done} frames{skipped}")
     return {"FINISHED"}
 
 
