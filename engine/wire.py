@@ -44,6 +44,7 @@ from collections.abc import Iterator
 from typing import IO
 
 VERSION = 1
+N_PARAMS = 24  # a pose's parameters (engine.skeleton.DOF_NAMES), in every frame record
 TYPES = ("header", "frame", "skip", "log", "status", "error", "end", "subject")
 
 
@@ -52,7 +53,12 @@ class WireError(ValueError):
 
 
 def _finite(x: object) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    if not isinstance(x, (int, float)) or isinstance(x, bool):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:  # an integer beyond any float
+        return False
 
 
 def encode(record: dict) -> str:
@@ -75,6 +81,8 @@ def _check_frame(rec: dict) -> None:
     for key in ("frame", "index", "iterations"):
         if not isinstance(rec.get(key), int) or isinstance(rec.get(key), bool):
             raise WireError(f"frame record: '{key}' must be an integer")
+        if not -(2**63) <= rec[key] < 2**63:
+            raise WireError(f"frame record: '{key}' is out of range (a 64-bit integer)")
     joints = rec.get("joints")
     if not isinstance(joints, dict) or not joints:
         raise WireError("frame record: 'joints' must be an object of name -> [x, y, z]")
@@ -84,6 +92,9 @@ def _check_frame(rec: dict) -> None:
     params = rec.get("params")
     if not (isinstance(params, list) and all(map(_finite, params))):
         raise WireError("frame record: 'params' must be a list of finite numbers")
+    if len(params) != N_PARAMS:
+        raise WireError(f"frame record: 'params' must be {N_PARAMS} numbers; got "
+                        f"{len(params)}")
     for key in ("cost", "seconds"):
         if not _finite(rec.get(key)):
             raise WireError(f"frame record: '{key}' must be a finite number")
@@ -98,7 +109,9 @@ def decode(line: str) -> dict:
     """Parse and validate one line; raises ``WireError`` naming what is wrong."""
     try:
         rec = json.loads(line, parse_constant=_refuse_constant)
-    except json.JSONDecodeError as exc:
+    except WireError:
+        raise
+    except ValueError as exc:  # JSONDecodeError, or an integer past Python's digit limit
         raise WireError(f"not JSON: {exc}") from None
     if not isinstance(rec, dict):
         raise WireError("a record must be a JSON object")

@@ -473,24 +473,44 @@ def test_cli_object_npz_no_traceback_in_a_real_process(tmp_path):
 
 
 def test_cli_no_fittable_frame_without_subject_is_one_line(tmp_path, capsys):
-    """Without --subject (the subject calibrated beside the fit), a take none of whose
-    frames can be fitted ends as with --no-calibrate: one line naming the file, and records
-    that read back (the decision among candidates that fitted nothing keeps the default)."""
+    """Without --subject (the subject calibrated beside the fit) as with --no-calibrate, a
+    one-frame take whose frame cannot be fitted ends with one line naming the file and the
+    frame's problem, and records that read back (no calibration waited for)."""
     from engine import wire
     from engine.cli import fit as cli
 
     path = tmp_path / "nan.npy"
     np.save(path, np.full((100, 3), np.nan, np.float32))
-    out = tmp_path / "out.jsonl"
-    code = cli.main([str(path), "--output", str(out), "--quiet"])
-    err = capsys.readouterr().err.strip()
-    assert code == 1, err
-    assert err == f"error: {path}: not one of its 1 frames could be fitted (1 skipped: see " \
-                  "the skip records)", err
-    records = [wire.decode(line) for line in out.read_text().splitlines()]
-    subject = next(r for r in records if r["type"] == "subject")
-    assert subject["kept"] == "header" and subject["costs"] == {}
-    assert "no held-out frame fitted" in subject["note"]
+    for extra in ([], ["--no-calibrate"]):
+        out = tmp_path / "out.jsonl"
+        code = cli.main([str(path), "--output", str(out), "--quiet", *extra])
+        err = capsys.readouterr().err.strip()
+        assert code == 1, err
+        assert err == f"error: {path}: all 100 points are non-finite (NaN/inf)", err
+        records = [wire.decode(line) for line in out.read_text().splitlines()]
+        kinds = [r["type"] for r in records if r["type"] != "status"]  # "compiling"
+        assert kinds == ["header", "skip", "end", "error"]
+
+
+def test_online_decision_leaves_out_candidates_that_fitted_nothing(monkeypatch):
+    """The background decision on a take whose held-out frames no candidate fits: the
+    header's lengths stay, and the costs (a JSON record's) hold no inf."""
+    from engine.calibration import online
+    from engine.errors import InputError
+    from engine.fitting.settings import FitSettings
+
+    class Seq:
+        frames = np.arange(3)
+        fps = 30.0
+
+    def no_calibration(*args, **kwargs):
+        raise InputError("take", "no usable frame to calibrate from")
+
+    monkeypatch.setattr("engine.calibration.calibrate.calibrate", no_calibration)
+    monkeypatch.setattr(online, "mean_cost", lambda *args: (float("inf"), 0))
+    out = online.decide(lambda: (Seq(), {}), [0, 1, 2], (0, 3), None, 0, FitSettings())
+    assert out["kept"] == "header" and out["costs"] == {}
+    assert "no held-out frame fitted" in out["note"]
 
 
 def test_garbage_truth_and_depth_npy_name_what_they_are_not(tmp_path):

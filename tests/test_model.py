@@ -107,7 +107,11 @@ def test_euler_matches_blender_convention():
         ({"lengths": dict(sk.DEFAULT_LENGTHS, head=0.0)}, "outside the plausible"),
         ({"lengths": dict(sk.DEFAULT_LENGTHS, head=40.0)}, "outside the plausible"),
         ({"lengths": dict(sk.DEFAULT_LENGTHS, head="long")}, "not a finite number"),
-        ({"radii": dict(sk.DEFAULT_RADII, leg=0.1)}, "unknown limb"),
+        ({"lengths": sk.DEFAULT_LENGTHS, "radii": dict(sk.DEFAULT_RADII, leg=0.1)},
+         "unknown limb"),
+        ({}, "no 'lengths'"),
+        ({"lengths": None, "radii": sk.DEFAULT_RADII}, "no 'lengths'"),
+        ({"lengths": dict(sk.DEFAULT_LENGTHS, head=10**400)}, "outside the plausible"),
     ],
 )
 def test_subject_validation(tmp_path, data, problem):

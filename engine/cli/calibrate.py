@@ -20,9 +20,11 @@ from .common import (
     Parser,
     UsageError,
     check_scale,
+    check_writable,
     command,
     parse_frames,
     parse_viewpoint,
+    refuse_overwrite,
     set_threads,
     watch_parent,
 )
@@ -67,8 +69,8 @@ def settings_from(args: argparse.Namespace) -> CalibrationSettings:
         v = getattr(args, name)
         if v < lo:
             raise UsageError(f"{PROG}: --{name} must be >= {lo}; got {v}")
-    if args.seed < 0:
-        raise UsageError(f"{PROG}: --seed must be >= 0; got {args.seed}")
+    if not 0 <= args.seed < 2**64:
+        raise UsageError(f"{PROG}: --seed must be 0..2**64-1; got {args.seed}")
     return CalibrationSettings(count=args.count, candidates=max(args.candidates, args.count),
                                particles=args.particles, rounds=args.rounds, seed=args.seed)
 
@@ -94,6 +96,8 @@ def _calibrate(args) -> int:
     vp = parse_viewpoint(args.viewpoint, PROG)
     set_threads(args.threads, PROG)
     check_scale(PROG, args.scale)
+    refuse_overwrite(PROG, args.output, input=args.input)
+    check_writable(args.output)  # not after the calibration's minute
     from ..scene.take import open_take  # the readers: once the options are known good
 
     seq, _ = open_take(args.input, sensor_frame=args.sensor_frame, scale=args.scale,

@@ -11,6 +11,7 @@ import _thread
 import argparse
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -30,11 +31,32 @@ class UsageError(EngineError):
     """A bad option value (exit code 2)."""
 
 
+# A value that starts with a minus sign and reads as numbers: ``-1,-2,0.5``, ``-5:10``.
+_NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)[\d.eE+\-,:]*$")
+
+
 class Parser(argparse.ArgumentParser):
-    """argparse whose errors are one ``UsageError`` line, not usage + message + exit."""
+    """argparse whose errors are one ``UsageError`` line, not usage + message + exit, and
+    which takes ``--viewpoint -1,-2,0.5`` as a value (argparse alone reads a word that
+    starts with "-" and is not one plain number as an option)."""
 
     def error(self, message: str):
         raise UsageError(f"{self.prog}: {message} (see --help)")
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        takes_value = {opt for action in self._actions if action.nargs is None
+                       and action.option_strings for opt in action.option_strings}
+        joined, i = [], 0
+        while i < len(args):
+            if args[i] in takes_value and i + 1 < len(args) \
+                    and _NEGATIVE_VALUE.match(args[i + 1]):
+                joined.append(f"{args[i]}={args[i + 1]}")
+                i += 2
+            else:
+                joined.append(args[i])
+                i += 1
+        return super().parse_known_args(joined, namespace)
 
 
 def parse_args(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace | int:
@@ -66,7 +88,41 @@ def parse_viewpoint(text: str | None, prog: str) -> tuple[float, float, float] |
         vals = ()
     if len(vals) != 3 or not all(map(math.isfinite, vals)):
         raise UsageError(f"{prog}: --viewpoint {text!r}: expected three finite numbers X,Y,Z")
+    from ..io.checks import MAX_CENTRE  # what a viewpoint read from a file may be
+
+    if max(map(abs, vals)) > MAX_CENTRE:
+        raise UsageError(f"{prog}: --viewpoint {text!r} is {max(map(abs, vals)):.3g} m from "
+                         "the origin — wrong unit? (metres)")
     return vals  # type: ignore[return-value]
+
+
+def check_writable(path: str | None) -> None:
+    """InputError now, before any work, if ``path`` (an output; ``-`` is stdout) cannot be
+    created: its folder missing, or it is a folder itself."""
+    if not path or path == "-":
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise InputError(path, "cannot write: is a folder, expected a file name")
+    if not os.path.isdir(folder):
+        raise InputError(path, f"cannot write: folder {folder} does not exist")
+
+
+def refuse_overwrite(prog: str, output: str | None, **inputs: str | None) -> None:
+    """UsageError if ``output`` names one of the files ``inputs`` (option -> path) reads:
+    writing it would destroy the recording (or subject) before it is read."""
+    if not output or output == "-":
+        return
+    for option, path in inputs.items():
+        if not path:
+            continue
+        try:
+            same = os.path.samefile(output, path)
+        except OSError:  # one of them does not exist (yet): compare the names
+            same = os.path.realpath(output) == os.path.realpath(path)
+        if same:
+            raise UsageError(f"{prog}: --output {output!r} is the {option} file; refusing to "
+                             "overwrite it")
 
 
 def at_least(prog: str, name: str, value: int | float | None, lo: float = 1) -> None:

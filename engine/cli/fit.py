@@ -40,6 +40,7 @@ from .common import (
     open_output,
     parse_frames,
     parse_viewpoint,
+    refuse_overwrite,
     say,
     set_threads,
     watch_parent,
@@ -165,14 +166,15 @@ def load_init(path: str) -> np.ndarray:
         raise InputError(path, f"cannot read: {exc}") from None
     try:
         rec = json.loads(text)
-    except json.JSONDecodeError:
+    except ValueError:  # not one JSON value (or an integer past Python's digit limit)
         recs = []
         for n, line in enumerate(text.splitlines(), 1):
             if line.strip():
                 try:
                     recs.append(json.loads(line))
-                except json.JSONDecodeError as exc:
-                    raise InputError(path, f"line {n} is not JSON: {exc.msg}") from None
+                except ValueError as exc:
+                    raise InputError(path, f"line {n} is not JSON: "
+                                     f"{getattr(exc, 'msg', exc)}") from None
         frames = [r for r in recs if isinstance(r, dict) and r.get("type") == "frame"]
         if len(frames) != 1:
             raise InputError(path, f"holds {len(frames)} frame records; --init needs one "
@@ -184,6 +186,9 @@ def load_init(path: str) -> np.ndarray:
     if not (isinstance(params, list) and len(params) == sk.N_DOF):
         raise InputError(path, f"\"params\" must be a list of {sk.N_DOF} numbers")
     for i, v in enumerate(params):
+        if isinstance(v, int) and not isinstance(v, bool) and abs(v) > 10**9:
+            raise InputError(path, f"params[{i}] ({sk.DOF_NAMES[i]}) is outside its limits "
+                             f"{model.LO[i]:g}..{model.HI[i]:g} (a huge integer)")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise InputError(path, f"params[{i}] ({sk.DOF_NAMES[i]}) = {v!r} is not a "
                              "finite number")
@@ -296,6 +301,7 @@ def fit(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
     if args.parent_watch and comm.rank == 0:
         watch_parent()
     settings, cost_kw = settings_from(args)
+    refuse_overwrite(PROG, args.output, input=args.input, subject=args.subject, init=args.init)
     frames = parse_frames(args.frames, PROG)
     set_threads(args.threads, PROG, comm.size)
     at_least(PROG, "--chunks", args.chunks, 1)
@@ -358,8 +364,12 @@ def fit(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
         wire.write(out, end)
     fitted = comm.bcast(end["frames"] if comm.rank == 0 else None)  # rank 0 counted
     if todo and fitted == 0:
+        reason = comm.bcast(progress.first_skip if comm.rank == 0 else None)
+        if len(todo) == 1 and reason:  # one frame: its problem is the file's
+            raise InputError(args.input, reason)
+        first = f"; the first: {reason}" if reason else ": see the skip records"
         raise InputError(args.input, f"not one of its {len(todo)} frames could be fitted "
-                         f"({end['skipped']} skipped: see the skip records)")
+                         f"({end['skipped']} skipped{first})")
     return 0
 
 
@@ -383,6 +393,12 @@ def fit_calibrating(args, seq, todo, tracker, bg, interim: str, reopen, settings
 
     records = fitrun.iter_records(seq, todo, tracker, comm)
     n_fit, n_skip = fitrun.write_records(out, until(records, switch), progress)
+    extra = {"interim_frames": n_fit + n_skip}
+    nothing = n_fit == 0 if comm.rank == 0 else None
+    if comm.bcast(nothing) if comm.size > 1 else nothing:  # no frame fits: none to refit
+        if comm.rank == 0:
+            bg.close()
+        return n_fit, n_skip, tracker, extra
     decision = None
     if comm.rank == 0:
         decision = decision_of(bg, args, interim)
@@ -390,7 +406,6 @@ def fit_calibrating(args, seq, todo, tracker, bg, interim: str, reopen, settings
             decision["subject"] = tracker.subject.to_json()
         wire.write(out, subject_record(decision))
     decision = comm.bcast(decision) if comm.size > 1 else decision
-    extra = {"interim_frames": n_fit + n_skip}
     if decision["kept"] == "header":
         return n_fit, n_skip, tracker, extra
     subject = model.Subject.from_mapping(decision["subject"], decision["kept"])

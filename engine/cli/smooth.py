@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from ..errors import EngineError
 from ..fitting.smooth import METHODS, _check_strength, error_curve, smooth_file, write_curve
-from .common import Parser, UsageError, command
+from .common import Parser, UsageError, check_writable, command, refuse_overwrite
 
 PROG = "python -m engine smooth"
 
@@ -29,6 +29,10 @@ def _smooth(args) -> int:
         _check_strength(args.strength)
     except ValueError as exc:
         raise UsageError(f"{PROG}: --{exc}") from None
+    refuse_overwrite(PROG, args.output, input=args.input)
+    refuse_overwrite(PROG, args.curve, input=args.input)
+    check_writable(args.output)
+    check_writable(args.curve)
     try:
         frames = smooth_file(args.input, args.output, args.strength, method=args.method)
         curve = error_curve(frames)

@@ -96,7 +96,9 @@ class Subject:
             vals = []
             for n in sk.LIMBS:
                 v = section[n]
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                        or not math.isfinite(min(max(v, -1e300), 1e300) if isinstance(v, int)
+                                             else v):
                     raise InputError(source, f"{key}.{n} = {v!r} is not a finite number")
                 if not lo <= v <= hi:
                     raise InputError(
@@ -117,8 +119,11 @@ class Subject:
             raise InputError(str(path), f"cannot read: {exc}") from None
         try:
             data = json.loads(text)
-        except json.JSONDecodeError as exc:
+        except ValueError as exc:  # JSONDecodeError, or an integer past the digit limit
             raise InputError(str(path), f"not valid JSON: {exc}") from None
+        if isinstance(data, dict) and data.get("lengths") is None:
+            raise InputError(str(path), "no 'lengths': a subject file gives the nine limb "
+                             "lengths in metres (radii may be left out)")
         return cls.from_mapping(data, str(path))
 
     def save(self, path: str | Path) -> None:

@@ -91,11 +91,13 @@ def mpi_stats(comm: SerialComm) -> dict | None:
 
 # ---------------------------------------------------------------------------- progress
 class Progress:
-    """At most about one line a second on stderr (and the last frame)."""
+    """At most about one line a second on stderr (and the last frame); ``first_skip`` is
+    the reason of the first frame skipped (what the error says when no frame fits)."""
 
     def __init__(self, total: int, quiet: bool):
         self.total, self.quiet, self.t_last = total, quiet, 0.0
         self.t0 = time.perf_counter()
+        self.first_skip: str | None = None
 
     def __call__(self, done: int, text: str) -> None:
         now = time.perf_counter()
@@ -211,6 +213,8 @@ def write_records(out: IO[str] | None, records: Iterable[dict | None],
         wire.write(out, rec)
         if rec["type"] == "skip":
             n_skip += 1
+            if isinstance(progress, Progress) and progress.first_skip is None:
+                progress.first_skip = rec["reason"]
         else:
             n_fit += 1
         progress(done, progress_text(rec))

@@ -164,10 +164,12 @@ def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
     _at_least("--local-search", local_search, 0)
     _at_least("--max-iter", max_iter, 2)
     _at_least("--refine", refine, 0)
-    if track_gate is not None and not (track_gate == 0 or track_gate >= 1):
-        raise OptionError(f"--track-gate must be 0 (off) or >= 1; got {track_gate}")
-    if seed < 0:
-        raise OptionError(f"--seed must be >= 0; got {seed}")
+    if track_gate is not None and not (track_gate == 0 or (math.isfinite(track_gate)
+                                                           and track_gate >= 1)):
+        raise OptionError(f"--track-gate must be 0 (off) or a finite number >= 1; "
+                          f"got {track_gate}")
+    if not 0 <= seed < 2**64:
+        raise OptionError(f"--seed must be 0..2**64-1; got {seed}")
     if starts > 8:
         raise OptionError(f"--starts must be at most 8; got {starts}")
     cost_kw: dict = {"kind": cost}

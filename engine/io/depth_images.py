@@ -28,6 +28,7 @@ from ..errors import InputError
 from .npy import read_array
 from .sequence import Frame, Frames
 
+MAX_SIDE = 16384  # pixels: the largest depth image side read
 INTRINSICS = "intrinsics.json"
 DEPTH_EXTS = (".png", ".npy")
 MAX_DEPTH = 50.0  # metres: beyond this the depth_scale is wrong (millimetres read as metres)
@@ -94,6 +95,14 @@ def read_intrinsics(path: str | os.PathLike) -> Intrinsics:
             raise InputError(src, f"key {key!r} must be positive, got {vals[key]!r}")
     if vals["fy"] == 0:
         raise InputError(src, "key 'fy' must not be 0")
+    for key in ("width", "height"):  # no depth sensor's image is larger
+        if vals[key] > MAX_SIDE:
+            raise InputError(src, f"key {key!r} = {vals[key]} is implausible (a depth image "
+                             f"is at most {MAX_SIDE} pixels a side)")
+    for key in ("fx", "fy"):  # a focal length in pixels: about the image's size
+        if not 1.0 <= abs(vals[key]) <= 100.0 * MAX_SIDE:
+            raise InputError(src, f"key {key!r} = {vals[key]:g} is implausible (a focal length "
+                             f"in pixels, 1..{100 * MAX_SIDE})")
     return Intrinsics(**{k: (float(v) if k not in ("width", "height") else v)
                          for k, v in vals.items()})
 
@@ -219,7 +228,8 @@ def open_depth_folder(path: str | os.PathLike) -> DepthSequence:
     except OSError as exc:
         raise InputError(src, f"cannot list folder: {exc.strerror or exc}") from None
     files = [e for e in entries if not e.startswith(".")
-             and Path(e).suffix.lower() in DEPTH_EXTS and (folder / e).is_file()]
+             and Path(e).suffix.lower() in DEPTH_EXTS
+             and not (folder / e).is_dir()]  # a broken link is a frame that fails
     if not files:
         raise InputError(src, f"depth folder holds no {'/'.join(DEPTH_EXTS)} frames")
     exts = sorted({Path(e).suffix.lower() for e in files})

@@ -44,7 +44,7 @@ def open_folder(folder: Path, scale: float) -> Sequence:
         raise InputError(src, f"cannot list folder: {exc.strerror or exc}") from None
     files = [e for e in entries
              if not e.startswith(".") and Path(e).suffix.lower() in CLOUD_EXTS
-             and (folder / e).is_file()]
+             and not (folder / e).is_dir()]  # a broken link is a frame that fails
     if not files:
         raise InputError(src, f"folder holds no {'/'.join(CLOUD_EXTS)} files")
     exts = sorted({Path(e).suffix.lower() for e in files})
