@@ -125,6 +125,21 @@ def refuse_overwrite(prog: str, output: str | None, **inputs: str | None) -> Non
                              "overwrite it")
 
 
+def parse_volume(text: str | None, prog: str) -> list[float] | None:
+    """``--volume XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX`` (metres) or None."""
+    if text is None:
+        return None
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6 or not all(math.isfinite(x) for x in v) or \
+            not all(a < b for a, b in zip(v[:3], v[3:])):
+        raise UsageError(f"{prog}: --volume must be XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX with each "
+                         f"min < max; got {text!r}")
+    return v
+
+
 def at_least(prog: str, name: str, value: int | float | None, lo: float = 1) -> None:
     """UsageError unless ``value`` (when given) is finite and >= ``lo``."""
     if value is not None and not (math.isfinite(value) and value >= lo):

@@ -10,30 +10,95 @@ depth   a real depth frame (.npy mm / .mat m) with intrinsics -> a cloud (.npz)
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+from contextlib import contextmanager
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 from ..evaluation import report, score
-from ..evaluation.synth import Faults
-from ..evaluation.takes import CLEARANCE, synth_bvh
+from ..evaluation.roles import UNITS
+from ..evaluation.synth import LIMITS, Faults, limit_text
+from ..evaluation.takes import CLEARANCE, MAX_DISTANCE, synth_bvh
 from ..fitting.settings import FitSettings
 from . import fit as fit_cli
-from .common import Parser, command, parse_frames
+from .common import Parser, UsageError, at_least, command, parse_frames
 
 PROG = "python -m engine evaluate"
+MAX_LEVEL = 100.0    # --level: every fault at 100x its default is already no sensor
+MAX_HEIGHT = 10.0    # --height, m: a depth camera is mounted within a room's height
+
+
+def _option(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _within(prog: str, name: str, value: float, lo: float, hi: float,
+            low_open: bool = False) -> None:
+    """UsageError unless ``value`` is finite and in [lo, hi] (``low_open``: (lo, hi])."""
+    if not (math.isfinite(value) and (value > lo if low_open else value >= lo)
+            and value <= hi):
+        raise UsageError(f"{prog}: {name} must be in {'(' if low_open else '['}{lo:g}, "
+                         f"{hi:g}]; got {value}")
 
 
 def _faults_from(args) -> Faults:
+    """The faults the options ask for; UsageError naming the option when one (or one
+    scaled by ``--level``) is outside ``synth.LIMITS``."""
+    prog = f"{PROG} synth"
     f = Faults() if args.noise else Faults.clean()
-    upd = {k: getattr(args, k) for k in ("depth", "dropout", "holes", "hole_radius",
-                                          "flying", "outliers") if getattr(args, k) is not None}
+    upd = {k: getattr(args, k) for k in LIMITS if getattr(args, k) is not None}
     f = replace(f, **upd)
+    bad = f.outside()
+    if bad is not None:
+        raise UsageError(f"{prog}: {_option(bad)} must be in {limit_text(bad)}; "
+                         f"got {getattr(f, bad)}")
     if args.level is not None:
+        _within(prog, "--level", args.level, 0.0, MAX_LEVEL)
         f = f.scaled(args.level)
+        bad = f.outside()
+        if bad is not None:
+            raise UsageError(f"{prog}: --level {args.level:g} makes {_option(bad)} "
+                             f"{getattr(f, bad):g}, outside {limit_text(bad)}")
     return f
+
+
+def _out_folder(path: str | None) -> None:
+    """InputError unless ``path`` (an output folder, when given) is a folder or can be
+    made one: neither it nor its nearest existing parent may be another kind of file."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InputError(path, "exists and is not a folder")
+    parent = next((a for a in p.absolute().parents if a.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise InputError(path, f"cannot make the folder: {parent} is not a folder")
+
+
+@contextmanager
+def _writing(path: str):
+    """While ``path`` (a file, or a folder's files) is written: an OSError is one
+    InputError naming ``path`` -- the user's, not a temporary file's."""
+    try:
+        yield
+    except OSError as exc:
+        raise InputError(path, f"cannot write ({exc.strerror or exc})") from None
+
+
+def _check_synth(args) -> None:
+    """The synth options that no fault covers (UsageError naming the option)."""
+    prog = f"{PROG} synth"
+    at_least(prog, "--stride", args.stride)
+    at_least(prog, "--seed", args.seed, 0)
+    at_least(prog, "--points", args.points, 0)
+    _within(prog, "--distance", args.distance, 0.0, MAX_DISTANCE, low_open=True)
+    if args.units is not None and args.units not in UNITS:
+        raise UsageError(f"{prog}: --units must be one of {', '.join(UNITS)}; "
+                         f"got {args.units!r}")
 
 
 def _add_synth(sub) -> None:
@@ -53,20 +118,29 @@ def _add_synth(sub) -> None:
     p.add_argument("--sensors", type=int, choices=(1, 2), default=1,
                    help="1: in front; 2: plus one 60 deg to the subject's left")
     p.add_argument("--distance", type=float, default=2.0,
-                   help="sensor distance from the first frame's hips, m (moved back if the "
-                   f"subject comes nearer than {CLEARANCE} m)")
+                   help=f"sensor distance from the first frame's hips, m, in (0, "
+                   f"{MAX_DISTANCE:g}] (moved back if the subject comes nearer than "
+                   f"{CLEARANCE} m)")
     p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
                    help="all sensor faults at their defaults (--no-noise: clean render)")
-    p.add_argument("--level", type=float, help="scale every fault by this factor")
-    p.add_argument("--depth", type=float, help="depth noise, x Kinect sigma(z) (default 1)")
-    p.add_argument("--dropout", type=float, help="per-pixel loss probability (0.02)")
-    p.add_argument("--holes", type=int, help="missing discs per frame per sensor (2)")
-    p.add_argument("--hole-radius", dest="hole_radius", type=float, help="pixels (6)")
-    p.add_argument("--flying", type=float, help="flying-pixel probability at edges (0.2)")
-    p.add_argument("--outliers", type=float, help="outlier fraction of the points (0.005)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--level", type=float,
+                   help=f"scale every fault by this factor, in [0, {MAX_LEVEL:g}]; each "
+                   "scaled fault must stay in its own range")
+    p.add_argument("--depth", type=float, help="depth noise, x Kinect sigma(z) (default 1), "
+                   f"in {limit_text('depth')}")
+    p.add_argument("--dropout", type=float, help="per-pixel loss probability (0.02), in "
+                   f"{limit_text('dropout')}")
+    p.add_argument("--holes", type=int, help="missing discs per frame per sensor (2), in "
+                   f"{limit_text('holes')}")
+    p.add_argument("--hole-radius", dest="hole_radius", type=float,
+                   help=f"pixels (6), in {limit_text('hole_radius')}")
+    p.add_argument("--flying", type=float, help="flying-pixel probability at edges (0.2), in "
+                   f"{limit_text('flying')}")
+    p.add_argument("--outliers", type=float, help="outlier fraction of the points (0.005), "
+                   f"in {limit_text('outliers')}")
+    p.add_argument("--seed", type=int, default=0, help="random seed, >= 0 (default 0)")
     p.add_argument("--points", type=int, default=1000,
-                   help="points per frame over all sensors (0: every visible pixel)")
+                   help="points per frame over all sensors, >= 0 (0: every visible pixel)")
     p.add_argument("--legs", action="store_true", help="render legs (default: seated, none)")
     p.add_argument("--units", help="force BVH units: m, dm, cm, mm, inch, cmu (else guessed)")
     p.add_argument("--room", action="store_true",
@@ -94,12 +168,17 @@ def _cmd_room(args, frames) -> int:
 
 def _cmd_synth(args) -> int:
     frames = parse_frames(args.frames, f"{PROG} synth")
+    _check_synth(args)
+    faults = _faults_from(args)
+    _out_folder(args.out)
     if args.room:
-        return _cmd_room(args, frames)
-    info = synth_bvh(args.bvh, args.out, frames=frames, stride=args.stride,
-                     sensors=args.sensors, faults=_faults_from(args), seed=args.seed,
-                     points=args.points, legs=args.legs, units=args.units,
-                     distance=args.distance)
+        with _writing(args.out):
+            return _cmd_room(args, frames)
+    with _writing(args.out):
+        info = synth_bvh(args.bvh, args.out, frames=frames, stride=args.stride,
+                         sensors=args.sensors, faults=faults, seed=args.seed,
+                         points=args.points, legs=args.legs, units=args.units,
+                         distance=args.distance)
     print(f"{args.out}: {info['frames']} frames, {info['points_mean']:.0f} points/frame, "
           f"units {info['units']}, head {info['head']}, sensor {info['distance']:.2f} m away")
     print("roles: " + ", ".join(f"{k}={v}" for k, v in info["roles"].items()))
@@ -132,10 +211,10 @@ def _cmd_score(args) -> int:
     from ..evaluation import room
 
     # a room take's truth is in the camera frame: the fit is mapped back by world_from_input
-    if _camera_truth(args.truth):
-        summ = room.score_in_camera(args.fit, args.truth, args.out)
-    else:
-        summ = score.run(args.fit, args.truth, args.out)
+    _out_folder(args.out)
+    run = room.score_in_camera if _camera_truth(args.truth) else score.run
+    with _writing(args.out):
+        summ = run(args.fit, args.truth, args.out)
     print(score.table(summ))
     return 0
 
@@ -150,31 +229,64 @@ def _add_depth(sub) -> None:
                    help="JSON with 'matrix_calibration' (3x3 intrinsics)")
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--units", choices=("mm", "m"), help="depth units (default by file type)")
-    p.add_argument("--near", type=float, default=0.5, help="drop depths nearer, m")
-    p.add_argument("--far", type=float, default=4.5, help="drop depths farther, m")
-    p.add_argument("--height", type=float, default=1.0, help="camera height in the world, m")
-    p.add_argument("--stride", type=int, default=1, help="use every K-th pixel")
+    p.add_argument("--near", type=float, default=0.5, help="drop depths nearer, m (>= 0)")
+    p.add_argument("--far", type=float, default=4.5,
+                   help="drop depths farther, m (finite, > --near)")
+    p.add_argument("--height", type=float, default=1.0,
+                   help=f"camera height in the world, m, in [0, {MAX_HEIGHT:g}]")
+    p.add_argument("--stride", type=int, default=1, help="use every K-th pixel (>= 1)")
     p.add_argument("--box", metavar="X0,X1,Y0,Y1,Z0,Z1",
                    help="keep only points inside this world box (m), e.g. around the person; "
                    "write --box=-1,1,... when it starts with a minus")
 
 
-def _cmd_depth(args) -> int:
-    from .. import io
+def _parse_box(text: str | None) -> tuple[float, ...] | None:
+    """``--box X0,X1,Y0,Y1,Z0,Z1`` (finite, each low < high) or None."""
+    if not text:
+        return None
+    try:
+        box = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        box = ()
+    if len(box) != 6 or not all(np.isfinite(box)) or any(
+            box[k] >= box[k + 1] for k in (0, 2, 4)):
+        raise UsageError(f"{PROG} depth: --box {text!r}: expected X0,X1,Y0,Y1,Z0,Z1 with "
+                         "X0<X1...")
+    return box
+
+
+def _check_depth(args) -> None:
+    """``depth``'s numeric options (UsageError naming the option)."""
+    prog = f"{PROG} depth"
+    at_least(prog, "--stride", args.stride)
+    at_least(prog, "--near", args.near, 0)
+    if not (math.isfinite(args.far) and args.far > args.near):
+        raise UsageError(f"{prog}: --far must be finite and > --near ({args.near:g}); "
+                         f"got {args.far}")
+    _within(prog, "--height", args.height, 0.0, MAX_HEIGHT)
+
+
+def _convert(args, box):
+    """``depth.convert`` of the frame, a MAT file scipy cannot parse named as the frame's."""
+    from scipy.io.matlab import MatReadError
+
     from ..io import depth
 
-    box = None
-    if args.box:
-        try:
-            box = tuple(float(v) for v in args.box.split(","))
-        except ValueError:
-            box = ()
-        if len(box) != 6 or not all(np.isfinite(box)) or any(
-                box[k] >= box[k + 1] for k in (0, 2, 4)):
-            raise InputError("--box", f"{args.box!r}: expected X0,X1,Y0,Y1,Z0,Z1 with X0<X1...")
-    pts, info = depth.convert(args.frame, args.config, units=args.units, near=args.near,
-                              far=args.far, height=args.height, stride=args.stride, box=box)
-    io.save_npz(args.out, [pts], frames=[0], viewpoints=np.array([info["viewpoint"]]))
+    try:
+        return depth.convert(args.frame, args.config, units=args.units, near=args.near,
+                             far=args.far, height=args.height, stride=args.stride, box=box)
+    except MatReadError as exc:  # engine.io.depth catches only ValueError/OSError
+        raise InputError(args.frame, f"not a readable .mat file ({exc})") from None
+
+
+def _cmd_depth(args) -> int:
+    from .. import io
+
+    box = _parse_box(args.box)
+    _check_depth(args)
+    pts, info = _convert(args, box)
+    with _writing(args.out):
+        io.save_npz(args.out, [pts], frames=[0], viewpoints=np.array([info["viewpoint"]]))
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     print(f"{args.out}: {len(pts)} points from {info['valid']} valid pixels of "
           f"{info['shape'][1]}x{info['shape'][0]}; bounds x {lo[0]:.2f}..{hi[0]:.2f} "
@@ -230,7 +342,15 @@ def _add_report(sub) -> None:
 
 
 def _cmd_report(args) -> int:
-    parse_frames(args.frames, f"{PROG} report")  # checked here; the report keeps the text
+    prog = f"{PROG} report"
+    parse_frames(args.frames, prog)  # checked here; the report keeps the text
+    for name, value, lo in (("--stride", args.stride, 1), ("--particles", args.particles, 1),
+                            ("--points", args.points, 0), ("--seed", args.seed, 0),
+                            ("--seeds", args.seeds, 1)):
+        at_least(prog, name, value, lo)
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise UsageError(f"{prog}: --timeout must be > 0; got {args.timeout}")
+    _out_folder(args.out)
     return report.main(args, settings_for=_fit_settings)
 
 

@@ -40,6 +40,7 @@ from .common import (
     open_output,
     parse_frames,
     parse_viewpoint,
+    parse_volume,
     refuse_overwrite,
     say,
     set_threads,
@@ -314,7 +315,7 @@ def fit(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
     init = load_init(args.init) if args.init else None
     from ..scene.take import open_take  # the readers: once the options are known good
 
-    volume = parse_volume(args.volume)
+    volume = parse_volume(args.volume, PROG)
     reopen = functools.partial(open_take, args.input, sensor_frame=args.sensor_frame,
                                background=args.background, volume=volume, scale=args.scale,
                                seed=args.seed)
@@ -433,21 +434,6 @@ def compiling() -> bool:
 def reopen_sequence(opener: functools.partial):
     """The sequence ``opener`` (a partial of ``open_take``) opens: for chunk workers."""
     return opener()[0]
-
-
-def parse_volume(text: str | None) -> list[float] | None:
-    """``--volume XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX`` (metres) or None."""
-    if text is None:
-        return None
-    try:
-        v = [float(x) for x in text.split(",")]
-    except ValueError:
-        v = []
-    if len(v) != 6 or not all(math.isfinite(x) for x in v) or \
-            not all(a < b for a, b in zip(v[:3], v[3:])):
-        raise UsageError(f"{PROG}: --volume must be XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX with each "
-                         f"min < max; got {text!r}")
-    return v
 
 
 def main(argv: list[str] | None = None) -> int:

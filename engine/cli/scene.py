@@ -20,14 +20,15 @@ resolution, what a fit sees).
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import EngineError, InputError
+from ..errors import InputError
 from ..io import save_npz
 from ..io.depth_images import back_project, is_depth_folder
-from .common import Parser, at_least, check_scale, command
+from .common import Parser, at_least, check_scale, command, parse_volume
 
 PROG = "python -m engine scene"
 
@@ -50,7 +51,8 @@ def build_parser() -> Parser:
     p.add_argument("--volume", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                    help="capture volume (world metres, Z up, floor at 0) that bounds the "
                    "person search, as for fit")
-    p.add_argument("--seed", type=int, default=0, help="random seed (use the fit's; default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed, >= 0 (use the fit's; default 0)")
     p.add_argument("--scale", type=float, default=1.0, help="coordinate scale (0.001 for mm)")
     return p
 
@@ -120,7 +122,8 @@ def write_clouds(take, args, unreadable: list[int]) -> list[int] | None:
             rooms = world_clouds(take, args.stride, unreadable, person)
         else:
             rooms = world_clouds(take, args.stride, [])
-        save_npz(path, rooms if kind == "cloud" else _split(rooms, person, kind), **extras)
+        with _writing(kind, path):
+            save_npz(path, rooms if kind == "cloud" else _split(rooms, person, kind), **extras)
     return None if person is None else [int(count) for _, count in person]
 
 
@@ -145,30 +148,55 @@ def describe(take, facts: dict, args, unreadable: list[int], counts: list[int] |
     }
 
 
+OUTPUTS = ("output", "cloud", "person", "removed")  # the options that name output files
+
+
+@contextmanager
+def _writing(option: str, path: str):
+    """While ``path`` is written: an OSError is one InputError naming ``option`` and
+    ``path`` (the user's, not the temporary file it is written through)."""
+    try:
+        yield
+    except OSError as exc:
+        raise InputError(f"--{option} {path}", f"cannot write ({exc.strerror or exc})") \
+            from None
+
+
+def check_outputs(args) -> None:
+    """Before any work: every output option names a file in an existing folder."""
+    for option in OUTPUTS:
+        path = getattr(args, option)
+        if path is None:
+            continue
+        p = Path(path).absolute()
+        if p.is_dir():
+            raise InputError(f"--{option} {path}", "cannot write (it is a folder)")
+        if not p.parent.is_dir():
+            raise InputError(f"--{option} {path}", f"cannot write (no folder {p.parent})")
+
+
 def _scene(args) -> int:
     """Find the scene and write its file (and clouds)."""
     at_least(PROG, "--stride", args.stride)
+    at_least(PROG, "--seed", args.seed, 0)
     check_scale(PROG, args.scale)
+    volume = parse_volume(args.volume, PROG)
+    check_outputs(args)
     from ..scene.take import open_take  # scipy: loaded once the options are good
 
     if not (args.sensor_frame or is_depth_folder(args.input)):
         raise InputError(args.input, "not a depth folder (no intrinsics.json beside the "
                                      "frames); camera-frame clouds need --sensor-frame")
-    from .fit import parse_volume
-
     take, facts = open_take(args.input, sensor_frame=args.sensor_frame,
-                            background=args.background, volume=parse_volume(args.volume),
+                            background=args.background, volume=volume,
                             scale=args.scale, seed=args.seed)
     if not len(take.seq):
         raise InputError(args.input, "the take has no frames")
     unreadable: list[int] = []
-    try:
-        counts = write_clouds(take, args, unreadable)
-        out = describe(take, facts, args, unreadable, counts)
+    counts = write_clouds(take, args, unreadable)
+    out = describe(take, facts, args, unreadable, counts)
+    with _writing("output", args.output):
         Path(args.output).write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
-    except OSError as exc:
-        raise EngineError(f"{exc.filename or args.output}: cannot write "
-                          f"({exc.strerror or exc})") from None
     floor = "floor found" if out["scene"].get("floor_found") else "no floor found"
     print(f"scene: {out['frames']} frames, {floor}, sensor at "
           + ",".join(f"{v:.3f}" for v in out["sensor_position"])

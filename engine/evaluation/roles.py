@@ -40,6 +40,9 @@ UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "inch": 0.0254,
 REFERENCE_SPAN = 0.95
 HEAD_TOP = 0.15        # skull base to vertex, m (~0.085 of stature)
 MIN_HEAD_TOP = 0.05    # a shorter head End Site is treated as missing
+# File units: a translation beyond this is no capture volume (1 km in cm); posing it in
+# float64 would lose the joint offsets to rounding and render a corrupted body.
+MAX_TRANSLATION = 1e5
 
 _LEFT = {"l", "left", "lft", "lf"}
 _RIGHT = {"r", "right", "rgt", "rt"}
@@ -150,8 +153,25 @@ def _first_moved_ancestor(motion: Motion, start: int, rest: np.ndarray) -> int |
     return None
 
 
+def check_extent(motion: Motion) -> None:
+    """InputError naming the file (and the first such frame) unless every joint offset
+    and position channel is within ``MAX_TRANSLATION`` file units."""
+    offsets = np.array([j.offset for j in motion.joints], dtype=np.float64)
+    if np.abs(offsets).max(initial=0.0) > MAX_TRANSLATION:
+        raise InputError(motion.source, f"a joint offset is beyond {MAX_TRANSLATION:g} "
+                                        "units (not a body)")
+    cols = [j.first_channel + k for j in motion.joints
+            for k, ch in enumerate(j.channels) if ch.endswith("position")]
+    far = np.abs(motion.data[:, cols]).max(axis=1, initial=0.0) > MAX_TRANSLATION
+    if far.any():
+        raise InputError(motion.source, f"a position is beyond {MAX_TRANSLATION:g} units "
+                                        "(not a capture volume)", frame=int(np.argmax(far)))
+
+
 def map_roles(motion: Motion, units: str | float | None = None) -> Roles:
-    """Find our 10 joints in ``motion``; ``units`` forces a unit name or metres/unit."""
+    """Find our 10 joints in ``motion`` (``check_extent`` first); ``units`` forces a unit
+    name or metres/unit."""
+    check_extent(motion)
     src = motion.source
     nodes = motion.joints
     first = motion.world(slice(0, 1))[0][0]

@@ -34,6 +34,8 @@ class Truth:
 def load_truth(path: str | Path) -> Truth:
     """Read and validate a truth file (never unpickles)."""
     src = str(path)
+    if not Path(path).exists():  # is_zipfile says False for a missing file too
+        raise InputError(src, "no such file")
     try:
         if not zipfile.is_zipfile(path):  # np.load would try a pickle and say so
             raise InputError(src, "not a valid npz (zip) archive — truncated or corrupt?")

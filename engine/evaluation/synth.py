@@ -75,6 +75,19 @@ def default_sensors(count: int = 1, distance: float = 2.0, height: float = 0.5,
     return out
 
 
+# Each fault's range (low, high, whether high itself is allowed): a dropout or outlier
+# fraction of 1 leaves no body in the cloud; beyond the highs nothing body-like is left.
+LIMITS = {"depth": (0.0, 100.0, True), "dropout": (0.0, 1.0, False),
+          "holes": (0, 1000, True), "hole_radius": (0.0, 100.0, True),
+          "flying": (0.0, 1.0, True), "outliers": (0.0, 1.0, False)}
+
+
+def limit_text(name: str) -> str:
+    """``LIMITS[name]`` as an interval, e.g. ``[0, 1)``."""
+    lo, hi, closed = LIMITS[name]
+    return f"[{lo:g}, {hi:g}{']' if closed else ')'}"
+
+
 @dataclass(frozen=True)
 class Faults:
     """Sensor faults; every field at 0 renders the clean cloud."""
@@ -95,6 +108,14 @@ class Faults:
         return replace(self, depth=self.depth * level, dropout=min(0.9, self.dropout * level),
                        holes=int(round(self.holes * level)),
                        flying=min(1.0, self.flying * level), outliers=self.outliers * level)
+
+    def outside(self) -> str | None:
+        """The first field outside its ``LIMITS`` (NaN is outside every range), or None."""
+        for name, (lo, hi, closed) in LIMITS.items():
+            v = getattr(self, name)
+            if not (lo <= v <= hi and (closed or v < hi)):
+                return name
+        return None
 
 
 def sigma(z: np.ndarray, level: float = 1.0) -> np.ndarray:

@@ -21,6 +21,7 @@ from ..io import bvh
 from . import body, roles, synth
 
 CLEARANCE = 1.0   # metres between the sensor and the subject's nearest approach
+MAX_DISTANCE = 20.0  # metres: farther, the subject is a few pixels of a 320x240 sensor
 
 
 def synth_bvh(bvh_path: str | Path, out: str | Path, *, frames: str | FrameRange | None = None,

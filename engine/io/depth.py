@@ -54,10 +54,11 @@ def read_depth(path: str | Path, units: str | None = None) -> np.ndarray:
         default = "mm"
     elif path.suffix.lower() == ".mat":
         from scipy.io import loadmat
+        from scipy.io.matlab import MatReadError
 
         try:
             mat = loadmat(path)
-        except (ValueError, OSError, NotImplementedError) as exc:
+        except (ValueError, OSError, NotImplementedError, MatReadError) as exc:
             raise InputError(src, f"not a readable .mat file ({exc})") from None
         arrays = {k: v for k, v in mat.items() if not k.startswith("__")
                   and isinstance(v, np.ndarray) and v.ndim == 2}
