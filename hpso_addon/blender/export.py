@@ -25,7 +25,7 @@ rig's current action (no NLA strips, no other actions), axes and units per prese
 from __future__ import annotations
 
 import math
-import os
+import re
 from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
@@ -82,8 +82,14 @@ def _check_target(filepath: str | Path, suffix: str) -> Path:
         raise ExportError(f"{path}: folder {path.parent} does not exist")
     if path.is_dir():
         raise ExportError(f"{path}: is a folder, expected a file name")
-    if not os.access(path if path.exists() else path.parent, os.W_OK):
-        raise ExportError(f"{path}: cannot write there (permission denied)")
+    existed = path.exists()
+    try:  # before the exporter: its own failure is a traceback in Blender's console
+        with open(path, "ab"):
+            pass
+    except OSError as exc:
+        raise ExportError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    if not existed:
+        path.unlink(missing_ok=True)
     return path
 
 
@@ -94,7 +100,9 @@ def _exporter(path: Path, what: str, call) -> set[str]:
         return call()
     except (OSError, RuntimeError) as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        raise ExportError(f"{path}: {what} failed: {lines[-1] if lines else exc}") from None
+        said = [ln for ln in lines if re.match(r"^\w+(Error|Exception): ", ln)]
+        raise ExportError(f"{path}: {what} failed: "
+                          f"{(said or lines or [str(exc)])[-1]}") from None
 
 
 def _check_animated(arm_obj, report: Report) -> None:
