@@ -89,7 +89,7 @@ def _damaged(tmp_path) -> list[tuple[str, str]]:
     case("utf8.jsonl", ("\n".join(text) + "\n").encode() + b"\xff\xfe\n", "not UTF-8")
     short = dict(lines[2], params=lines[2]["params"][:20])
     case("short.jsonl", "\n".join([*text[:2], json.dumps(short), *text[3:]]) + "\n",
-         "24 parameters, this one 20")
+         "'params' must be 24 numbers; got 20")
     wild = dict(lines[2], params=[*lines[2]["params"][:14], 720.0, *lines[2]["params"][15:]])
     case("limits.jsonl", "\n".join([*text[:2], json.dumps(wild), *text[3:]]) + "\n",
          "l_shoulder_rx = 720 is outside its limits")
