@@ -134,3 +134,12 @@ def test_calibrate_checks_its_output_before_the_work(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert code == 1 and "folder" in err and "does not exist" in err, err
     assert time.perf_counter() - t0 < 10  # refused before calibrating (~40 s)
+
+
+def test_fit_checks_its_output_before_reading(tmp_path, capsys):
+    code, err = _fit([WAVE / "cloud.npz", "--output", "", *FIT], capsys)
+    assert code == 2 and err == ("python -m engine fit: --output is empty: give a file name "
+                                 "('-' for standard output)"), err
+    code, err = _fit([WAVE / "cloud.npz", "--output", tmp_path, *FIT], capsys)
+    assert code == 1 and err == f"error: {tmp_path}: cannot write: is a folder, expected a " \
+                                "file name", err

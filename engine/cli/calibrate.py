@@ -97,7 +97,7 @@ def _calibrate(args) -> int:
     set_threads(args.threads, PROG)
     check_scale(PROG, args.scale)
     refuse_overwrite(PROG, args.output, input=args.input)
-    check_writable(args.output)  # not after the calibration's minute
+    check_writable(PROG, args.output)  # not after the calibration's minute
     from ..scene.take import open_take  # the readers: once the options are known good
 
     seq, _ = open_take(args.input, sensor_frame=args.sensor_frame, scale=args.scale,

@@ -96,9 +96,12 @@ def parse_viewpoint(text: str | None, prog: str) -> tuple[float, float, float] |
     return vals  # type: ignore[return-value]
 
 
-def check_writable(path: str | None) -> None:
+def check_writable(prog: str, path: str | None, option: str = "--output") -> None:
     """InputError now, before any work, if ``path`` (an output; ``-`` is stdout) cannot be
-    created: its folder missing, or it is a folder itself."""
+    created: its folder missing, or it is a folder itself; UsageError if it is empty."""
+    if path is not None and not path.strip():
+        raise UsageError(f"{prog}: {option} is empty: give a file name ('-' for standard "
+                         "output)")
     if not path or path == "-":
         return
     folder = os.path.dirname(os.path.abspath(path))

@@ -35,6 +35,7 @@ from .common import (
     UsageError,
     at_least,
     check_scale,
+    check_writable,
     close_output,
     command,
     open_output,
@@ -303,6 +304,8 @@ def fit(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
         watch_parent()
     settings, cost_kw = settings_from(args)
     refuse_overwrite(PROG, args.output, input=args.input, subject=args.subject, init=args.init)
+    if comm.rank == 0:
+        check_writable(PROG, args.output)  # before the input is read and the kernels compile
     frames = parse_frames(args.frames, PROG)
     set_threads(args.threads, PROG, comm.size)
     at_least(PROG, "--chunks", args.chunks, 1)

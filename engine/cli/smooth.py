@@ -31,8 +31,8 @@ def _smooth(args) -> int:
         raise UsageError(f"{PROG}: --{exc}") from None
     refuse_overwrite(PROG, args.output, input=args.input)
     refuse_overwrite(PROG, args.curve, input=args.input)
-    check_writable(args.output)
-    check_writable(args.curve)
+    check_writable(PROG, args.output)
+    check_writable(PROG, args.curve, "--curve")
     try:
         frames = smooth_file(args.input, args.output, args.strength, method=args.method)
         curve = error_curve(frames)
