@@ -85,6 +85,7 @@ def test_matches_independent_reader_on_three(tmp_path):
 @pytest.mark.parametrize("text,problem", [
     ("HIERARCHY\nROOT A\n{\n OFFSET 0 0 0\n}\n", "no MOTION"),
     (THREE.replace("Frames: 3", "Frames: 4"), "declares 4 frames but has 3"),
+    (THREE.replace("Frames: 3", "Frames: 2"), "declares 2 frames but has 3"),
     (THREE.replace("0 0 0 0 0 0 0 0 0 90 90", "0 0 0 0 0 0 0 0 0 90"), "frame 2"),
     (THREE.replace("OFFSET 1 0 0", "OFFSET 1 x 0"), "line 12"),
     (THREE.replace("Xrotation Zrotation", "Xrotation Wrotation"), "unknown channel"),

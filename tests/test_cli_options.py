@@ -143,3 +143,20 @@ def test_fit_checks_its_output_before_reading(tmp_path, capsys):
     code, err = _fit([WAVE / "cloud.npz", "--output", tmp_path, *FIT], capsys)
     assert code == 1 and err == f"error: {tmp_path}: cannot write: is a folder, expected a " \
                                 "file name", err
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_a_ply_header_that_undercounts_its_vertices_is_refused(tmp_path, text):
+    """plyfile reads the count the header gives: the rest of the cloud was dropped."""
+    from engine.errors import InputError
+    from engine.io.ply import read_ply
+    from tests.support.bad_inputs import write_ply
+
+    pts = np.random.default_rng(1).normal(0, 0.3, (40, 3)).astype(np.float32)
+    path = write_ply(tmp_path / "c.ply", pts, text=text)
+    body = path.read_bytes()
+    path.write_bytes(body.replace(b"element vertex 40", b"element vertex 25", 1))
+    with pytest.raises(InputError, match="declares 25 vertices but the file holds"):
+        read_ply(path)
+    path.write_bytes(body)
+    assert read_ply(path).shape == (40, 3)

@@ -260,7 +260,7 @@ def parse(text: str, source: str = "bvh") -> Motion:
     if not (np.isfinite(frame_time) and frame_time > 0):
         raise InputError(source, f"MOTION 'Frame Time:' {frame_time} is not a positive time")
     rows = [ln for ln in lines[body_start:] if ln.strip()]
-    if len(rows) < n_frames:
+    if len(rows) != n_frames:  # either way the file is not what its header says
         raise InputError(
             source, f"MOTION declares {n_frames} frames but has {len(rows)} data lines"
         )

@@ -8,6 +8,7 @@ how to install it.  Any other import failure of ``plyfile`` is a real error and 
 
 from __future__ import annotations
 
+import os
 import struct
 from pathlib import Path
 
@@ -26,6 +27,28 @@ except ModuleNotFoundError as exc:
 
 class MissingPlyfile(InputError):
     """A ``.ply`` file read in a Python without the ``plyfile`` package."""
+
+
+def _data_past_elements(path: Path, ply) -> str | None:
+    """What the file holds after the elements its header declares ("N bytes", "N lines"),
+    or None; None too where that cannot be told cheaply (list properties: faces)."""
+    if any(isinstance(p, plyfile.PlyListProperty) for el in ply.elements for p in el.properties):
+        return None
+    with open(path, "rb") as fh:  # plyfile may have closed the stream it read
+        head = fh.read(1 << 16)
+        end = head.find(b"end_header")
+        if end < 0:
+            return None
+        start = end + len(b"end_header")
+        start += 2 if head[start:start + 2] == b"\r\n" else 1
+        if ply.text:
+            rows = sum(el.count for el in ply.elements)
+            fh.seek(start)
+            lines = sum(1 for line in fh if line.strip())
+            return f"{lines - rows} lines" if lines > rows else None
+        size = os.fstat(fh.fileno()).st_size
+    need = start + sum(el.count * el.dtype(ply.byte_order).itemsize for el in ply.elements)
+    return f"{size - need} bytes" if size > need else None
 
 
 def read_ply(path: Path) -> np.ndarray:
@@ -54,6 +77,11 @@ def read_ply(path: Path) -> np.ndarray:
                 cols.append(np.array(vert.data[a]))  # copy out of the memory map
             text = ply.text
             order = ply.byte_order
+            extra = _data_past_elements(path, ply)
+            if extra:
+                raise InputError(src, f"PLY header declares {vert.count} vertices but the "
+                                 f"file holds {extra} more after its elements (a wrong count "
+                                 "in the header?)")
     except InputError:
         raise
     except FileNotFoundError:

@@ -121,7 +121,9 @@ def open_take(path: str, *, sensor_frame: bool = False, background: str | None =
         room = depth_images.open_depth_folder(background)
     try:
         scene = find_scene(seq, room=room, volume=volume, seed=seed)
-    except ValueError as exc:  # a malformed volume
+    except ValueError as exc:  # a malformed volume (anything else is not the user's)
+        if volume is None:
+            raise
         raise InputError("--volume", str(exc)) from None
     facts = scene.header()
     return PersonTake(seq, scene), {"world_from_input": facts.pop("world_from_input"),
