@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -120,6 +121,21 @@ def _check_paths(args: argparse.Namespace) -> None:
             raise Failure(f"{out}: --{flag} expects a {suffix} file name")
         if not out.resolve().parent.is_dir():
             raise Failure(f"{out}: folder {out.resolve().parent} does not exist")
+        if out.is_dir():
+            raise Failure(f"{out}: is a folder, expected a file name (--{flag})")
+        existed = out.exists()
+        try:  # now, not after the fit: a bad output must not cost the run
+            with open(out, "ab"):
+                pass
+        except OSError as exc:
+            raise Failure(f"{out}: cannot write: {exc.strerror or exc} (--{flag})") from None
+        if not existed:
+            out.unlink(missing_ok=True)
+    inputs = {Path(v).resolve() for v in (args.input, args.subject, args.retarget) if v}
+    for flag in ("jsonl", "bvh", "fbx", "blend"):
+        value = getattr(args, flag)
+        if value and Path(value).resolve() in inputs:
+            raise Failure(f"{value}: --{flag} is one of the inputs; refusing to overwrite it")
 
 
 def _load_subject(path: str | None) -> dict | None:
@@ -163,8 +179,7 @@ def run(args: argparse.Namespace) -> None:
     except ImportError:
         raise Failure("the bpy module is not available: run inside Blender "
                       "(blender --background --python ...) or pip install bpy") from None
-    from engine.fitting import smooth
-    from hpso_addon.blender import armature, cleanup, export, fit, retarget
+    from hpso_addon.blender import armature, retarget
     from hpso_addon.blender import cloud as cloud_import
     from hpso_addon.blender import depth as depth_import
     from hpso_addon.core import cloud as cloud_io
@@ -190,6 +205,23 @@ def run(args: argparse.Namespace) -> None:
     print(f"{PROG}: {Path(args.input).name}: {total or '?'} frames, rig {arm.name}", flush=True)
 
     workdir = Path(tempfile.mkdtemp(prefix="hpso_fit_sequence_"))
+    try:
+        target = None
+        if bone_map is not None:  # read and checked before the fit, not after it
+            target = _load_target(bpy, context, args.retarget, bone_map, args.target)
+            missing = [b for b in bone_map.bones.values() if b not in target.data.bones]
+            if missing:
+                raise Failure(f"{bone_map.source}: target {target.name} has no bone(s) "
+                              f"{missing}")
+        _fit_and_export(args, bpy, context, arm, total, workdir, bone_map, target)
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+def _fit_and_export(args, bpy, context, arm, total, workdir: Path, bone_map, target) -> None:
+    from engine.fitting import smooth
+    from hpso_addon.blender import cleanup, export, fit, retarget
+
     jsonl = Path(args.jsonl) if args.jsonl else workdir / "fit.jsonl"
     started = time.monotonic()
     count = [0]
@@ -201,17 +233,25 @@ def run(args: argparse.Namespace) -> None:
               f"{rec.get('mode', '')}"
               + (f", {rec['kept']} points kept" if "kept" in rec else ""), flush=True)
 
+    said: list[tuple[set, str]] = []
     try:
         frames = fit.run_fit(
             context, arm, args.input, output_path=jsonl, particles=args.particles,
             seed=args.seed, subject_path=args.subject, ranks=args.ranks, on_record=progress,
             python=args.engine_python, volume=args.volume,
+            report=lambda level, message: said.append((level, message)),
         )
     except fit.FitError as exc:
         raise Failure(str(exc)) from None
     if not frames:
         raise Failure(f"{args.input}: the engine fitted no frames")
+    for level, message in said:
+        if "WARNING" in level:  # e.g. the engine fitted other lengths than the rig's
+            print(f"{PROG}: warning: {message}", file=sys.stderr, flush=True)
+    skipped = _skipped(jsonl, frames)
     print(f"{PROG}: fitted {len(frames)} frames in {time.monotonic() - started:.1f} s"
+          + (f", {len(skipped)} skipped ({_ranges(skipped)}: no keys there, the "
+             "exports interpolate them)" if skipped else "")
           + (f" -> {jsonl}" if args.jsonl else ""), flush=True)
 
     if args.smooth is not None:
@@ -225,7 +265,6 @@ def run(args: argparse.Namespace) -> None:
 
     exported = arm
     if bone_map is not None:
-        target = _load_target(bpy, context, args.retarget, bone_map, args.target)
         result = retarget.retarget(context, arm, target, bone_map)
         print(f"{PROG}: retargeted onto {target.name} ({bone_map.name}), frames "
               f"{result.frames[0]}-{result.frames[1]}, proportion {result.scale:.3f}")
@@ -240,6 +279,27 @@ def run(args: argparse.Namespace) -> None:
     if args.blend:
         bpy.ops.wm.save_as_mainfile(filepath=str(Path(args.blend).resolve()), check_existing=False)
         print(f"{PROG}: scene -> {args.blend}")
+
+
+def _skipped(jsonl: Path, frames: list[dict]) -> list[int]:
+    """Frame numbers the run skipped and no later record fitted."""
+    from engine import wire
+
+    with open(jsonl, encoding="utf-8") as fh:
+        skips = {r["frame"] for r in wire.read(fh) if r["type"] == "skip"}
+    return sorted(skips - {int(r["frame"]) for r in frames})
+
+
+def _ranges(frames: list[int]) -> str:
+    """``3-5, 9``: runs of consecutive frame numbers."""
+    out, start = [], None
+    for i, f in enumerate(frames):
+        if start is None:
+            start = f
+        if i + 1 == len(frames) or frames[i + 1] != f + 1:
+            out.append(str(start) if start == f else f"{start}-{f}")
+            start = None
+    return ("frame " if len(frames) == 1 else "frames ") + ", ".join(out)
 
 
 def _quiet(level: set, message: str) -> None:
@@ -257,6 +317,9 @@ def main(argv: list[str] | None = None) -> int:
         CleanupError = ExportError = RetargetError = Failure  # noqa: N806
     try:
         run(args)
+    except KeyboardInterrupt:  # Ctrl-C: run_fit has stopped the engine; the JSONL stays
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
     except (Failure, CleanupError, ExportError, RetargetError) as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 1

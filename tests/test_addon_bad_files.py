@@ -238,3 +238,27 @@ def test_frame_problem_accepts_what_the_engine_writes():
     for params in (lo, hi, list(np.clip(PARAMS[0], lo, hi))):
         rec = {"frame": 3, "params": [float(v) for v in params], "cost": 0.01}
         assert fit_file.frame_problem(rec) is None
+
+
+def test_a_take_imports_whatever_frame_the_playhead_is_on(addon, tmp_path):
+    """The frame shown on import may be empty (the fit skips it); only a one-frame input
+    whose frame is bad is refused, with nothing half-imported left."""
+    from hpso_addon.blender import cloud
+
+    rng = np.random.default_rng(0)
+    frames = [rng.normal(0, 0.3, (50, 3)).astype(np.float32) for _ in range(3)]
+    frames[1] = np.empty((0, 3), np.float32)
+    path = tmp_path / "take.npz"
+    np.savez(path, points=np.concatenate(frames),
+             offsets=np.cumsum([0] + [len(f) for f in frames]), frames=np.arange(3))
+    bpy.context.scene.frame_current = 1
+    said = []
+    obj = cloud.load(bpy.context, str(path), report=lambda level, m: said.append((level, m)))
+    assert obj["hpso_cloud_count"] == 3 and len(obj.data.vertices) == 0
+    assert said and "WARNING" in said[0][0] and "frame 1: no points" in said[0][1], said
+    single = tmp_path / "one.npy"
+    np.save(single, np.full((30, 3), np.nan, np.float32))
+    before = set(bpy.data.objects)
+    with pytest.raises(Exception, match="non-finite"):
+        cloud.load(bpy.context, str(single))
+    assert set(bpy.data.objects) == before

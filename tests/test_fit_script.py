@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +117,17 @@ def test_bad_inputs_one_line(tmp_path):
     sub.write_text('{"lengths": {"l_elbow": 9}}')
     proc = _run(TINY / "cloud.npz", "--subject", sub)
     assert proc.returncode == 1 and "l_elbow" in _one_line(proc.stderr)
+    folder = tmp_path / "take.bvh"
+    folder.mkdir()
+    t0 = time.monotonic()
+    proc = _run(TINY / "cloud.npz", "--bvh", folder, "--fbx", tmp_path / "ok.fbx")
+    assert proc.returncode == 1 and "is a folder" in _one_line(proc.stderr)
+    assert "frame" not in proc.stdout and time.monotonic() - t0 < 60  # before the fit
+    rig = tmp_path / "character.blend"
+    rig.write_bytes(b"a character")
+    proc = _run(TINY / "cloud.npz", "--retarget", rig, "--map", "mixamo", "--blend", rig)
+    assert proc.returncode == 1 and "refusing to overwrite" in _one_line(proc.stderr)
+    assert rig.read_bytes() == b"a character"
 
 
 def test_relative_paths_from_another_folder(tmp_path):

@@ -161,8 +161,28 @@ def load(
             scene.render.fps_base = scene.render.fps / seq.fps
         if scene.frame_current < scene.frame_start or scene.frame_current > scene.frame_end:
             scene.frame_current = seq.frames[0]
-    shown = show_frame(obj, scene.frame_current, force=True)
+    try:
+        shown, problem = show_frame(obj, scene.frame_current, force=True), None
+    except cloud_io.InputError as exc:  # this frame is bad; the take may still be good
+        if len(seq) == 1:  # its one frame is the file: nothing half-imported stays
+            _remove(obj)
+            raise
+        obj[SHOWN_PROP] = scene.frame_current
+        shown, problem = 0, str(exc)
     if report is not None:
-        report({"INFO"}, f"Imported {len(seq)} frames from {Path(path).name} "
-                         f"({shown} points on frame {scene.frame_current})")
+        if problem is None:
+            report({"INFO"}, f"Imported {len(seq)} frames from {Path(path).name} "
+                             f"({shown} points on frame {scene.frame_current})")
+        else:
+            report({"WARNING"}, f"Imported {len(seq)} frames from {Path(path).name}; "
+                                f"{problem} (a fit skips such a frame)")
     return obj
+
+
+def _remove(obj: bpy.types.Object) -> None:
+    """Delete an imported cloud object, its sensor empties and its mesh."""
+    mesh = obj.data
+    for child in list(obj.children):
+        bpy.data.objects.remove(child)
+    bpy.data.objects.remove(obj)
+    bpy.data.meshes.remove(mesh)

@@ -51,6 +51,16 @@ def engine_mpiexec(context: bpy.types.Context | None = None) -> str:
     return client.default_mpiexec(engine_python(context)) or "mpiexec"
 
 
+def _mpiexec_for(context, python: str | None) -> str:
+    """The launcher for an engine Python given to ``run_fit``: the preference, else the one
+    beside that Python (docs/blender.md's order), else the add-on's usual choice."""
+    prefs = addon_prefs(context)
+    if prefs and prefs.mpiexec_path.strip():
+        return prefs.mpiexec_path.strip()
+    beside = Path(python).with_name("mpiexec") if python else None
+    return str(beside) if beside is not None and beside.is_file() else engine_mpiexec(context)
+
+
 def addon_prefs(context):
     """The add-on's preferences (None when it is not enabled as an add-on)."""
     from ..ui.preferences import addon_preferences
@@ -359,7 +369,7 @@ def run_fit(
     session = FitSession(
         arm_obj, input_path, output_path=output_path, options=options,
         python=python or engine_python(context), ranks=ranks,
-        mpiexec=mpiexec or engine_mpiexec(context), on_record=on_record,
+        mpiexec=mpiexec or _mpiexec_for(context, python), on_record=on_record,
     ).start()
     try:
         while session.step():
