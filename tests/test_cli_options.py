@@ -160,3 +160,11 @@ def test_a_ply_header_that_undercounts_its_vertices_is_refused(tmp_path, text):
         read_ply(path)
     path.write_bytes(body)
     assert read_ply(path).shape == (40, 3)
+
+
+def test_depth_frames_without_intrinsics_say_so(tmp_path, capsys):
+    from PIL import Image
+
+    Image.fromarray(np.full((48, 64), 2000, np.uint16)).save(tmp_path / "0001.png")
+    code, err = _fit([tmp_path, "--output", tmp_path / "o.jsonl", *FIT], capsys)
+    assert code == 1 and "no intrinsics.json beside them" in err, err

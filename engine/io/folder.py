@@ -46,6 +46,9 @@ def open_folder(folder: Path, scale: float) -> Sequence:
              if not e.startswith(".") and Path(e).suffix.lower() in CLOUD_EXTS
              and not (folder / e).is_dir()]  # a broken link is a frame that fails
     if not files:
+        if any(e.lower().endswith(".png") for e in entries):  # depth frames, no intrinsics
+            raise InputError(src, "holds .png frames but no intrinsics.json beside them: a "
+                             "depth folder needs the camera's intrinsics (docs/inputs.md)")
         raise InputError(src, f"folder holds no {'/'.join(CLOUD_EXTS)} files")
     exts = sorted({Path(e).suffix.lower() for e in files})
     if len(exts) > 1:
