@@ -35,6 +35,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from hpso_addon.core import commands  # noqa: E402 - no bpy: for the option checks
+from hpso_addon.core.outputs import write_problem  # noqa: E402
 
 PROG = "fit_sequence"
 
@@ -119,18 +120,9 @@ def _check_paths(args: argparse.Namespace) -> None:
         out = Path(value)
         if out.suffix.lower() != suffix:
             raise Failure(f"{out}: --{flag} expects a {suffix} file name")
-        if not out.resolve().parent.is_dir():
-            raise Failure(f"{out}: folder {out.resolve().parent} does not exist")
-        if out.is_dir():
-            raise Failure(f"{out}: is a folder, expected a file name (--{flag})")
-        existed = out.exists()
-        try:  # now, not after the fit: a bad output must not cost the run
-            with open(out, "ab"):
-                pass
-        except OSError as exc:
-            raise Failure(f"{out}: cannot write: {exc.strerror or exc} (--{flag})") from None
-        if not existed:
-            out.unlink(missing_ok=True)
+        problem = write_problem(out)  # now, not after the fit: it must not cost the run
+        if problem is not None:
+            raise Failure(f"{out}: {problem} (--{flag})")
     inputs = {Path(v).resolve() for v in (args.input, args.subject, args.retarget) if v}
     for flag in ("jsonl", "bvh", "fbx", "blend"):
         value = getattr(args, flag)

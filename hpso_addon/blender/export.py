@@ -33,6 +33,8 @@ from pathlib import Path
 import bpy
 from mathutils import Matrix
 
+from ..core.outputs import write_problem
+
 Report = Callable[[set, str], None] | None
 
 BVH_SCALES = {"m": 1.0, "cm": 100.0}
@@ -78,18 +80,9 @@ def _check_target(filepath: str | Path, suffix: str) -> Path:
     path = Path(bpy.path.abspath(str(filepath)))
     if path.suffix.lower() != suffix:
         raise ExportError(f"{path}: expected a {suffix} file name")
-    if not path.parent.is_dir():
-        raise ExportError(f"{path}: folder {path.parent} does not exist")
-    if path.is_dir():
-        raise ExportError(f"{path}: is a folder, expected a file name")
-    existed = path.exists()
-    try:  # before the exporter: its own failure is a traceback in Blender's console
-        with open(path, "ab"):
-            pass
-    except OSError as exc:
-        raise ExportError(f"{path}: cannot write: {exc.strerror or exc}") from None
-    if not existed:
-        path.unlink(missing_ok=True)
+    problem = write_problem(path)  # before the exporter: its own failure is a traceback
+    if problem is not None:
+        raise ExportError(f"{path}: {problem}")
     return path
 
 
