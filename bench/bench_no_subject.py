@@ -33,6 +33,15 @@ from engine.evaluation.takes import synth_bvh  # noqa: E402
 SHARED = ROOT.parent / "shared" / "mocap"
 
 
+def report_bvhs(limit: int, prog: str) -> list[Path]:
+    """The first ``limit`` BVH files under ``SHARED`` (the report's takes), sorted; none,
+    said on stderr, when the folder holds none (then only the sample is run)."""
+    bvhs = sorted(SHARED.rglob("*.bvh")) if SHARED.is_dir() else []
+    if not bvhs:
+        print(f"{prog}: {SHARED} holds no BVH file: only the sample is run", file=sys.stderr)
+    return bvhs[:limit]
+
+
 def run_fit(cloud: Path, out: Path, extra: list[str]) -> dict:
     """One ``engine fit`` writing to stdout: (first frame record s, wall s, records)."""
     cmd = [sys.executable, "-m", "engine", "fit", str(cloud), "--output", "-", "-q", *extra]
@@ -66,11 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="the sample and two report takes")
     ap.add_argument("--keep", metavar="DIR", help="keep the takes and fits here")
     args = ap.parse_args(argv)
-    bvhs = sorted(SHARED.rglob("*.bvh")) if SHARED.is_dir() else []
-    if not bvhs:
-        print(f"bench_no_subject: {SHARED} holds no BVH file: only the sample is run",
-              file=sys.stderr)
-    bvhs = bvhs[:2 if args.quick else args.files]
+    bvhs = report_bvhs(2 if args.quick else args.files, "bench_no_subject")
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep or tmp)
         takes = [("wave (sample)", ROOT / "sample_scenes" / "wave")]

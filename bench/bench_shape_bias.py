@@ -34,6 +34,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_no_subject import report_bvhs  # noqa: E402  (this folder: the script's own)
+
 from engine import skeleton as sk  # noqa: E402
 from engine import wire  # noqa: E402
 from engine.evaluation import body, score, synth  # noqa: E402
@@ -42,7 +44,6 @@ from engine.fitting import cost, model  # noqa: E402
 from engine.io import open_sequence, save_npz  # noqa: E402
 from tests.support.synthetic import sample_surface  # noqa: E402
 
-SHARED = ROOT.parent / "shared" / "mocap"
 DENSE = 60000  # model-surface samples per frame before the sensor's z-buffer
 HAND_SAMPLES = 3000  # per hand capsule: about the limbs' density
 
@@ -176,11 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", metavar="DIR", help="keep the takes, renders and fits here")
     args = ap.parse_args(argv)
-    bvhs = sorted(SHARED.rglob("*.bvh")) if SHARED.is_dir() else []
-    if not bvhs:
-        print(f"bench_shape_bias: {SHARED} holds no BVH file: only the sample is run",
-              file=sys.stderr)
-    bvhs = bvhs[:args.files]
+    bvhs = report_bvhs(args.files, "bench_shape_bias")
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep or tmp)
         takes = [("wave (sample)", ROOT / "sample_scenes" / "wave")]

@@ -33,3 +33,18 @@ def shared_mocap() -> Path:
             "these checks run in CI, where ../shared/mocap is present"
         )
     return path
+
+
+@pytest.fixture
+def addon():
+    """The add-on registered in a fresh factory scene (in-process ``bpy``), unregistered
+    after the test; for test files that import bpy themselves."""
+    import hpso_addon
+    from tests.blender import blender_rigs as rigs
+
+    rigs.fresh()
+    hpso_addon.register()
+    try:
+        yield hpso_addon
+    finally:
+        hpso_addon.unregister()

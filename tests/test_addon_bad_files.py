@@ -28,18 +28,6 @@ PARAMS = rigs.motion(N, seed=5)
 
 
 @pytest.fixture
-def addon():
-    import hpso_addon
-
-    rigs.fresh()
-    hpso_addon.register()
-    try:
-        yield hpso_addon
-    finally:
-        hpso_addon.unregister()
-
-
-@pytest.fixture
 def rig(addon):
     from hpso_addon.blender import armature
 

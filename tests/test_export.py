@@ -219,18 +219,6 @@ def test_export_errors(tmp_path):
 # ---------------------------------------------------------------------------- operators
 
 
-@pytest.fixture
-def addon():
-    import hpso_addon
-
-    rigs.fresh()
-    hpso_addon.register()
-    try:
-        yield hpso_addon
-    finally:
-        hpso_addon.unregister()
-
-
 def test_operators_export_retarget_smooth(addon, tmp_path):
     from engine.fitting import smooth
     from hpso_addon.blender import keying

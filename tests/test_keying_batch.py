@@ -40,18 +40,6 @@ def dump(arm) -> dict:
     return out
 
 
-@pytest.fixture
-def addon():
-    import hpso_addon
-
-    rigs.fresh()
-    hpso_addon.register()
-    try:
-        yield hpso_addon
-    finally:
-        hpso_addon.unregister()
-
-
 def test_batch_keys_equal_keyframe_insert_and_the_params(addon):
     from hpso_addon.blender import armature, keying
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import _thread
 import argparse
+import contextlib
 import math
 import os
 import re
@@ -16,7 +17,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import IO
 
 from ..errors import EngineError, InputError
@@ -231,6 +232,16 @@ class OutputFile:
             self._fh.close()
         except OSError:
             pass  # the write that failed has said so
+
+
+@contextlib.contextmanager
+def writing(name: str) -> Iterator[None]:
+    """While ``name`` (a user's output: a file, a folder, ``--option path``) is written, an
+    OSError is one InputError naming it -- not the temporary file it is written through."""
+    try:
+        yield
+    except OSError as exc:
+        raise InputError(name, f"cannot write ({exc.strerror or exc})") from None
 
 
 def open_output(path: str) -> IO[str]:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from ..evaluation.synth import LIMITS, Faults, limit_text
 from ..evaluation.takes import CLEARANCE, MAX_DISTANCE, synth_bvh
 from ..fitting.settings import FitSettings
 from . import fit as fit_cli
-from .common import Parser, UsageError, at_least, command, parse_frames
+from .common import Parser, UsageError, at_least, command, parse_frames, writing
 
 PROG = "python -m engine evaluate"
 MAX_LEVEL = 100.0    # --level: every fault at 100x its default is already no sensor
@@ -77,16 +76,6 @@ def _out_folder(path: str | None) -> None:
     parent = next((a for a in p.absolute().parents if a.exists()), None)
     if parent is not None and not parent.is_dir():
         raise InputError(path, f"cannot make the folder: {parent} is not a folder")
-
-
-@contextmanager
-def _writing(path: str):
-    """While ``path`` (a file, or a folder's files) is written: an OSError is one
-    InputError naming ``path`` -- the user's, not a temporary file's."""
-    try:
-        yield
-    except OSError as exc:
-        raise InputError(path, f"cannot write ({exc.strerror or exc})") from None
 
 
 def _check_synth(args) -> None:
@@ -172,9 +161,9 @@ def _cmd_synth(args) -> int:
     faults = _faults_from(args)
     _out_folder(args.out)
     if args.room:
-        with _writing(args.out):
+        with writing(args.out):
             return _cmd_room(args, frames)
-    with _writing(args.out):
+    with writing(args.out):
         info = synth_bvh(args.bvh, args.out, frames=frames, stride=args.stride,
                          sensors=args.sensors, faults=faults, seed=args.seed,
                          points=args.points, legs=args.legs, units=args.units,
@@ -213,7 +202,7 @@ def _cmd_score(args) -> int:
     # a room take's truth is in the camera frame: the fit is mapped back by world_from_input
     _out_folder(args.out)
     run = room.score_in_camera if _camera_truth(args.truth) else score.run
-    with _writing(args.out):
+    with writing(args.out):
         summ = run(args.fit, args.truth, args.out)
     print(score.table(summ))
     return 0
@@ -285,7 +274,7 @@ def _cmd_depth(args) -> int:
     box = _parse_box(args.box)
     _check_depth(args)
     pts, info = _convert(args, box)
-    with _writing(args.out):
+    with writing(args.out):
         io.save_npz(args.out, [pts], frames=[0], viewpoints=np.array([info["viewpoint"]]))
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     print(f"{args.out}: {len(pts)} points from {info['valid']} valid pixels of "

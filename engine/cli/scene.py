@@ -20,7 +20,6 @@ resolution, what a fit sees).
 from __future__ import annotations
 
 import json
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,7 @@ import numpy as np
 from ..errors import InputError
 from ..io import save_npz
 from ..io.depth_images import back_project, is_depth_folder
-from .common import Parser, at_least, check_scale, command, parse_volume
+from .common import Parser, at_least, check_scale, command, parse_volume, writing
 
 PROG = "python -m engine scene"
 
@@ -122,7 +121,7 @@ def write_clouds(take, args, unreadable: list[int]) -> list[int] | None:
             rooms = world_clouds(take, args.stride, unreadable, person)
         else:
             rooms = world_clouds(take, args.stride, [])
-        with _writing(kind, path):
+        with writing(f"--{kind} {path}"):
             save_npz(path, rooms if kind == "cloud" else _split(rooms, person, kind), **extras)
     return None if person is None else [int(count) for _, count in person]
 
@@ -149,17 +148,6 @@ def describe(take, facts: dict, args, unreadable: list[int], counts: list[int] |
 
 
 OUTPUTS = ("output", "cloud", "person", "removed")  # the options that name output files
-
-
-@contextmanager
-def _writing(option: str, path: str):
-    """While ``path`` is written: an OSError is one InputError naming ``option`` and
-    ``path`` (the user's, not the temporary file it is written through)."""
-    try:
-        yield
-    except OSError as exc:
-        raise InputError(f"--{option} {path}", f"cannot write ({exc.strerror or exc})") \
-            from None
 
 
 def check_outputs(args) -> None:
@@ -195,7 +183,7 @@ def _scene(args) -> int:
     unreadable: list[int] = []
     counts = write_clouds(take, args, unreadable)
     out = describe(take, facts, args, unreadable, counts)
-    with _writing("output", args.output):
+    with writing(f"--output {args.output}"):
         Path(args.output).write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
     floor = "floor found" if out["scene"].get("floor_found") else "no floor found"
     print(f"scene: {out['frames']} frames, {floor}, sensor at "

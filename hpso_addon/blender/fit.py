@@ -27,7 +27,6 @@ import bpy
 
 from ..core import client, fit_file, requirements
 from ..core.commands import FitOptions, engine_command
-from ..core.engine_link import wire
 from . import keying
 from .armature import subject_of
 
@@ -43,22 +42,14 @@ def engine_python(context: bpy.types.Context | None = None) -> str:
     )
 
 
-def engine_mpiexec(context: bpy.types.Context | None = None) -> str:
+def engine_mpiexec(context: bpy.types.Context | None = None,
+                   python: str | None = None) -> str:
+    """The MPI launcher: the preference, else the one beside the engine Python (``python``,
+    else the preference's), else the extension's own (mpich wheel), else on PATH."""
     prefs = addon_prefs(context)
     if prefs and prefs.mpiexec_path.strip():
         return prefs.mpiexec_path.strip()
-    # beside the engine Python, else the extension's own (mpich wheel), else on PATH
-    return client.default_mpiexec(engine_python(context)) or "mpiexec"
-
-
-def _mpiexec_for(context, python: str | None) -> str:
-    """The launcher for an engine Python given to ``run_fit``: the preference, else the one
-    beside that Python (docs/blender.md's order), else the add-on's usual choice."""
-    prefs = addon_prefs(context)
-    if prefs and prefs.mpiexec_path.strip():
-        return prefs.mpiexec_path.strip()
-    beside = Path(python).with_name("mpiexec") if python else None
-    return str(beside) if beside is not None and beside.is_file() else engine_mpiexec(context)
+    return client.default_mpiexec(python or engine_python(context)) or "mpiexec"
 
 
 def addon_prefs(context):
@@ -178,7 +169,7 @@ class FitSession:
             problem = fit_file.frame_problem(rec)
             if problem is not None:
                 self._key(frames[:i])
-                self._fail(f"frame {rec['frame']}: {problem}")
+                self.fail(f"frame {rec['frame']}: {problem}")
                 return
         t = time.monotonic()
         try:
@@ -187,7 +178,7 @@ class FitSession:
                 raise KeyError(missing[0])
             keying.key_records(self.arm_obj, frames)
         except Exception as exc:  # noqa: BLE001 - the rig changed under the fit: say so, stop
-            self._fail(f"cannot key frames {frames[0]['frame']}-{frames[-1]['frame']}: "
+            self.fail(f"cannot key frames {frames[0]['frame']}-{frames[-1]['frame']}: "
                        f"{_keying_problem(self.arm_obj, exc)}")
             return
         self.last_key_at = time.monotonic()
@@ -222,7 +213,7 @@ class FitSession:
         elif kind == "error":
             self.errors.append(rec.get("message", "engine error"))
 
-    def _fail(self, message: str) -> None:
+    def fail(self, message: str) -> None:
         """Stop keying for good (as ``stop``), with ``message`` as the session's failure."""
         self.fault = message
         self.stop()
@@ -369,7 +360,7 @@ def run_fit(
     session = FitSession(
         arm_obj, input_path, output_path=output_path, options=options,
         python=python or engine_python(context), ranks=ranks,
-        mpiexec=mpiexec or _mpiexec_for(context, python), on_record=on_record,
+        mpiexec=mpiexec or engine_mpiexec(context, python), on_record=on_record,
     ).start()
     try:
         while session.step():
@@ -391,15 +382,6 @@ def run_fit(
         report({"INFO"}, f"Keyed {session.done} frames"
                          + (f", {len(session.skipped)} skipped" if session.skipped else ""))
     return session.frames
-
-
-def key_jsonl(arm_obj: bpy.types.Object, jsonl_path: str | os.PathLike) -> list[dict]:
-    """Key every frame of a JSONL file an engine wrote earlier (checked whole first:
-    ``fit_file.read`` raises ``FitFileError`` and nothing is keyed); returns the frame
-    records keyed, the latest of each frame number."""
-    _, frames = wire.latest(fit_file.read(jsonl_path))
-    keying.key_records(arm_obj, frames)
-    return frames
 
 
 def write_init_pose(path: str | os.PathLike, params: list[float], frame: int) -> Path:

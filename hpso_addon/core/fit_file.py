@@ -4,8 +4,9 @@
 UTF-8, a malformed line (``engine.wire``'s rules: a torn last line is what a killed writer
 leaves and is dropped), no header, or a frame record that cannot be keyed raises
 ``FitFileError`` with one line naming the file, the line and the problem.
-``frame_problem`` is the check of one frame record that a running fit applies too: 24
-params within the joint limits, a frame number Blender can key, a finite cost.
+``frame_problem`` is the check of one frame record (valid on the wire, so 24 finite
+params) that a running fit applies too: params within the joint limits, a frame number
+Blender can key, a cost a float32 holds.
 """
 
 from __future__ import annotations
@@ -32,10 +33,7 @@ class FitFileError(ValueError):
 
 def frame_problem(rec: dict) -> str | None:
     """Why frame record ``rec`` (valid on the wire) cannot be keyed, or None."""
-    params = rec["params"]
-    if len(params) != len(_LO):
-        return f"a pose has {len(_LO)} parameters, this one {len(params)}"
-    for name, value, lo, hi in zip(skeleton.DOF_NAMES, params, _LO, _HI):
+    for name, value, lo, hi in zip(skeleton.DOF_NAMES, rec["params"], _LO, _HI):
         if not lo - LIMIT_SLACK <= value <= hi + LIMIT_SLACK:
             return f"{name} = {value:g} is outside its limits [{lo:g}, {hi:g}]"
     if abs(rec["frame"]) > MAX_FRAME:

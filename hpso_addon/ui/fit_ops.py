@@ -157,7 +157,7 @@ def _step(session, seconds: float | None = None) -> bool:
     try:
         return session.step(seconds=seconds)
     except Exception as exc:  # noqa: BLE001 - one report instead of a wedged add-on
-        session._fail(f"{type(exc).__name__}: {exc}")
+        session.fail(f"{type(exc).__name__}: {exc}")
         return session.step()
 
 
