@@ -30,8 +30,9 @@ One JSON object per line, each with a ``"type"``:
     ``lengths`` / ``radii`` (limb -> metres), ``source`` (str), ``kept`` ("header": the
     header's lengths stay; else the kept candidate's name), ``costs`` (candidate -> mean
     cost on held-out frames; only candidates that fitted one), ``refit`` (bool).  With
-    ``refit`` true the frames are fitted again from the first with these lengths: a later frame or skip record for a frame number supersedes
-    an earlier one (``load`` applies this, and gives the header these lengths).
+    ``refit`` true the frames are fitted again from the first with these lengths: a later
+    frame or skip record for a frame number supersedes an earlier one (``load`` applies
+    this, and gives the header these lengths).
 ``end`` (last line of a run that finished)
     ``frames`` (int fitted), ``skipped`` (int), ``seconds`` (float, wall time).
 """
