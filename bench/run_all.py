@@ -21,6 +21,7 @@ HERE = Path(__file__).resolve().parent
 BENCHES = [
     ("kernels", "bench_kernels.py", [], ["--repeat", "50"]),
     ("fit", "bench_fit.py", [], ["--quick"]),
+    ("bootstrap", "bench_bootstrap.py", [], ["--stride", "6", "--seeds", "0"]),
     ("mpi", "bench_mpi.py", [], ["--frames", "20"]),
     ("load", "bench_load.py", ["--fit"], ["--frames", "2000"]),
     ("big_frames", "bench_big_frames.py", [], ["--frames", "60"]),

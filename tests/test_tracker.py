@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from pathlib import Path
 
 # numba's OpenMP threads spin while waiting by default; on a loaded 2-core machine that
 # made this file 10x slower (83 s vs 9 s).  Effective only if OpenMP has not started yet
@@ -219,8 +220,8 @@ def test_threads_for_runs_small_batches_on_one_thread():
 
 
 def test_the_tracked_swarm_scores_thinned_points_and_the_frame_all():
-    """Every tracked-frame swarm evaluation sees at most swarm_points points; the frame's
-    reported cost is that of all its points."""
+    """Every tracked-frame swarm evaluation (and a bootstrap's arm grid) sees at most
+    swarm_points points; the frame's reported cost is that of all its points."""
     seen = []
 
     class Counting(CheckingCost):
@@ -231,7 +232,8 @@ def test_the_tracked_swarm_scores_thinned_points_and_the_frame_all():
     tr = Tracker(S, FitSettings(particles=20, starts=1, seed=3, swarm_points=200),
                  cost=Counting(), viewpoints=VIEW[None])
     tr.fit(_cloud(0, n=800), 0)
-    assert set(seen) == {800}  # the bootstrap: all points
+    # The bootstrap's swarm: all points; its arm grid (one call per arm) the thinned ones.
+    assert seen.count(200) == 2 and set(seen) == {200, 800}
     seen.clear()
     fit = tr.fit(_cloud(1, n=800), 1)
     assert fit.mode == "track" and _err_mm(fit, POSES[1]) < 25.0
@@ -273,3 +275,22 @@ def test_swap_particles_move_a_share_between_collar_and_shoulder():
     assert not np.allclose(y[2], x[2])
     with pytest.raises(ValueError, match="collar_swap"):
         FitSettings(collar_swap=-1.0)
+
+
+@pytest.mark.parametrize("frame", [25, 45])
+def test_a_start_on_a_raised_arm_finds_it(frame):
+    """The sample's right arm is raised over the head at these frames; a fit started there
+    (``--frames 25:``) used to leave it hanging (wrist ~0.9 m off, seed 0) because a small
+    swarm spread over the arm's range never came near it.  The arm grid does."""
+    from engine import io as eio
+    from engine.evaluation.score import load_truth
+
+    wave = Path(__file__).resolve().parents[1] / "sample_scenes" / "wave"
+    seq = eio.open_sequence(wave / "cloud.npz")
+    truth = load_truth(wave / "truth.npz")
+    fr = seq.read(frame)
+    tr = Tracker(model.Subject.load(wave / "subject.json"), FitSettings(seed=0),
+                 viewpoints=seq.viewpoints)
+    fit = tr.fit(fr.points, fr.index)
+    err = np.linalg.norm(fit.joints - truth.joints[list(truth.frames).index(fr.number)], axis=1)
+    assert err.max() < 0.08, dict(zip(sk.JOINTS, np.round(err * 1000)))

@@ -180,9 +180,16 @@ class MPIComm(SerialComm):
     def barrier(self) -> None:
         self.comm.Barrier()
 
+    # How long an aborting rank waits after flushing its last words.  MPICH's launcher
+    # reads a rank's stderr and its abort call on separate channels; on a busy machine it
+    # acted on the abort first and the rank's one-line error never reached mpiexec's
+    # stderr (the user saw only "exit status 1").
+    ABORT_GRACE_SECONDS = 0.5
+
     def abort(self, code: int = 1) -> None:
         sys.stderr.flush()
         sys.stdout.flush()
+        time.sleep(self.ABORT_GRACE_SECONDS)
         self.comm.Abort(code)
 
 

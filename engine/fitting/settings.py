@@ -66,6 +66,10 @@ class FitSettings:
     # x turns (engine.fitting.tracker.SWAPS); 0: none.
     collar_swap: float = 15.0
     arm_refine: bool = True
+    # Values per dof of the coarse grid over an arm's shoulder and elbow that an arm's
+    # re-exploration starts from when the grid beats the pose (engine.fitting.tracker
+    # ``_arm_grid``); 0 or 1: no grid.
+    arm_grid: int = 5
     phase_weights: bool = True  # bootstrap phases weigh only fitted limbs' model->data term
     min_points: int = 30
     max_points: int = 1500
@@ -98,6 +102,8 @@ class FitSettings:
             raise ValueError(f"collar_swap must be >= 0 degrees; got {self.collar_swap!r}")
         if self.swarm_points < 0:
             raise ValueError("swarm_points must be >= 0 (0: all points)")
+        if not 0 <= self.arm_grid <= 12:
+            raise ValueError(f"arm_grid must be 0..12 values per dof; got {self.arm_grid}")
         if self.refine < 0 or self.refine_bootstrap < 0:
             raise ValueError("refine iterations must be >= 0")
         if self.refine_method not in ("lm", "scipy"):

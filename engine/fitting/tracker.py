@@ -8,7 +8,8 @@ Per frame:
    narrowed to the cloud's bounding box (plus a margin), the yaw is given a
    sensor-facing prior (the subject faces the sensor: yaw limited to the prior +- a
    window, which is what tells front from back on a one-sided cloud), and ``starts``
-   independent hierarchical runs are made, keeping the best.
+   independent hierarchical runs are made, keeping the best; then each arm is re-explored
+   alone, from the best of a coarse grid over its shoulder and elbow where that is better.
 3. Otherwise a warm start: particle 0 is the last best, particle 1 its constant-velocity
    prediction, particles 2-5 (in a phase that moves those dofs) the last best with
    ``collar_swap`` degrees moved between an arm's collar and shoulder x turns (which swing
@@ -534,6 +535,29 @@ class Tracker:
                 limb = self._limb_cost(x)
         return x, f, limb, log
 
+    def _arm_grid(self, x: np.ndarray, g: np.ndarray, bounds: Bounds) -> np.ndarray:
+        """``x`` with an arm's shoulder and elbow set to the best pose of a coarse grid over
+        their limits where that beats ``x`` itself; else ``x`` (also for a group that is no
+        arm).
+
+        A small swarm spread over an arm's range rarely lands near an arm raised far from
+        where the pose holds it (beyond the cost's truncation every pose of the arm costs
+        the same), so the re-exploration starts from the grid's best instead.  The grid is
+        scored on the tracked swarm's thinned points, ``x`` among it; every rank scores the
+        whole grid, so every rank takes the same centre.
+        """
+        if self.s.arm_grid <= 1 or not any(np.array_equal(g, a) for a in _ARM.values()):
+            return x
+        dofs = g[-4:]  # the shoulder's three dofs and the elbow (the collar kept)
+        lo, hi = bounds.lo[dofs], bounds.hi[dofs]
+        inset = 0.1 * (hi - lo)
+        axes = [np.linspace(a, b, self.s.arm_grid) for a, b in zip(lo + inset, hi - inset)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dofs.size)
+        poses = np.tile(x, (grid.shape[0] + 1, 1))
+        poses[1:, dofs] = grid
+        costs = self._eval(poses, thin=self._fd_thin is not self._fd)
+        return poses[int(np.argmin(costs))]
+
     def _reexplore(self, x: np.ndarray, f: float, bounds: Bounds, groups: list[np.ndarray],
                    attempt0: int) -> tuple[np.ndarray, float, list]:
         """One phase per dof group, those dofs spread over their whole range; keep gains.
@@ -547,7 +571,8 @@ class Tracker:
             active[g] = True
             phase = Phase(-1, "re-explore", active, active.copy())
             self.streams.start(self._index, attempt0 + k)
-            x2, f2, log2 = self._run(bounds, [phase], x, bootstrap=True,
+            centre = self._arm_grid(x, g, bounds)
+            x2, f2, log2 = self._run(bounds, [phase], centre, bootstrap=True,
                                      rule=self.s.bootstrap_stop)
             log += [dict(p, recover=GROUP_NAME[sk.DOF_NAMES[g[0]]]) for p in log2]
             if f2 < f:
