@@ -56,6 +56,9 @@ def test_an_output_that_is_an_input_is_refused_untouched(tmp_path, capsys):
     ("--seed", str(2**64), "--seed must be 0..2**64-1"),
     ("--seed", "-1", "--seed must be 0..2**64-1"),
     ("--viewpoint", "1e30,0,0", "m from the origin — wrong unit?"),
+    ("--particles", str(10**21), "--particles must be at most 100000"),  # was ValueError
+    ("--local-search", "100000", "--local-search must be at most 1000"),  # never ended
+    ("--refine", "5000", "--refine must be at most 1000"),
 ])
 def test_bad_option_values_are_usage_errors(tmp_path, capsys, option, value, says):
     code, err = _fit([WAVE / "cloud.npz", "--output", tmp_path / "o.jsonl", *FIT,
@@ -168,3 +171,25 @@ def test_depth_frames_without_intrinsics_say_so(tmp_path, capsys):
     Image.fromarray(np.full((48, 64), 2000, np.uint16)).save(tmp_path / "0001.png")
     code, err = _fit([tmp_path, "--output", tmp_path / "o.jsonl", *FIT], capsys)
     assert code == 1 and "no intrinsics.json beside them" in err, err
+
+
+@pytest.mark.parametrize("options, says", [
+    (["--count", "8", "--candidates", "5"], "--candidates (5) must be at least --count (8)"),
+    (["--count", "40"], "--count must be 1..30; got 40"),
+    (["--particles", "1000000"], "--particles must be 2..100000"),
+])
+def test_calibrate_refuses_counts_it_would_bend_or_never_finish(tmp_path, capsys, options,
+                                                                says):
+    """--count above --candidates was used silently (the candidates raised to it)."""
+    from engine.cli import calibrate
+
+    code = calibrate.main([str(WAVE / "cloud.npz"), "-o", str(tmp_path / "s.json"), *options])
+    err = capsys.readouterr().err
+    assert code == 2 and says in err and not (tmp_path / "s.json").exists(), err
+
+
+def test_calibrate_raises_the_default_candidates_to_a_larger_count():
+    from engine.cli import calibrate
+
+    args = calibrate.build_parser().parse_args(["x.npz", "-o", "s.json", "--count", "20"])
+    assert calibrate.settings_from(args).candidates == 20

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from ..calibration.calibrate import CalibrationResult, CalibrationSettings, calibrate
 from ..errors import InputError
+from ..fitting.settings import MAX_PARTICLES
 from .common import (
     Parser,
     UsageError,
@@ -30,6 +31,11 @@ from .common import (
 )
 
 PROG = "python -m engine calibrate"
+# Upper bounds: several times the defaults (6 of 18 frames, 2 rounds); the joint fit's
+# time and memory grow with the square of --count.
+MAX_COUNT = 30
+MAX_CANDIDATES = 300
+MAX_ROUNDS = 20
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,8 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--count", type=int, default=d.count,
                    help=f"frames in the joint fit (default {d.count})")
-    p.add_argument("--candidates", type=int, default=d.candidates,
-                   help=f"frames tracked to choose them from (default {d.candidates})")
+    p.add_argument("--candidates", type=int,
+                   help=f"frames tracked to choose them from (default {d.candidates}, or "
+                   "--count if more)")
     p.add_argument("--particles", type=int, default=d.particles,
                    help=f"swarm size of the pose fits (default {d.particles})")
     p.add_argument("--rounds", type=int, default=d.rounds,
@@ -65,13 +72,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def settings_from(args: argparse.Namespace) -> CalibrationSettings:
-    for name, lo in (("count", 1), ("candidates", 1), ("particles", 2), ("rounds", 0)):
+    given = args.candidates is not None
+    if not given:  # the default, or as many as --count asks for
+        args.candidates = max(CalibrationSettings.candidates, args.count)
+    for name, lo, hi in (("count", 1, MAX_COUNT), ("candidates", 1, MAX_CANDIDATES),
+                         ("particles", 2, MAX_PARTICLES), ("rounds", 0, MAX_ROUNDS)):
         v = getattr(args, name)
-        if v < lo:
-            raise UsageError(f"{PROG}: --{name} must be >= {lo}; got {v}")
+        if not lo <= v <= hi:
+            raise UsageError(f"{PROG}: --{name} must be {lo}..{hi}; got {v}")
+    if given and args.candidates < args.count:
+        raise UsageError(f"{PROG}: --candidates ({args.candidates}) must be at least --count "
+                         f"({args.count}): the joint fit's frames are chosen from them")
     if not 0 <= args.seed < 2**64:
         raise UsageError(f"{PROG}: --seed must be 0..2**64-1; got {args.seed}")
-    return CalibrationSettings(count=args.count, candidates=max(args.candidates, args.count),
+    return CalibrationSettings(count=args.count, candidates=args.candidates,
                                particles=args.particles, rounds=args.rounds, seed=args.seed)
 
 

@@ -146,6 +146,19 @@ def _at_least(name: str, value, lo: float) -> None:
         raise OptionError(f"{name} must be >= {lo:g}; got {value}")
 
 
+# Upper bounds of the fit's counts: far beyond any useful setting (the defaults are 20
+# particles, a few refinement iterations), short of a swarm that cannot be allocated or a
+# frame that never ends.
+MAX_PARTICLES = 100_000
+MAX_ITERATIONS = 100_000  # --max-iter (a phase's cap)
+MAX_STEPS = 1_000  # --refine, --local-search
+
+
+def _at_most(name: str, value, hi: int) -> None:
+    if value is not None and value > hi:
+        raise OptionError(f"{name} must be at most {hi}; got {value}")
+
+
 def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
                  cost: str = "cylinder",
                  flat: bool = False, track_hierarchical: bool = False,
@@ -170,6 +183,10 @@ def from_options(*, particles: int = FitSettings.particles, seed: int = 0,
     _at_least("--local-search", local_search, 0)
     _at_least("--max-iter", max_iter, 2)
     _at_least("--refine", refine, 0)
+    _at_most("--particles", particles, MAX_PARTICLES)
+    _at_most("--max-iter", max_iter, MAX_ITERATIONS)
+    _at_most("--refine", refine, MAX_STEPS)
+    _at_most("--local-search", local_search, MAX_STEPS)
     if track_gate is not None and not (track_gate == 0 or (math.isfinite(track_gate)
                                                            and track_gate >= 1)):
         raise OptionError(f"--track-gate must be 0 (off) or a finite number >= 1; "
