@@ -250,3 +250,27 @@ def test_a_take_imports_whatever_frame_the_playhead_is_on(addon, tmp_path):
     with pytest.raises(Exception, match="non-finite"):
         cloud.load(bpy.context, str(single))
     assert set(bpy.data.objects) == before
+
+
+def test_a_scene_range_that_misses_the_take_is_refused_and_an_overhang_noted(rig, tmp_path):
+    """Scene Range Only used to key fewer frames than the range without a word (or none)."""
+    from hpso_addon.blender import cloud, fit_settings
+
+    rng = np.random.default_rng(1)
+    frames = [rng.normal(0, 0.3, (50, 3)).astype(np.float32) for _ in range(3)]
+    path = tmp_path / "take.npz"
+    np.savez(path, points=np.concatenate(frames),
+             offsets=np.cumsum([0] + [len(f) for f in frames]), frames=np.arange(10, 13))
+    scene = bpy.context.scene
+    scene.hpso.cloud = cloud.load(bpy.context, str(path))
+    scene.hpso.use_scene_range = True
+    scene.frame_start, scene.frame_end = 11, 12
+    assert fit_settings.scene_range_note(bpy.context) is None
+    scene.frame_start, scene.frame_end = 1, 250
+    level, note = fit_settings.scene_range_note(bpy.context)
+    assert level == "WARNING" and "frames 10-12" in note and "fitting frames 10-12" in note
+    scene.frame_start, scene.frame_end = 20, 30
+    with pytest.raises(RuntimeError, match="scene range 20-30 holds none of the take"):
+        bpy.ops.hpso.fit_sequence()
+    scene.hpso.use_scene_range = False
+    assert fit_settings.scene_range_note(bpy.context) is None

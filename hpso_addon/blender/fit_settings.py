@@ -38,6 +38,26 @@ def options(context, frames=None, init=None) -> tuple[FitOptions, int]:
     return opts, ranks
 
 
+def scene_range_note(context) -> tuple[str, str] | None:
+    """("ERROR" | "WARNING", message) when Scene Range Only fits a range that misses the
+    imported take, wholly or in part (the engine fits the frames the two share); else None."""
+    s = context.scene.hpso
+    if not s.use_scene_range or s.cloud is None:
+        return None
+    first, last = s.cloud.get("hpso_cloud_first"), s.cloud.get("hpso_cloud_last")
+    if first is None or last is None:
+        return None
+    a, b = context.scene.frame_start, context.scene.frame_end
+    take = f"the take's frames {first}-{last}"
+    if b < first or a > last:
+        return "ERROR", (f"The scene range {a}-{b} holds none of {take}; set the range or "
+                         "turn off Scene Range Only")
+    if a < first or b > last:
+        return "WARNING", (f"The scene range {a}-{b} reaches beyond {take}: fitting frames "
+                           f"{max(a, first)}-{min(b, last)}")
+    return None
+
+
 def background_folder(context) -> str | None:
     """The empty-room recording (``--background``) as an absolute path, or None."""
     path = context.scene.hpso.background.strip()

@@ -67,6 +67,18 @@ def _check_ready(op, context) -> bool:
 
 class _FitBase:
     bl_options = {"REGISTER"}
+    uses_scene_range = False  # its frames follow Scene Range Only
+
+    def _range_ok(self, context) -> bool:
+        """Refuse a scene range that misses the take; warn about one that overhangs it."""
+        if not self.uses_scene_range:
+            return True
+        from ..blender import fit_settings
+
+        note = fit_settings.scene_range_note(context)
+        if note is not None:
+            self.report({note[0]}, note[1])
+        return note is None or note[0] != "ERROR"
 
     def _fit_args(self, context):
         from ..blender import fit_settings
@@ -92,7 +104,7 @@ class _FitBase:
 
     # -- synchronous (scripts, --background) --------------------------------------------
     def execute(self, context):
-        if not _check_ready(self, context):
+        if not _check_ready(self, context) or not self._range_ok(context):
             return {"CANCELLED"}
         problem = self._problem(context)
         if problem is not None:
@@ -109,7 +121,7 @@ class _FitBase:
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        if not _check_ready(self, context):
+        if not _check_ready(self, context) or not self._range_ok(context):
             return {"CANCELLED"}
         problem = self._problem(context)
         if problem is not None:
@@ -297,6 +309,7 @@ class HPSO_OT_fit_sequence(_FitBase, bpy.types.Operator):
 
     bl_idname = "hpso.fit_sequence"
     bl_label = "Fit Sequence"
+    uses_scene_range = True
 
 
 class HPSO_OT_fit_current_frame(_FitBase, bpy.types.Operator):
