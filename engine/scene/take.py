@@ -104,7 +104,7 @@ def open_take(path: str, *, sensor_frame: bool = False, background: str | None =
     """
     from .. import io
     from ..io import depth_images
-    from .world import find_scene
+    from .world import check_volume, find_scene
 
     depth = depth_images.is_depth_folder(path)
     if not (depth or sensor_frame):
@@ -120,11 +120,10 @@ def open_take(path: str, *, sensor_frame: bool = False, background: str | None =
                                          "(frames with intrinsics.json)")
         room = depth_images.open_depth_folder(background)
     try:
-        scene = find_scene(seq, room=room, volume=volume, seed=seed)
-    except ValueError as exc:  # a malformed volume (anything else is not the user's)
-        if volume is None:
-            raise
+        volume = check_volume(volume)
+    except ValueError as exc:
         raise InputError("--volume", str(exc)) from None
+    scene = find_scene(seq, room=room, volume=volume, seed=seed)
     facts = scene.header()
     return PersonTake(seq, scene), {"world_from_input": facts.pop("world_from_input"),
                                     "scene": facts}
