@@ -4,8 +4,9 @@ Usage: ``python gui/check.py build/gui`` — prints one line per check and a clo
 ``N passed, N failed`` line; exits 1 if any check failed.  Inputs in that folder: ``result.json``
 (the driver's observations), ``fit1_engine.jsonl`` / ``fit2_engine.jsonl`` (the very files the
 engine wrote during the two fits, hard-linked by the driver), the screenshots with their OCR text
-(``*.ocr.txt``) and pixel standard deviation (``*.stddev``), ``blender_rc`` and
-``leftover_after_quit.txt``.
+(``*.ocr.txt``) and pixel standard deviation (``*.stddev``), ``blender_rc``,
+``leftover_after_quit.txt`` and the headless command's ``cli_rc`` / ``cli.log`` / ``cli.jsonl`` /
+``cli.bvh``.
 """
 
 from __future__ import annotations
@@ -107,10 +108,34 @@ def main(out: Path) -> int:
     errors = [ln for ln in text.splitlines() if re.match(r"\w*(Error|Exception)\b.*:", ln)]
     ok("Traceback" not in text, "no Python traceback in Blender's log (panel draws, timers)",
        "; ".join(dict.fromkeys(errors))[:300] or f"{len(text.splitlines())} lines read")
+    check_cli(ok, out, steps.get("import", {}).get("frame_range"))
     left = (out / "leftover_after_quit.txt")
     text = left.read_text().strip() if left.exists() else "<not checked>"
     ok(text == "", "no engine process left after Blender quit", text or "none")
     return finish(ok)
+
+
+def check_cli(ok: Checks, out: Path, frame_range) -> None:
+    """``blender --command hpso_fit`` of the installed extension fitted and exported the
+    sample (the headless pipeline with no checkout)."""
+    rc_path = out / "cli_rc"
+    rc = rc_path.read_text().strip() if rc_path.exists() else "?"
+    log = out / "cli.log"
+    text = log.read_text(errors="replace") if log.exists() else ""
+    last = [ln for ln in text.splitlines() if ln.strip()][-1:] or ["<no output>"]
+    if not ok(rc == "0", "blender --command hpso_fit exited 0", f"exit {rc}: {last[0][:200]}"):
+        return
+    jsonl = out / "cli.jsonl"
+    frames = [r for r in read_jsonl(jsonl) if r.get("type") == "frame"] if jsonl.exists() else []
+    want = None
+    if frame_range and len(frame_range) == 2:
+        want = int(frame_range[1]) - int(frame_range[0]) + 1
+    ok(bool(frames) and (want is None or len(frames) == want),
+       "hpso_fit fitted every frame of the sample", f"{len(frames)} frame records, want {want}")
+    bvh = out / "cli.bvh"
+    head = bvh.read_text(errors="replace")[:9] if bvh.exists() else ""
+    ok(head == "HIERARCHY" and "Traceback" not in text, "hpso_fit exported a BVH, no traceback",
+       f"{bvh.stat().st_size if bvh.exists() else 0} bytes")
 
 
 def check_fit1(ok: Checks, out: Path, res: dict, fit1: dict) -> None:

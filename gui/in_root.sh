@@ -59,6 +59,16 @@ set -e
 BLENDER_PID=
 log "Blender exited with $RC"
 echo "$RC" >"$OUT/blender_rc"
+# The headless pipeline as a user with only the installed extension runs it (no checkout).
+log "blender --command hpso_fit on the sample"
+CLI_ARGS=("$SAMPLE" --jsonl "$OUT/cli.jsonl" --bvh "$OUT/cli.bvh")
+[ -n "$SUBJECT" ] && CLI_ARGS+=(--subject "$SUBJECT")
+[ -n "$ENGINE_PY" ] && CLI_ARGS+=(--engine-python "$ENGINE_PY")
+set +e
+timeout 600 blender --command hpso_fit "${CLI_ARGS[@]}" >"$OUT/cli.log" 2>&1
+echo "$?" >"$OUT/cli_rc"
+set -e
+log "hpso_fit exited with $(cat "$OUT/cli_rc")"
 log "checking for engine processes left behind, reading the screenshots (OCR)"
 # Engine processes still alive after Blender quit (there must be none).
 sleep 1

@@ -10,7 +10,8 @@ Layers: ``core/`` needs no bpy (engine commands, process client, cloud reading, 
 tested in plain Python); ``blender/`` holds the bpy workers, callable from scripts
 (``blender --background --python ...``) without any UI: ``cloud.load``,
 ``armature.build_armature``, ``fit.run_fit``, ``keying.key_record``, ``export``,
-``retarget``; ``ui/`` holds the thin operators (``*_ops.py``), the panel, the scene
+``retarget``; ``headless.py`` the batch pipeline on them (``blender --command hpso_fit``);
+``ui/`` holds the thin operators (``*_ops.py``), the panel, the scene
 settings and the preferences, which hand their settings to those workers.
 
 This file imports nothing from Blender at module level, so ``core/`` imports in plain
@@ -20,6 +21,7 @@ Python; the Blender classes are imported and registered in ``register()``.
 from __future__ import annotations
 
 classes: tuple = ()  # the registered classes, in registration order (set by register)
+_cli = None  # the handle of ``blender --command hpso_fit`` (headless.command)
 
 
 def _classes() -> tuple:
@@ -72,6 +74,10 @@ def register() -> None:
     bpy.types.TOPBAR_MT_file_import.append(cloud_ops.menu_import_depth)
     bpy.types.VIEW3D_MT_armature_add.append(armature_ops.menu_add)
     cloud.register_handlers()
+    global _cli
+    from . import headless
+
+    _cli = bpy.utils.register_cli_command(headless.COMMAND, headless.command)
 
 
 def unregister() -> None:
@@ -85,6 +91,10 @@ def unregister() -> None:
         session.cancel()  # never leave an engine running behind a disabled add-on
     calibrate.stop_active()
     cloud.unregister_handlers()
+    global _cli
+    if _cli is not None:
+        bpy.utils.unregister_cli_command(_cli)
+        _cli = None
     bpy.types.VIEW3D_MT_armature_add.remove(armature_ops.menu_add)
     bpy.types.TOPBAR_MT_file_import.remove(cloud_ops.menu_import_depth)
     bpy.types.TOPBAR_MT_file_import.remove(cloud_ops.menu_import)

@@ -204,3 +204,22 @@ def test_depth_folder_with_a_capture_volume(tmp_path):
     assert len(frames) == 4 and all(f["kept"] > 0 for f in frames)
     bad = _run(take / "depth", "--volume=0,0,0,1,1")
     assert bad.returncode == 2 and "--volume" in _one_line(bad.stderr)
+
+
+def test_the_add_on_registers_the_pipeline_as_a_blender_command(addon, tmp_path, capsys):
+    """``blender --command hpso_fit ...`` (an installed extension, no checkout): the command
+    the add-on registers runs the same pipeline; a bad argument is exit 2, said once."""
+    from hpso_addon import headless
+
+    assert addon._cli is not None and headless.COMMAND == "hpso_fit"
+    out = tmp_path / "take.jsonl"
+    code = headless.command([str(TINY / "cloud.npz"), "--subject", str(TINY / "subject.json"),
+                             "--jsonl", str(out), "--bvh", str(tmp_path / "take.bvh")])
+    said = capsys.readouterr()
+    assert code == 0, said.err
+    with open(out, encoding="utf-8") as fh:
+        frames = [r for r in wire.read(fh) if r["type"] == "frame"]
+    assert len(frames) > 0 and (tmp_path / "take.bvh").read_text().startswith("HIERARCHY")
+    assert "hpso_fit: fitted" in said.out
+    assert headless.command(["--particles", "0", str(TINY / "cloud.npz")]) == 2
+    assert capsys.readouterr().err.startswith("hpso_fit: ")
