@@ -111,3 +111,32 @@ def test_chunks_in_a_pool_and_over_ranks_give_the_same_records(seq, tmp_path):
     for x, y in zip(fa, fb):
         if x["type"] == "frame":
             assert x["params"] == y["params"]
+
+
+def test_an_aborting_rank_flushes_then_waits_before_mpi_abort(monkeypatch):
+    """MPICH's launcher can act on MPI_Abort before it has forwarded the rank's last stderr
+    line (the user then sees only 'exit status 1'): the rank flushes, waits, then aborts."""
+    from engine.fitting import comm as comm_mod
+
+    events = []
+
+    class FakeWorld:
+        def Abort(self, code):  # noqa: N802 - mpi4py's name
+            events.append(("abort", code))
+
+    class Stream:
+        def __init__(self, name):
+            self.name = name
+
+        def flush(self):
+            events.append(("flush", self.name))
+
+    monkeypatch.setattr(comm_mod.sys, "stderr", Stream("stderr"))
+    monkeypatch.setattr(comm_mod.sys, "stdout", Stream("stdout"))
+    monkeypatch.setattr(comm_mod.time, "sleep", lambda s: events.append(("sleep", s)))
+    c = object.__new__(comm_mod.MPIComm)  # no MPI here: only the abort path
+    c.comm = FakeWorld()
+    c.abort(3)
+    assert events[:2] == [("flush", "stderr"), ("flush", "stdout")]
+    assert events[2] == ("sleep", comm_mod.MPIComm.ABORT_GRACE_SECONDS) and events[3] == ("abort", 3)
+    assert comm_mod.MPIComm.ABORT_GRACE_SECONDS >= 0.2
