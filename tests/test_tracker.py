@@ -294,3 +294,35 @@ def test_a_start_on_a_raised_arm_finds_it(frame):
     fit = tr.fit(fr.points, fr.index)
     err = np.linalg.norm(fit.joints - truth.joints[list(truth.frames).index(fr.number)], axis=1)
     assert err.max() < 0.08, dict(zip(sk.JOINTS, np.round(err * 1000)))
+
+
+def test_an_arm_gone_astray_is_checked_against_the_grid_when_the_trunk_cost_rises():
+    """The points of an arm folded the wrong way go to the trunk, by less than the lost-limb
+    test sees; a trunk cost above ``arm_check`` x its median has each arm tried against the
+    arm grid, and an arm the grid beats re-explored."""
+    tr = Tracker(S, FitSettings(seed=5), viewpoints=VIEW[None])
+    for k in range(5):
+        tr.fit(_cloud(k), k)
+    bounds = tr._bounds()  # the tracker still holds frame 4's points
+    bad = tr.last.copy()
+    bad[sk.dof_index("r_shoulder_rz")] = 75.0  # hanging at the side, folded up
+    bad[sk.dof_index("r_shoulder_rx")] = 0.0
+    bad[sk.dof_index("r_elbow_rx")] = 140.0
+    f_bad = float(tr._eval(bad[None])[0])
+    limb = tr._limb_cost(bad)
+    trunk = sk.LIMBS.index("clavicle")
+    quiet = limb.copy()
+    quiet[trunk] = tracker._median(tr.limb_hist)[trunk]
+    assert tr._arm_check(bad, f_bad, quiet, bounds)[3] == []  # trunk at its level: no check
+    raised = limb.copy()
+    raised[trunk] = 2.0 * tracker._median(tr.limb_hist)[trunk]
+    x, f, _, log = tr._arm_check(bad, f_bad, raised, bounds)
+    assert any(p.get("recover") == "right arm" for p in log) and f < f_bad
+    wrist = sk.JOINTS.index("r_wrist")
+    truth = model.forward_kinematics(POSES[4], S)[0]
+    got = model.forward_kinematics(x, S)[0]
+    before = model.forward_kinematics(bad, S)[0]
+    assert np.linalg.norm(before[wrist] - truth[wrist]) > 0.15
+    assert np.linalg.norm(got[wrist] - truth[wrist]) < 0.05
+    with pytest.raises(ValueError, match="arm_check"):
+        FitSettings(arm_check=0.5)

@@ -70,6 +70,10 @@ class FitSettings:
     # re-exploration starts from when the grid beats the pose (engine.fitting.tracker
     # ``_arm_grid``); 0 or 1: no grid.
     arm_grid: int = 5
+    # A tracked frame whose trunk cost is above this times its recent median (the points of
+    # an arm gone astray are nearest the trunk) has each arm tried against the arm grid and
+    # re-explored where the grid beats it (engine.fitting.tracker ``_arm_check``); 0: never.
+    arm_check: float = 1.3
     phase_weights: bool = True  # bootstrap phases weigh only fitted limbs' model->data term
     min_points: int = 30
     max_points: int = 1500
@@ -102,6 +106,8 @@ class FitSettings:
             raise ValueError(f"collar_swap must be >= 0 degrees; got {self.collar_swap!r}")
         if self.swarm_points < 0:
             raise ValueError("swarm_points must be >= 0 (0: all points)")
+        if not (math.isfinite(self.arm_check) and (self.arm_check == 0 or self.arm_check >= 1)):
+            raise ValueError(f"arm_check must be 0 (off) or >= 1; got {self.arm_check}")
         if not 0 <= self.arm_grid <= 12:
             raise ValueError(f"arm_grid must be 0..12 values per dof; got {self.arm_grid}")
         if self.refine < 0 or self.refine_bootstrap < 0:

@@ -22,8 +22,10 @@ Per frame:
 5. Optional compass local search on the best (the paper's memetic suggestion).
 6. Lost-limb detection: a limb whose cost is far above its recent median has its dofs
    re-explored (an arm's collar/shoulder/elbow, or the neck); a trunk or a whole-body
-   cost far above its recent level re-bootstraps.  A recovery is kept only if it lowers
-   the cost.
+   cost far above its recent level re-bootstraps.  Short of that, a trunk cost above
+   ``arm_check`` times its median (an arm gone astray leaves its points to the trunk)
+   tries each arm against the arm grid and re-explores one the grid beats.  A recovery
+   is kept only if it lowers the cost.
 
 Everything that decides the control flow (global bests, phase ends, lost flags) is the
 same number on every MPI rank, so the ranks walk the same path; particle randomness is
@@ -93,6 +95,7 @@ SWAPS = [((sk.dof_index(f"{side}_collar_rx"), sk.dof_index(f"{side}_shoulder_rx"
 # The swaps only in a swarm that keeps this many particles to chance besides them, the
 # centre and the prediction.
 SWAP_FREE = 4
+_TRUNK_LIMB = sk.LIMBS.index("clavicle")
 GROUP_NAME = {sk.DOF_NAMES[_ARM["l"][0]]: "left arm", sk.DOF_NAMES[_ARM["r"][0]]: "right arm",
               sk.DOF_NAMES[_NECK[0]]: "neck"}
 
@@ -233,6 +236,8 @@ class Tracker:
             limb = self._limb_cost(x)
         if mode == "track":
             x2, f2, limb2, log2 = self._recover(x, f, limb, bounds)
+            if not log2:
+                x2, f2, limb2, log2 = self._arm_check(x, f, limb, bounds)
             if log2:
                 log += log2
                 if f2 < f:
@@ -556,7 +561,26 @@ class Tracker:
         poses = np.tile(x, (grid.shape[0] + 1, 1))
         poses[1:, dofs] = grid
         costs = self._eval(poses, thin=self._fd_thin is not self._fd)
-        return poses[int(np.argmin(costs))]
+        best = int(np.argmin(costs))
+        return x if best == 0 else poses[best]
+
+    def _arm_check(self, x: np.ndarray, f: float, limb: np.ndarray,
+                   bounds: Bounds) -> tuple[np.ndarray, float, np.ndarray, list]:
+        """An arm lost by less than ``_recover`` sees: its points go to the trunk, whose
+        cost rises above ``arm_check`` times its recent median.  Then each arm the arm grid
+        beats is re-explored from the grid's best; empty log if none."""
+        if self.s.arm_check <= 0 or len(self.limb_hist) < 3:
+            return x, f, limb, []
+        trunk = _TRUNK_LIMB
+        if limb[trunk] <= self.s.arm_check * _median(self.limb_hist)[trunk]:
+            return x, f, limb, []
+        log: list[dict] = []
+        for k, g in enumerate((_ARM["l"], _ARM["r"])):
+            if self._arm_grid(x, g, bounds) is x:
+                continue  # the grid beats nothing: this arm is where the data is
+            x, f, log2 = self._reexplore(x, f, bounds, [g], 40 + k)
+            log += log2
+        return x, f, self._limb_cost(x) if log else limb, log
 
     def _reexplore(self, x: np.ndarray, f: float, bounds: Bounds, groups: list[np.ndarray],
                    attempt0: int) -> tuple[np.ndarray, float, list]:
