@@ -363,10 +363,15 @@ def _tracked_fps(r: dict) -> float | None:
 
 
 def _git_commit() -> str:
+    """HEAD's short hash, with a note when the engine's files differ from it (the figures
+    are then not that commit's)."""
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO,
                              capture_output=True, text=True, timeout=10)
-        return out.stdout.strip() or "unknown"
+        commit = out.stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "engine"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return f"{commit} with uncommitted changes to engine/" if dirty else commit
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
