@@ -89,6 +89,12 @@ def _good() -> tuple[dict, dict]:
         files[f"{n}.stddev"] = "0.09"
     files["blender_rc"] = "0\n"
     files["leftover_after_quit.txt"] = ""
+    # blender --command hpso_fit on the sample (the installed extension's headless pipeline)
+    files["cli_rc"] = "0\n"
+    files["cli.log"] = "hpso_fit: fitted 10 frames in 2.0 s -> /r/out/cli.jsonl\n"
+    files["cli.jsonl"] = [{"type": "header"}] + [_frame(f) for f in range(TOTAL)] \
+        + [{"type": "end"}]
+    files["cli.bvh"] = "HIERARCHY\nROOT root\n"
     return res, files
 
 
@@ -189,6 +195,19 @@ def _bad_replay_incomplete(res, files):
     res["replay"].update(keyed=400, status="stopped: 400 of 600 frames keyed")
 
 
+def _bad_cli_failed(res, files):
+    files["cli_rc"] = "1\n"
+    files["cli.log"] = "hpso_fit: the bpy module is not available\n"
+
+
+def _bad_cli_fitted_part(res, files):
+    files["cli.jsonl"] = files["cli.jsonl"][:6]
+
+
+def _bad_cli_no_bvh(res, files):
+    files["cli.bvh"] = ""
+
+
 def _bad_driver_error(res, files):
     res["error"] = "Traceback ...\nAttributeError: 'Scene' object has no attribute 'hpso'"
 
@@ -200,7 +219,7 @@ def _bad_driver_error(res, files):
     _bad_engine_crashed_at_exit, _bad_traceback_in_log, _bad_cancel_not_drawn,
     _bad_keyed_after_esc, _bad_keys_seen_growing_after_esc, _bad_esc_seen_late,
     _bad_rest_not_said, _bad_keys_not_the_first_frames, _bad_window_keys_slowly,
-    _bad_replay_incomplete,
+    _bad_replay_incomplete, _bad_cli_failed, _bad_cli_fitted_part, _bad_cli_no_bvh,
 ])
 def test_each_bad_run_fails(tmp_path, capsys, spoil):
     res, files = _good()
