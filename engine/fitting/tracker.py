@@ -566,9 +566,9 @@ class Tracker:
 
     def _arm_check(self, x: np.ndarray, f: float, limb: np.ndarray,
                    bounds: Bounds) -> tuple[np.ndarray, float, np.ndarray, list]:
-        """An arm lost by less than ``_recover`` sees: its points go to the trunk, whose
-        cost rises above ``arm_check`` times its recent median.  Then each arm the arm grid
-        beats is re-explored from the grid's best; empty log if none."""
+        """An arm gone astray by less than ``_recover`` notices leaves its points to the
+        trunk, whose cost then rises above ``arm_check`` times its recent median: each arm
+        the arm grid beats is re-explored from the grid's best.  Empty log if none."""
         if self.s.arm_check <= 0 or len(self.limb_hist) < 3:
             return x, f, limb, []
         trunk = _TRUNK_LIMB
