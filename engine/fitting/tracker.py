@@ -576,9 +576,10 @@ class Tracker:
             return x, f, limb, []
         log: list[dict] = []
         for k, g in enumerate((_ARM["l"], _ARM["r"])):
-            if self._arm_grid(x, g, bounds) is x:
+            centre = self._arm_grid(x, g, bounds)
+            if centre is x:
                 continue  # the grid beats nothing: this arm is where the data is
-            x, f, log2 = self._reexplore(x, f, bounds, [g], 40 + k)
+            x, f, log2 = self._reexplore_group(x, f, bounds, g, 40 + k, centre)
             log += log2
         return x, f, self._limb_cost(x) if log else limb, log
 
@@ -591,14 +592,20 @@ class Tracker:
         """
         log: list[dict] = []
         for k, g in enumerate(groups):
-            active = np.zeros(D, dtype=bool)
-            active[g] = True
-            phase = Phase(-1, "re-explore", active, active.copy())
-            self.streams.start(self._index, attempt0 + k)
-            centre = self._arm_grid(x, g, bounds)
-            x2, f2, log2 = self._run(bounds, [phase], centre, bootstrap=True,
-                                     rule=self.s.bootstrap_stop)
-            log += [dict(p, recover=GROUP_NAME[sk.DOF_NAMES[g[0]]]) for p in log2]
-            if f2 < f:
-                x, f = x2, f2
+            x, f, log2 = self._reexplore_group(x, f, bounds, g, attempt0 + k,
+                                               self._arm_grid(x, g, bounds))
+            log += log2
         return x, f, log
+
+    def _reexplore_group(self, x: np.ndarray, f: float, bounds: Bounds, g: np.ndarray,
+                         attempt: int, centre: np.ndarray) -> tuple[np.ndarray, float, list]:
+        """One re-exploration phase of dof group ``g`` from ``centre``; ``x`` unless it
+        gains."""
+        active = np.zeros(D, dtype=bool)
+        active[g] = True
+        phase = Phase(-1, "re-explore", active, active.copy())
+        self.streams.start(self._index, attempt)
+        x2, f2, log = self._run(bounds, [phase], centre, bootstrap=True,
+                                rule=self.s.bootstrap_stop)
+        log = [dict(p, recover=GROUP_NAME[sk.DOF_NAMES[g[0]]]) for p in log]
+        return (x2, f2, log) if f2 < f else (x, f, log)
