@@ -144,7 +144,12 @@ def test_report_plumbing_with_a_standin_fitter(tmp_path):
     script = tmp_path / "standin_fit.py"
     script.write_text(STANDIN)
     out = tmp_path / "report"
-    assert evaluate.main(["report", str(folder), "--out", str(out), "--focus", "nope"]) == 1
+    # Bad options are usage errors (exit 2), one line each, before any work.
+    assert evaluate.main(["report", str(folder), "--out", str(out), "--focus", "nope"]) == 2
+    for bad in ("not json", "[1]", "[]", '"python"'):
+        assert evaluate.main(["report", str(folder), "--out", str(out),
+                              "--fit-command", bad]) == 2
+    assert not out.exists()
     rc = evaluate.main(["report", str(folder), "--out", str(out), "--skip-extras",
                         "--focus", "human",
                         "--points", "300", "--fit-command", json.dumps([sys.executable,

@@ -60,11 +60,10 @@ NOISE_LEVELS = (0.0, 0.5, 1.0, 2.0, 4.0)
 
 
 def _fit_command(args) -> list[str]:
+    """The fit program: ``--fit-command`` (a JSON list of strings, checked by the command
+    line) or this Python's ``-m engine fit``."""
     if getattr(args, "fit_command", None):
-        cmd = json.loads(args.fit_command)
-        if not (isinstance(cmd, list) and cmd and all(isinstance(c, str) for c in cmd)):
-            raise InputError("--fit-command", "must be a JSON list of strings")
-        return cmd
+        return list(json.loads(args.fit_command))
     return [sys.executable, "-m", "engine", "fit"]
 
 
