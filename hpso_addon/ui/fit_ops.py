@@ -102,18 +102,28 @@ class _FitBase:
 
         return engine_check(fit.engine_python(context))
 
-    # -- synchronous (scripts, --background) --------------------------------------------
-    def execute(self, context):
+    def _can_start(self, context) -> bool:
+        """The checks before the engine starts, each failure reported: a fit ready to run,
+        its range, the engine's Python."""
         if not _check_ready(self, context) or not self._range_ok(context):
-            return {"CANCELLED"}
+            return False
         problem = self._problem(context)
         if problem is not None:
             self.report({"ERROR"}, problem)
-            return {"CANCELLED"}
+        return problem is None
+
+    def _start(self, context):
+        """The engine's session, started; None with one ERROR report if it cannot start."""
         try:
-            session = self._session(context).start()
+            return self._session(context).start()
         except (OSError, ValueError) as exc:
             self.report({"ERROR"}, f"cannot start the engine: {exc}")
+            return None
+
+    # -- synchronous (scripts, --background) --------------------------------------------
+    def execute(self, context):
+        session = self._start(context) if self._can_start(context) else None
+        if session is None:
             return {"CANCELLED"}
         return _run_sync(self, context, session)
 
@@ -121,21 +131,15 @@ class _FitBase:
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        if not _check_ready(self, context) or not self._range_ok(context):
+        session = self._start(context) if self._can_start(context) else None
+        if session is None:
             return {"CANCELLED"}
-        problem = self._problem(context)
-        if problem is not None:
-            self.report({"ERROR"}, problem)
-            return {"CANCELLED"}
-        try:
-            self.begin(context)
-        except (OSError, ValueError) as exc:
-            self.report({"ERROR"}, f"cannot start the engine: {exc}")
-            return {"CANCELLED"}
+        _begin(self, context, session, "starting the engine...")
         return _run_modal(self, context)
 
     def begin(self, context) -> None:
-        """Start the engine and mark the fit as running (the modal part of ``invoke``)."""
+        """Start the engine and mark the fit as running (``invoke`` without the checks
+        and the window's modal handler: the GUI drivers' entry)."""
         _begin(self, context, self._session(context).start(), "starting the engine...")
 
     def modal(self, context, event):
