@@ -13,6 +13,8 @@ apart), after the kernels are compiled.  The plain hierarchical PSO is the paper
 algorithm on our cost: its five phases on every frame, warm-started from the last pose,
 100 particles, all points, no local refinement (``PLAIN``).  For the ratio the two
 alternate take by take over ``PASSES`` passes and each rate is over the summed seconds.
+A take's bootstrap time is the median over those passes' first frames and ``BOOT_REPEATS``
+more bootstraps of the same frame (the measured target is the mean of the takes' medians).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ SEQUENCES = [  # (name, BVH path under the shared folder, BVH frames)
 PLAIN = FitSettings(particles=100, track_flat=False, refine=0, refine_bootstrap=0,
                     swarm_points=0, collar_swap=0.0)
 PASSES = 2  # passes of the default / plain comparison, alternating
+BOOT_REPEATS = 5  # extra bootstraps of each take's first frame, for the median
 
 
 def shared() -> Path:
@@ -103,6 +106,19 @@ def track(data: Data, settings: FitSettings, n: int | None = None) -> dict:
         "track_iterations": float(np.mean(its[1:])) if len(its) > 1 else None,
         "recovered_frames": modes.count("recover"),
     }
+
+
+def bootstrap_seconds(data: Data, settings: FitSettings, repeats: int) -> list[float]:
+    """Seconds of ``repeats`` bootstraps of the first frame, each by a fresh tracker (the
+    same fit every time: one seed), as ``track`` times a frame."""
+    fr = data.frames[0]
+    out = []
+    for _ in range(repeats):
+        tr = Tracker(data.subject, settings, viewpoints=data.seq.viewpoints)
+        t0 = time.perf_counter()
+        tr.fit(fr.points, fr.index)
+        out.append(time.perf_counter() - t0)
+    return out
 
 
 def table3(data: Data, picks: list[int]) -> list[dict]:
@@ -218,11 +234,17 @@ def main(argv: list[str] | None = None) -> int:
         r["track_fps"] = sum(x["tracked"] for x in rs) / secs if secs > 0 else None
         r["passes"] = [x["track_fps"] for x in rs]
         results["tracking"][key] = r
+    for name, data in datas.items():  # one bootstrap a pass is too few to time it by
+        r = results["tracking"][name]
+        r["bootstrap_times"] = [x["bootstrap_s"] for x in runs[name]] + bootstrap_seconds(
+            data, default, BOOT_REPEATS)
+        r["bootstrap_s"] = float(np.median(r["bootstrap_times"]))
     for name in datas:
         r = results["tracking"][name]
         print(f"{name:12s} {r['frames']:4d} frames  mean joint error {r['mean_mm']:6.1f} mm  "
               f"tracking {r['track_fps']:6.1f} frames/s ({r['track_iterations']:.0f} it/frame)"
-              f"  bootstrap {r['bootstrap_s']:.2f} s / {r['bootstrap_mm']:.1f} mm"
+              f"  bootstrap {r['bootstrap_s']:.2f} s (median of "
+              f"{len(r['bootstrap_times'])}) / {r['bootstrap_mm']:.1f} mm"
               f"  recovered {r['recovered_frames']}")
     for name in datas:
         r = results["tracking"][name + " plain HPSO"]
