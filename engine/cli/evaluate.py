@@ -10,7 +10,6 @@ depth   a real depth frame (.npy mm / .mat m) with intrinsics -> a cloud (.npz)
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from dataclasses import replace
@@ -23,7 +22,7 @@ from ..evaluation import report, score
 from ..evaluation.roles import UNITS
 from ..evaluation.synth import LIMITS, Faults, limit_text
 from ..evaluation.takes import CLEARANCE, MAX_DISTANCE, synth_bvh
-from ..fitting.settings import FitSettings
+from ..fitting.settings import FitSettings, OptionError
 from . import fit as fit_cli
 from .common import Parser, UsageError, at_least, command, parse_frames, writing
 
@@ -340,21 +339,11 @@ def _cmd_report(args) -> int:
         at_least(prog, name, value, lo)
     if not (math.isfinite(args.timeout) and args.timeout > 0):
         raise UsageError(f"{prog}: --timeout must be > 0; got {args.timeout}")
-    if args.fit_command is not None:
-        try:
-            cmd = json.loads(args.fit_command)
-        except ValueError:
-            cmd = None
-        if not (isinstance(cmd, list) and cmd and all(isinstance(c, str) for c in cmd)):
-            raise UsageError(f"{prog}: --fit-command must be a JSON list of strings; got "
-                             f"{args.fit_command!r}")
-    folder = Path(args.folder)
-    if args.focus is not None and folder.is_dir() and \
-            not any(args.focus in f.name for f in folder.rglob("*.bvh")):
-        raise UsageError(f"{prog}: --focus: no .bvh file under {folder} matches "
-                         f"{args.focus!r}")
     _out_folder(args.out)
-    return report.main(args, settings_for=_fit_settings)
+    try:  # the report checks --focus and --fit-command before any work
+        return report.main(args, settings_for=_fit_settings)
+    except OptionError as exc:
+        raise UsageError(f"{prog}: {exc}") from None
 
 
 def _fit_settings(particles: int, seed: int, flat: bool, extra: list[str]):

@@ -42,7 +42,7 @@ from .. import io
 from .. import skeleton as sk
 from ..errors import InputError
 from ..fitting import model
-from ..fitting.settings import FitSettings
+from ..fitting.settings import FitSettings, OptionError
 from ..fitting.tracker import Tracker
 from . import score
 from .report_plots import figure6, line_plot, speed_accuracy
@@ -60,20 +60,27 @@ NOISE_LEVELS = (0.0, 0.5, 1.0, 2.0, 4.0)
 
 
 def _fit_command(args) -> list[str]:
-    """The fit program: ``--fit-command`` (a JSON list of strings, checked by the command
-    line) or this Python's ``-m engine fit``."""
-    if getattr(args, "fit_command", None):
-        return list(json.loads(args.fit_command))
-    return [sys.executable, "-m", "engine", "fit"]
+    """The fit program: ``--fit-command`` (a JSON list of strings; ``OptionError`` if it is
+    not one) or this Python's ``-m engine fit``."""
+    text = getattr(args, "fit_command", None)
+    if not text:
+        return [sys.executable, "-m", "engine", "fit"]
+    try:
+        cmd = json.loads(text)
+    except ValueError:
+        cmd = None
+    if not (isinstance(cmd, list) and cmd and all(isinstance(c, str) for c in cmd)):
+        raise OptionError(f"--fit-command must be a JSON list of strings; got {text!r}")
+    return cmd
 
 
 class Runner:
     """Synthesise, fit (subprocess) and score one configuration, with a settings cache."""
 
-    def __init__(self, args, out: Path):
+    def __init__(self, args, out: Path, cmd: list[str]):
         self.args = args
         self.out = out
-        self.cmd = _fit_command(args)
+        self.cmd = cmd
         self.log: list[str] = []
         self.fitted = 0
         self.reused = 0
@@ -388,15 +395,16 @@ def main(args, settings_for: Callable[[int, int, bool, list[str]], FitSettings])
     if getattr(args, "focus", None):
         hits = [f for f in files if args.focus in f.name]
         if not hits:
-            raise InputError("--focus", f"no file under {folder} matches {args.focus!r}")
+            raise OptionError(f"--focus: no .bvh file under {folder} matches {args.focus!r}")
         focus = hits[0]
         files = [focus] + [f for f in files if f != focus]
+    cmd = _fit_command(args)
     if args.quick:
         args.frames = args.frames or "0:60"
         args.stride = args.stride if args.stride != 1 else 12
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    runner = Runner(args, out)
+    runner = Runner(args, out, cmd)
     seeds = getattr(args, "seeds", 1) or 1
     if seeds < 1:
         raise InputError("--seeds", f"{seeds} must be at least 1")
