@@ -102,18 +102,15 @@ class _FitBase:
 
         return engine_check(fit.engine_python(context))
 
-    def _can_start(self, context) -> bool:
-        """The checks before the engine starts, each failure reported: a fit ready to run,
-        its range, the engine's Python."""
+    def _start(self, context):
+        """The checks (a fit ready to run, its range, the engine's Python), then the
+        engine's session, started; None, each failure reported, if it cannot start."""
         if not _check_ready(self, context) or not self._range_ok(context):
-            return False
+            return None
         problem = self._problem(context)
         if problem is not None:
             self.report({"ERROR"}, problem)
-        return problem is None
-
-    def _start(self, context):
-        """The engine's session, started; None with one ERROR report if it cannot start."""
+            return None
         try:
             return self._session(context).start()
         except (OSError, ValueError) as exc:
@@ -122,7 +119,7 @@ class _FitBase:
 
     # -- synchronous (scripts, --background) --------------------------------------------
     def execute(self, context):
-        session = self._start(context) if self._can_start(context) else None
+        session = self._start(context)
         if session is None:
             return {"CANCELLED"}
         return _run_sync(self, context, session)
@@ -131,7 +128,7 @@ class _FitBase:
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        session = self._start(context) if self._can_start(context) else None
+        session = self._start(context)
         if session is None:
             return {"CANCELLED"}
         _begin(self, context, session, "starting the engine...")
