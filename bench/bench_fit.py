@@ -108,19 +108,6 @@ def track(data: Data, settings: FitSettings, n: int | None = None) -> dict:
     }
 
 
-def bootstrap_seconds(data: Data, settings: FitSettings, repeats: int) -> list[float]:
-    """Seconds of ``repeats`` bootstraps of the first frame, each by a fresh tracker (the
-    same fit every time: one seed), as ``track`` times a frame."""
-    fr = data.frames[0]
-    out = []
-    for _ in range(repeats):
-        tr = Tracker(data.subject, settings, viewpoints=data.seq.viewpoints)
-        t0 = time.perf_counter()
-        tr.fit(fr.points, fr.index)
-        out.append(time.perf_counter() - t0)
-    return out
-
-
 def table3(data: Data, picks: list[int]) -> list[dict]:
     """The paper's Table 3: one hierarchical run from scratch (its algorithm: 1 start, no
     refinements) per frame, for 25/50/100/200 particles."""
@@ -236,8 +223,8 @@ def main(argv: list[str] | None = None) -> int:
         results["tracking"][key] = r
     for name, data in datas.items():  # one bootstrap a pass is too few to time it by
         r = results["tracking"][name]
-        r["bootstrap_times"] = [x["bootstrap_s"] for x in runs[name]] + bootstrap_seconds(
-            data, default, BOOT_REPEATS)
+        r["bootstrap_times"] = [x["bootstrap_s"] for x in runs[name]] + [
+            track(data, default, 1)["bootstrap_s"] for _ in range(BOOT_REPEATS)]
         r["bootstrap_s"] = float(np.median(r["bootstrap_times"]))
     for name in datas:
         r = results["tracking"][name]
