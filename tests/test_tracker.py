@@ -172,29 +172,100 @@ def test_track_flat_bootstraps_hierarchically_then_moves_all_dofs_at_once():
     assert nxt.mode == "track" and [p["phase"] for p in nxt.phases] == [0]
 
 
+def _fits_on_threads(threads, monkeypatch=None, layer=None, **settings):
+    """Three frames fitted with numba set to ``threads``: (fits, tracker, threads that ran
+    a bootstrap start)."""
+    import threading
+
+    import numba
+
+    ran = []
+    start_run = Tracker._start_run
+
+    def spy(self, view, *args):
+        ran.append(threading.current_thread().name)
+        return start_run(self, view, *args)
+
+    patch = pytest.MonkeyPatch() if monkeypatch is None else monkeypatch
+    patch.setattr(Tracker, "_start_run", spy)
+    if layer is not None:
+        patch.setattr(numba, "threading_layer", lambda: layer)
+    before = numba.get_num_threads()
+    numba.set_num_threads(threads)
+    try:
+        tr = Tracker(S, FitSettings(**{"seed": 7, **settings}), viewpoints=VIEW[None])
+        tr.trace = []
+        fits = [tr.fit(_cloud(k, 0.004), k) for k in range(3)]
+        return fits, tr, ran
+    finally:
+        numba.set_num_threads(before)
+        if monkeypatch is None:
+            patch.undo()
+
+
 def test_the_numbers_do_not_depend_on_the_thread_count():
-    """Small swarms run on one thread (jit.threads_for), large ones on all: either way
-    every parallel loop runs over independent poses, so the fit is the same."""
+    """Small batches run on one thread (jit.threads_for), large ones on all, and the
+    bootstrap's starts side by side on the threads: either way every parallel loop runs
+    over independent poses and every start has its own random streams, so the fit, its
+    log, its counters and its trace are the same."""
     import numba
 
     from engine.fitting import jit
 
-    def run(particles, threads):
-        before = numba.get_num_threads()
-        numba.set_num_threads(threads)
-        try:
-            tr = Tracker(S, FitSettings(particles=particles, starts=1, seed=7),
-                         viewpoints=VIEW[None])
-            return [tr.fit(_cloud(k, 0.004), k).params for k in range(3)]
-        finally:
-            numba.set_num_threads(before)
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+    for particles, starts in ((20, 3), (jit.SERIAL_WORK // 200, 1)):
+        (one, tr1, ran1), (two, tr2, ran2) = (
+            _fits_on_threads(n, particles=particles, starts=starts) for n in (1, 2))
+        assert set(ran1) == {"MainThread"}
+        if starts > 1:
+            assert ran2 and all(n.startswith("hpso-start") for n in ran2)
+        for a, b in zip(one, two):
+            np.testing.assert_array_equal(a.params, b.params)
+            assert a.phases == b.phases and a.mode == b.mode
+        assert (tr1.evaluations, tr1.swarm_iterations) == (tr2.evaluations,
+                                                           tr2.swarm_iterations)
+        assert len(tr1.trace) == len(tr2.trace)
+        for (p1, f1, x1), (p2, f2, x2) in zip(tr1.trace, tr2.trace):
+            assert (p1, f1) == (p2, f2)
+            np.testing.assert_array_equal(x1, x2)
+
+
+def test_the_starts_run_in_turn_where_the_threading_layer_is_not_thread_safe(monkeypatch):
+    """numba's workqueue layer ends the process when two threads call a parallel kernel
+    at once: there the starts run one after another, with the same numbers."""
+    import numba
 
     if numba.config.NUMBA_NUM_THREADS < 2:
         pytest.skip("numba has one thread here")
-    for particles in (20, jit.SERIAL_BELOW):
-        one, two = run(particles, 1), run(particles, 2)
-        for a, b in zip(one, two):
-            np.testing.assert_array_equal(a, b)
+    fits, _, ran = _fits_on_threads(2, monkeypatch, layer="workqueue", starts=3)
+    ref, _, _ = _fits_on_threads(2, starts=3)
+    assert ran and set(ran) == {"MainThread"}
+    for a, b in zip(fits, ref):
+        np.testing.assert_array_equal(a.params, b.params)
+
+
+def test_the_phase_end_hook_sees_the_starts_in_order():
+    """The hook is called as every phase ends, in the order of the starts one after
+    another, whether the starts ran side by side or not."""
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+    seen = {}
+    for threads in (1, 2):
+        calls = []
+        before = numba.get_num_threads()
+        numba.set_num_threads(threads)
+        try:
+            tr = Tracker(S, FitSettings(seed=3, starts=3), viewpoints=VIEW[None],
+                         on_phase_end=lambda n, h, out=calls: out.append((n, h)))
+            tr.fit(_cloud(0, 0.004), 0)
+        finally:
+            numba.set_num_threads(before)
+        seen[threads] = calls
+    assert [n for n, _ in seen[1]][:15] == [1, 2, 3, 4, 5] * 3
+    assert seen[1] == seen[2]
 
 
 def test_threads_for_runs_small_batches_on_one_thread():
@@ -206,15 +277,23 @@ def test_threads_for_runs_small_batches_on_one_thread():
         pytest.skip("numba has one thread here")
     before = numba.get_num_threads()
     numba.set_num_threads(2)
+    small = jit.SERIAL_WORK // 200 - 1
     try:
-        with jit.threads_for(jit.SERIAL_BELOW - 1):
+        with jit.threads_for(small, 200):
+            assert numba.get_num_threads() == 1
+            assert jit.threads_allowed() == 2
+            with jit.threads_for(small + 1, 200):  # a large batch gets the threads back
+                assert numba.get_num_threads() == 2
             assert numba.get_num_threads() == 1
         assert numba.get_num_threads() == 2
-        with jit.threads_for(jit.SERIAL_BELOW):
+        with jit.threads_for(small + 1, 200):
             assert numba.get_num_threads() == 2
+        with jit.threads_for(1000, 10):  # few points: small whatever the poses
+            assert numba.get_num_threads() == 1
         with pytest.raises(RuntimeError), jit.threads_for(1):
             raise RuntimeError("restored on the way out")
         assert numba.get_num_threads() == 2
+        assert jit.threads_allowed() == 2
     finally:
         numba.set_num_threads(before)
 

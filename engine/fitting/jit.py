@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import re
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -170,26 +171,40 @@ def _keep_linked_callees_private() -> None:
 
 _keep_linked_callees_private()
 
-# Batches of fewer poses than this run on one thread (``threads_for``).
-SERIAL_BELOW = 64
+# A batch of fewer pose-point pairs than this runs on one thread (``threads_for``): 64
+# poses on a tracked swarm's 200 points.
+SERIAL_WORK = 64 * 200
+
+_threads = threading.local()  # .allowed: the threads set outside every threads_for block
 
 
 @contextlib.contextmanager
-def threads_for(poses: int) -> Iterator[None]:
-    """Within the block, numba's parallel kernels use one thread when a batch holds fewer
-    than ``SERIAL_BELOW`` poses, else the threads already set.  Every parallel loop of the
-    engine runs over independent poses, so the numbers do not depend on it."""
-    if poses >= SERIAL_BELOW:
-        yield
-        return
+def threads_for(poses: int, points: int = 200) -> Iterator[None]:
+    """Within the block, numba's parallel kernels use one thread when a batch of ``poses``
+    poses on ``points`` points holds fewer than ``SERIAL_WORK`` pose-point pairs, else the
+    threads set outside every ``threads_for`` block (so a large batch inside a small one's
+    block gets them back).  Every parallel loop of the engine runs over independent poses,
+    so the numbers do not depend on it."""
     import numba
 
     before = numba.get_num_threads()
-    numba.set_num_threads(1)
+    outer = getattr(_threads, "allowed", None)
+    allowed = before if outer is None else outer
+    _threads.allowed = allowed
+    numba.set_num_threads(allowed if poses * points >= SERIAL_WORK else 1)
     try:
         yield
     finally:
         numba.set_num_threads(before)
+        _threads.allowed = outer
+
+
+def threads_allowed() -> int:
+    """The threads set outside every ``threads_for`` block (numba's count outside one)."""
+    import numba
+
+    outer = getattr(_threads, "allowed", None)
+    return numba.get_num_threads() if outer is None else outer
 
 
 def cache_is_cold(kernels) -> bool:

@@ -34,21 +34,24 @@ keyed to global particle indices (``engine.fitting.streams``).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib
 import math
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from types import ModuleType
 
+import numba
 import numpy as np
 
 from .. import skeleton as sk
 from . import fk_kernel, model
 from .comm import SerialComm, split
 from .hierarchy import Phase, PhaseMonitor, StopRule, phases
-from .jit import threads_for
+from .jit import threads_allowed, threads_for
 from .refine import refine
 from .residuals import Problem
 from .settings import FitSettings, FrameFit, FrameSkip
@@ -105,6 +108,22 @@ def _median(rows) -> np.ndarray:
     a = np.sort(np.asarray(rows, np.float64), axis=0)
     n = a.shape[0]
     return (a[(n - 1) // 2] + a[n // 2]) / 2.0
+
+
+class _Calls:
+    """A stand-in phase-end hook: records its calls to replay them in order."""
+
+    def __init__(self):
+        self.calls: list[tuple[int, list[float]]] = []
+
+    def __call__(self, number: int, history: list[float]) -> None:
+        self.calls.append((number, history))
+
+
+def _n_points(fd: object) -> int:
+    """A prepared frame's point count (a stand-in cost's frame may not say: then small)."""
+    px = getattr(fd, "px", None)
+    return 0 if px is None else int(px.shape[0])
 
 
 def yaw_facing(direction: np.ndarray) -> float:
@@ -195,7 +214,7 @@ class Tracker:
     def fit(self, points: np.ndarray, index: int) -> FrameFit | FrameSkip:
         """Fit one frame's points (N,3) float32; ``index`` keys the random streams."""
         t0 = time.perf_counter()
-        with threads_for(self.stop - self.start):
+        with threads_for(0):  # one thread, but for the swarm's large batches (_eval)
             return self._fit(points, index, t0)
 
     def _fit(self, points: np.ndarray, index: int, t0: float) -> FrameFit | FrameSkip:
@@ -268,10 +287,11 @@ class Tracker:
             return np.empty(0)
         self.evaluations += x.shape[0]
         cs = self.cost_settings if cs is None else cs
-        if self._fast:
-            return self._problem(cs, thin).evaluate(x)
         fd = self._fd_thin if thin else self._fd
-        return np.asarray(self.cost.evaluate(x, self.subject, fd, cs), dtype=np.float64)
+        with threads_for(x.shape[0], _n_points(fd)):
+            if self._fast:
+                return self._problem(cs, thin).evaluate(x)
+            return np.asarray(self.cost.evaluate(x, self.subject, fd, cs), dtype=np.float64)
 
     def _problem(self, cs: object, thin: bool = False) -> Problem:
         """This frame's kernel arguments for cost settings ``cs`` (the engine's cost), on
@@ -329,7 +349,7 @@ class Tracker:
     def _bootstrap(self, bounds: Bounds, attempt0: int) -> tuple[np.ndarray, float, list]:
         prior, known = self._yaw_prior()
         c = np.asarray(self._fd.centroid, np.float64)
-        best_x, best_f, logs = None, np.inf, []
+        starts = []
         for a in range(self.s.starts):
             b = Bounds(bounds.lo.copy(), bounds.hi.copy(), vmax_frac=self.s.pso.vmax_frac)
             centre = model.CANONICAL.copy()
@@ -347,14 +367,83 @@ class Tracker:
                 yaw = (yaw + 180.0) % 360.0 - 180.0
             b.vmax = self.s.pso.vmax_frac * (b.hi - b.lo)
             centre[YAW] = np.clip(yaw, b.lo[YAW], b.hi[YAW])
-            self.streams.start(self._index, attempt0 + a)
-            x, f, log = self._run(b, self.phase_list, centre, bootstrap=True,
-                                  rule=self.s.bootstrap_stop, yaw_centre=centre[YAW])
+            starts.append((b, centre, attempt0 + a))
+        runs = self._starts(starts)
+        best_x, best_f, logs = None, np.inf, []
+        for a, (x, f, log) in enumerate(runs):
             logs += [dict(p, start=a) for p in log]
             if f < best_f:
                 best_x, best_f = x, f
         # The log keeps every start's phases: their iterations were all spent.
         return best_x, best_f, logs
+
+    def _starts(self, starts: list[tuple[Bounds, np.ndarray, int]]) -> list[tuple]:
+        """The bootstrap's independent starts, each (bounds, centre, stream attempt), run
+        through every phase: [(best pose, its cost, phase log)] in the starts' order.
+
+        One process's starts run side by side on its threads (the engine's cost kernels
+        release the GIL), each on its own copy of the tracker with its own random streams, each kernel
+        call on one thread; then their counters, traces and phase-end calls are taken in
+        the starts' order, and the last start's swarm is the track's, as one after
+        another.  So the numbers are those of the starts run in turn, which is how they
+        run under MPI (every rank takes part in each start's collectives), on one thread,
+        with a stand-in cost, or where numba's threading layer cannot be called from
+        several threads at once.
+        """
+        workers = min(len(starts), threads_allowed())
+        if workers < 2 or self.comm.size > 1 or not self._fast or not self._threads_safe():
+            return [self._start_run(self, *start) for start in starts]
+        for phase in self.phase_list:  # the phases' kernel arguments, built once
+            self._problem(self._phase_cost(phase, True))
+        views = [self._view() for _ in starts]
+
+        def run(view: Tracker, start: tuple) -> tuple:
+            numba.set_num_threads(1)  # this thread's own setting
+            return self._start_run(view, *start)
+
+        with ThreadPoolExecutor(workers, thread_name_prefix="hpso-start") as pool:
+            runs = list(pool.map(run, views, starts))
+        for view in views:
+            self.evaluations += view.evaluations
+            self.swarm_iterations += view.swarm_iterations
+            if self.trace is not None:
+                self.trace += view.trace
+            if self.on_phase_end is not None:
+                for number, history in view.on_phase_end.calls:
+                    self.on_phase_end(number, history)
+            self.state = view.state
+        return runs
+
+    def _start_run(self, view: Tracker, b: Bounds, centre: np.ndarray,
+                   attempt: int) -> tuple:
+        """One start's phases on ``view`` (this tracker or a copy of it)."""
+        view.streams.start(self._index, attempt)
+        return view._run(b, self.phase_list, centre, bootstrap=True,
+                         rule=self.s.bootstrap_stop, yaw_centre=centre[YAW])
+
+    def _view(self) -> Tracker:
+        """A copy sharing this frame's data but with its own random streams, counters,
+        trace and phase-end record (one bootstrap start in a thread of its own)."""
+        view = copy.copy(self)
+        view.streams = ParticleStreams(self.s.seed, self.pid, D)
+        view.evaluations = view.swarm_iterations = 0
+        view.trace = None if self.trace is None else []
+        view.on_phase_end = None if self.on_phase_end is None else _Calls()
+        return view
+
+    def _threads_safe(self) -> bool:
+        """Whether numba's threading layer takes parallel kernels called from several
+        threads at once (tbb and omp do; workqueue ends the process).  The layer starts
+        with the first parallel call: before it, one pose is scored to start it."""
+        try:
+            layer = numba.threading_layer()
+        except ValueError:
+            self._eval(model.CANONICAL[None])
+            try:
+                layer = numba.threading_layer()
+            except ValueError:  # a stand-in cost with no parallel kernel
+                return False
+        return layer in ("tbb", "omp")
 
     def _track(self, bounds: Bounds) -> tuple[np.ndarray, float, list]:
         self.streams.start(self._index, 0)
