@@ -154,6 +154,7 @@ def test_fit_current_frame_warm_starts(session):
     assert session["background"] and session["current_result"] == ["FINISHED"]
     assert len(session["current_frames"]) == 1
     assert session["current_init"], "the previous frame's pose should be passed as --init"
+    assert not session["current_init_left"], "the warm-start file must go with its session"
     assert session["current_modes"] == ["track"]
     assert session["sequence_output_kept"] == len(session["frames"])  # not overwritten
     assert session["current_error_m"] < 1e-3

@@ -124,6 +124,7 @@ def test_resume_is_offered_and_fits_only_the_frames_after_the_last_key(faults):
     assert faults["resume_frames"] == list(range(start, faults["total"]))
     assert faults["resume_header_frames"] == f"{start}:{faults['total']}"
     assert faults["resume_init"], "the last keyed pose must warm-start the engine (--init)"
+    assert not faults["resume_init_left"], "the warm-start file must go with its session"
     assert faults["resume_first_mode"] == "track"  # warm-started, not a bootstrap
     # A warm start from the right pose fits as well as the killed run's own tracking did.
     assert faults["resume_first_cost"] < 2 * max(faults["killed_costs"])

@@ -76,6 +76,7 @@ class FitSession:
         mpiexec: str = "mpiexec",
         on_record: Callable[[dict], None] | None = None,
         replay: bool = False,
+        init_pose: tuple[list[float], int] | None = None,
     ):
         self.arm_obj = arm_obj
         self.options = options or FitOptions()
@@ -89,6 +90,8 @@ class FitSession:
             value = getattr(self.options, name)
             if value:
                 setattr(self.options, name, str(Path(value).absolute()))
+        if init_pose is not None:  # in the session's folder: it goes with the session
+            self.options.init = str(write_init_pose(self.workdir / "init.json", *init_pose))
         if replay:
             self.run = client.EngineRun(None, self.output_path)
         else:

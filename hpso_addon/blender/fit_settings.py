@@ -9,7 +9,6 @@ pose), ``session`` builds the ``FitSession`` that runs them.
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 
 import bpy
@@ -20,7 +19,7 @@ from . import depth, fit, keying
 from .armature import is_rig
 
 
-def options(context, frames=None, init=None) -> tuple[FitOptions, int]:
+def options(context, frames=None) -> tuple[FitOptions, int]:
     """The engine options and rank count of the scene's settings (0 = the preference)."""
     s = context.scene.hpso
     prefs = fit.addon_prefs(context)
@@ -31,7 +30,7 @@ def options(context, frames=None, init=None) -> tuple[FitOptions, int]:
         particles=s.particles or None, seed=s.seed,
         cost=None if s.cost == "DEFAULT" else s.cost, flat=s.method == "FLAT",
         viewpoint=tuple(s.viewpoint) if s.use_viewpoint else None,
-        threads=threads or None, frames=frames, init=init, volume=volume_bounds(context),
+        threads=threads or None, frames=frames, volume=volume_bounds(context),
         background=background_folder(context),
     )
     ranks = s.ranks or (prefs.default_ranks if prefs else 1)
@@ -93,28 +92,24 @@ def resume_from(context) -> int | None:
     return start if start < sequence_end(context) else None
 
 
-def _init_file(params, frame: int) -> str:
-    """A warm-start pose file (``--init``) for the engine, in a fresh temporary folder."""
-    return str(fit.write_init_pose(
-        Path(tempfile.mkdtemp(prefix="hpso_init_")) / "init.json", params, frame))
-
-
-def frame_options(context, frame: int) -> tuple[FitOptions, int]:
+def frame_options(context, frame: int) -> tuple[FitOptions, int, tuple | None]:
     """Fit Current Frame: ``frame`` alone, warm-started from the pose keyed on the frame
-    before it when there is one (else the engine bootstraps the frame)."""
+    before it when there is one (else the engine bootstraps the frame).  The third value is
+    that pose, (params, frame) or None, for ``session``."""
     try:
         params = keying.params_at_frame(context.scene.hpso.armature, frame - 1)
     except ValueError:
         params = None
-    init = None if params is None else _init_file(params, frame - 1)
-    return options(context, frames=(frame, frame + 1), init=init)
+    pose = None if params is None else (params, frame - 1)
+    return (*options(context, frames=(frame, frame + 1)), pose)
 
 
-def resume_options(context, start: int) -> tuple[FitOptions, int]:
-    """Resume Fit: from ``start`` to the end, warm-started from the last keyed frame."""
+def resume_options(context, start: int) -> tuple[FitOptions, int, tuple]:
+    """Resume Fit: from ``start`` to the end, warm-started from the last keyed frame; the
+    third value is that pose, (params, frame), for ``session``."""
     last = start - 1
     params = keying.params_at_frame(context.scene.hpso.armature, last)
-    return options(context, frames=(start, sequence_end(context)), init=_init_file(params, last))
+    return (*options(context, frames=(start, sequence_end(context))), (params, last))
 
 
 def output_path(context, tag: str | None = None) -> str | None:
@@ -130,10 +125,13 @@ def output_path(context, tag: str | None = None) -> str | None:
     return str(p.with_name(f"{p.stem}_{tag}{p.suffix or '.jsonl'}"))
 
 
-def session(context, opts: FitOptions, ranks: int, output: str | None) -> fit.FitSession:
-    """The engine run of the scene's cloud onto the scene's armature."""
+def session(context, opts: FitOptions, ranks: int, output: str | None,
+            init_pose: tuple | None = None) -> fit.FitSession:
+    """The engine run of the scene's cloud onto the scene's armature, warm-started from
+    ``init_pose`` (params, frame) when given."""
     s = context.scene.hpso
     return fit.FitSession(
         s.armature, depth.fit_input(s.cloud), output_path=output, options=opts,
         python=fit.engine_python(context), ranks=ranks, mpiexec=fit.engine_mpiexec(context),
+        init_pose=init_pose,
     )

@@ -83,13 +83,13 @@ class _FitBase:
     def _fit_args(self, context):
         from ..blender import fit_settings
 
-        return fit_settings.options(context)
+        return (*fit_settings.options(context), None)
 
     def _session(self, context):
         from ..blender import fit_settings
 
-        options, ranks = self._fit_args(context)
-        return fit_settings.session(context, options, ranks, self._output_path(context))
+        options, ranks, pose = self._fit_args(context)
+        return fit_settings.session(context, options, ranks, self._output_path(context), pose)
 
     def _output_path(self, context) -> str | None:
         from ..blender import fit_settings

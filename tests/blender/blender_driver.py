@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 import traceback
@@ -307,6 +308,7 @@ def main() -> None:
     step("fit_current", current_result=sorted(res), background=bpy.app.background, sequence_output_kept=seq_kept, current_frames=[r["frame"] for r in one_frames],
          current_modes=[r.get("mode") for r in one_frames],
          current_init=header.get("settings", {}).get("init"),
+         current_init_left=os.path.exists(header.get("settings", {}).get("init") or ""),
          current_error_m=max(float(np.linalg.norm(pos[j] - np.array(xyz)))
                              for j, xyz in one_frames[0]["joints"].items()) if one_frames else None)
 

@@ -145,7 +145,9 @@ def scenario_kill(args, work: Path) -> None:
     RESULT.update(
         resume_result=sorted(res), resume_frames=[r["frame"] for r in frames],
         resume_modes=sorted({r["mode"] for r in frames}), resume_first_mode=frames[0]["mode"],
-        resume_init=header["settings"].get("init"), resume_header_frames=header["settings"].get("frames"),
+        resume_init=header["settings"].get("init"),
+        resume_init_left=os.path.exists(header["settings"].get("init") or ""),
+        resume_header_frames=header["settings"].get("frames"),
         resume_first_cost=frames[0]["cost"],
         killed_costs=[r["cost"] for r in wire.load(str(work / "fit.jsonl"))[1]],
         keyed_after_resume=keyed_frames(arm),
