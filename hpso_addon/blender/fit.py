@@ -90,11 +90,11 @@ class FitSession:
             value = getattr(self.options, name)
             if value:
                 setattr(self.options, name, str(Path(value).absolute()))
-        if init_pose is not None:  # in the session's folder: it goes with the session
-            self.options.init = str(write_init_pose(self.workdir / "init.json", *init_pose))
         if replay:
             self.run = client.EngineRun(None, self.output_path)
         else:
+            if init_pose is not None:  # in the session's folder: it goes with the session
+                self.options.init = str(write_init_pose(self.workdir / "init.json", *init_pose))
             if self.options.subject is None:
                 # The engine must fit the very lengths the rig was built with.
                 subject = subject_of(arm_obj)
