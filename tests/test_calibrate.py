@@ -110,6 +110,17 @@ def test_uncertainties_and_file(clean_result, tmp_path):
     assert set(data["uncertainty"]["lengths"]) == set(sk.LIMBS)
     assert len(r.frames) == FAST.count
     assert "length mm" in r.table() and "±" in r.table()
+    assert r.warning is None and "warning" not in r.table()  # it beat the default
+
+
+def test_a_calibration_worse_than_the_default_says_so(clean_result):
+    """Worse on its own frames than the default proportions it started from: the table,
+    the subject file and the result all carry one warning with both costs."""
+    r = replace(clean_result, cost_initial=0.0152, cost_calibrated=0.0174)
+    assert r.warning.startswith("warning: ") and "0.0174 against 0.0152" in r.warning
+    assert r.table().splitlines()[-1] == r.warning
+    assert r.to_json()["notes"][-1] == r.warning
+    assert r.to_json()["notes"][:-1] == clean_result.to_json()["notes"]
 
 
 def test_hidden_arm_follows_the_other_side(tmp_path):

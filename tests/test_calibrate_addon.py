@@ -34,8 +34,14 @@ obj.pose.bones["clavicle"].location = (0.1, 0.0, 0.05)
 obj.pose.bones["clavicle"].keyframe_insert("location", frame=3)
 before = {b.name: b.length for b in obj.data.bones}
 subject = json.load(open(sys.argv[2]))
-summary = calibrate.apply_result(ctx, sys.argv[2])
+summary, applied = calibrate.apply_result(ctx, sys.argv[2])
 after = {b.name: b.length for b in obj.data.bones}
+# A subject the calibration warns about is not applied: rig and subject field unchanged.
+warned = dict(subject, lengths={n: 1.3 * v for n, v in subject["lengths"].items()},
+              notes=["column: ...", "warning: the calibrated subject fits its own frames worse"])
+open(sys.argv[2] + ".warned.json", "w").write(json.dumps(warned))
+warned_summary, warned_applied = calibrate.apply_result(ctx, sys.argv[2] + ".warned.json")
+after_warned = {b.name: b.length for b in obj.data.bones}
 pb.rotation_euler = (0.0, 0.0, 0.0)  # the keys must bring the values back
 obj.pose.bones["clavicle"].location = (0.0, 0.0, 0.0)
 ctx.scene.frame_set(4)
@@ -73,6 +79,8 @@ calibrate.ACTIVE["proc"] = calibrate.start_engine(
 stopping = calibrate.ACTIVE["proc"]
 calibrate.stop_active(grace=5.0)
 print("RESULT" + json.dumps({"before": before, "after": after, "summary": summary,
+      "applied": applied, "warned_summary": warned_summary, "warned_applied": warned_applied,
+      "after_warned": after_warned,
       "keys": {f"{k[0]}[{k[1]}]": v for k, v in fc.items()}, "heads": heads,
       "stored": json.loads(obj[armature.SUBJECT_PROP]), "cmd": cmd, "op_cmd": op_cmd,
       "subject_path": ctx.scene.hpso.subject_path, "refused": refused,
@@ -110,7 +118,10 @@ def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
     up, fore = r["heads"]["l_elbow"], r["heads"]["l_wrist"]
     assert sum((a - b) ** 2 for a, b in zip(up, fore)) ** 0.5 == pytest.approx(0.25, abs=1e-4)
     assert r["subject_path"] == str(path)
-    assert "rebuilt, keys kept" in r["summary"]
+    assert "rebuilt, keys kept" in r["summary"] and r["applied"] is True
+    assert r["warned_applied"] is False and r["after_warned"] == r["after"]
+    assert r["warned_summary"].startswith("Calibration not applied: the calibrated subject "
+                                          "fits its own frames worse"), r["warned_summary"]
     assert "Import a point-cloud sequence first" in r["refused"]
     assert r["cmd"] == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
                         "--seed", "3", "--viewpoint=0.0,-2.0,0.5", "--threads", "1"]

@@ -94,6 +94,33 @@ def test_kept_interim_lengths_fit_once(tmp_path):
     assert header["lengths"] == model.Subject().to_json()["lengths"] and len(frames) == 6
 
 
+def test_a_calibration_worse_than_the_default_is_no_candidate(monkeypatch):
+    """A calibration that fits its own frames worse than the default proportions lost a
+    limb: it is dropped with a note, and its frames stay held out for the others."""
+    from engine.calibration import calibrate as calmod
+    from engine.calibration.settings import CalibrationResult
+
+    def fake(seq, frames=None, viewpoints=None, seed=None, settings=None, report=None):
+        worse = seed == 1  # seed + 1 of the decision's seed 0
+        sub = model.Subject(lengths=model.Subject().lengths * (1.3 if worse else 0.95),
+                            radii=model.Subject().radii)
+        return CalibrationResult(
+            subject=sub, length_sd=np.zeros(9), radius_sd=np.zeros(9), flags={},
+            frames=[21] if worse else [20, 22], poses=np.zeros((1, 24)), scale=1.0,
+            cost_initial=0.010, cost_calibrated=0.020 if worse else 0.009, seconds=0.0)
+
+    monkeypatch.setattr(calmod, "calibrate", fake)
+    reopen = functools.partial(open_take, str(TINY))
+    out = online.decide(reopen, list(range(10)), None, None, 0,
+                        FitSettings(particles=24, starts=1, seed=3), threads=1)
+    dropped = online.calibrated_name(1)
+    assert dropped not in out["costs"] and "calibrated" in out["costs"], out["costs"]
+    assert f"{dropped}: fits its own frames worse than the default proportions " \
+           "(0.0200 against 0.0100), not a candidate" in out["note"], out["note"]
+    assert out["held_out"] == 8  # frame 21 is held out again; 20 and 22 are not
+    assert out["kept"] != dropped
+
+
 def test_subject_record_is_validated():
     good = {"type": "subject", "lengths": {}, "radii": {}, "refit": False}
     assert wire.decode(json.dumps(good))["type"] == "subject"

@@ -1,7 +1,8 @@
 """The subject when no subject file is given: fit at once, calibrate beside, keep the better.
 
 * The fit starts at once with the default proportions.
-* ``decide``: ``calibrate`` on the first seconds (once per seed of ``SEEDS``), then the
+* ``decide``: ``calibrate`` on the first seconds (once per seed of ``SEEDS``; one that fits
+  its own frames worse than the default proportions is dropped), then the
   candidates (each calibrated subject, the default proportions at a few global scales)
   tracked with the fit's own settings over a validation window (the calibration stretch and
   a second after it); one is kept instead of the default only if its mean cost over the
@@ -113,6 +114,11 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
         except EngineError as exc:
             failed += f"{name}: calibration failed ({exc}); "
         else:
+            if res.warning:  # worse than where it started on its own frames: lost a limb
+                failed += (f"{name}: fits its own frames worse than the default proportions "
+                           f"({res.cost_calibrated:.4f} against {res.cost_initial:.4f}), "
+                           "not a candidate; ")
+                continue
             results[name] = res
             used |= {int(n) for n in res.frames}
             subjects[name] = res.subject

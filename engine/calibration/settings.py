@@ -1,7 +1,7 @@
 """The calibration's settings (every knob, validated) and its result (subject, sds, flags).
 
 ``CalibrationResult.to_json`` is the subject file ``model.Subject.from_mapping`` reads back;
-``table`` its readable form.
+``table`` its readable form; ``warning`` says when the estimate is not to be used.
 """
 
 from __future__ import annotations
@@ -106,6 +106,20 @@ class CalibrationResult:
     source: str = ""
     notes: list[str] = field(default_factory=list)
 
+    @property
+    def warning(self) -> str | None:
+        """What the user must know before using the subject, or None: a calibration that
+        fits its own frames worse than the default proportions it started from has lost a
+        limb in a pose fit (or the stretch shows too little), and its lengths are not to be
+        trusted."""
+        if not self.cost_calibrated > self.cost_initial:
+            return None
+        return (f"warning: the calibrated subject fits its own frames worse than the default "
+                f"proportions (mean cost {self.cost_calibrated:.4f} against "
+                f"{self.cost_initial:.4f}): a pose fit has probably lost a limb. Try another "
+                "seed or stretch of frames, or fit without a subject file, which keeps a "
+                "calibration only where it fits frames it did not use better")
+
     def to_json(self) -> dict:
         """The subject file: ``model.Subject.from_mapping`` reads it back."""
         out = self.subject.to_json()
@@ -116,7 +130,7 @@ class CalibrationResult:
             "frames": [int(f) for f in self.frames],
         }
         out["source"] = self.source
-        out["notes"] = list(self.notes)
+        out["notes"] = list(self.notes) + ([self.warning] if self.warning else [])
         return out
 
     def table(self) -> str:
@@ -134,4 +148,6 @@ class CalibrationResult:
                      f"{self.cost_initial:.4f} (default proportions) -> "
                      f"{self.cost_calibrated:.4f} (calibrated); {self.seconds:.1f} s")
         lines += [f"note: {n}" for n in self.notes if n.startswith(("column", "hands"))]
+        if self.warning:
+            lines.append(self.warning)
         return "\n".join(lines)

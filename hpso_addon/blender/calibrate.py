@@ -1,5 +1,6 @@
 """Calibrate Subject's work: run ``python -m engine calibrate`` on the imported sequence,
-then set the subject file it writes and rebuild the rig with its lengths, keys kept.
+then set the subject file it writes and rebuild the rig with its lengths, keys kept (not
+when the calibration warns that its subject fits worse than the default proportions).
 
 The engine runs as a subprocess (``commands.calibrate_command``, no shell;
 ``client.engine_env``) started with ``--parent-watch`` and a stdin pipe Blender holds open
@@ -68,15 +69,29 @@ def stop_active(grace: float = 3.0) -> None:
     client.stop_process(proc, grace)
 
 
-def apply_result(context, path: str | Path) -> str:
+def warning_of(subject: dict) -> str | None:
+    """The calibration's warning in a subject file's notes (``CalibrationResult.warning``:
+    the estimate fits its own frames worse than the default proportions), or None."""
+    notes = subject.get("notes")
+    found = [n for n in notes if isinstance(n, str) and n.startswith("warning: ")] \
+        if isinstance(notes, list) else []
+    return found[0].removeprefix("warning: ") if found else None
+
+
+def apply_result(context, path: str | Path) -> tuple[str, bool]:
     """Read the calibrated subject file, set it as the scene's subject, rebuild the rig
-    (if there is one); returns a one-line summary.  ValueError on a bad file."""
+    (if there is one); returns (a one-line summary, whether it was applied).  A subject the
+    calibration itself warns about is left unapplied: the file stays for the user to set
+    by hand.  ValueError on a bad file."""
     subject = read_subject(str(path))
+    warning = warning_of(subject)
+    if warning is not None:
+        return (f"Calibration not applied: {warning}. The subject is in {path}", False)
     s = context.scene.hpso
     s.subject_path = str(path)
     lengths = subject.get("lengths", {})
     text = ", ".join(f"{n} {100 * v:.1f}" for n, v in lengths.items())
     if is_rig(s.armature):
         rebuild_rig(s.armature, subject)
-        return f"Calibrated subject (cm): {text}; {s.armature.name} rebuilt, keys kept"
-    return f"Calibrated subject (cm): {text}"
+        return f"Calibrated subject (cm): {text}; {s.armature.name} rebuilt, keys kept", True
+    return f"Calibrated subject (cm): {text}", True

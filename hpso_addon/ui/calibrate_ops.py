@@ -1,6 +1,6 @@
 """Calibrate Subject: a modal operator over ``blender.calibrate`` (the engine's calibrate
 command on the imported sequence; the subject it writes fills the settings and rebuilds the
-rig, keys kept).  From the UI a timer polls the engine so Blender stays responsive; Esc
+rig, keys kept, unless the calibration warns about it: then a warning and nothing changed).  From the UI a timer polls the engine so Blender stays responsive; Esc
 stops it.  ``execute`` (scripts, ``blender --background``, where modal timers never fire)
 waits for the engine in the call."""
 
@@ -100,9 +100,9 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
             self.report({"ERROR"}, said)
             return {"CANCELLED"}
         try:
-            s.status = calibrate.apply_result(context, self.output)
+            s.status, applied = calibrate.apply_result(context, self.output)
         except ValueError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"}, s.status)
+        self.report({"INFO"} if applied else {"WARNING"}, s.status)
         return {"FINISHED"}
