@@ -156,8 +156,14 @@ def test_fit_without_subject_starts_at_once_and_decides(tmp_path):
     calibrated = {online.calibrated_name(e) for e in online.SEEDS}
     assert len(calibrated) == len(online.SEEDS) >= 2
     defaults = set(online.candidates(online.CalibrationSettings().scales))
-    assert sub["held_out"] >= 1 and "calibrated" in c and set(c) - defaults <= calibrated
+    assert sub["held_out"] >= 1 and set(c) - defaults <= calibrated
     assert defaults <= set(c)
+    # The first calibration competed or the note says why not (on this sample, whose truth
+    # is the default proportions, both fit their own frames worse than the default).
+    first = online.calibrated_name(online.SEEDS[0])
+    if first not in c:
+        assert f"{first}: fits its own frames worse" in sub["note"] or \
+            f"{first}: calibration failed" in sub["note"], sub["note"]
     # The record's calibration is the calibrated candidate of the lowest held-out cost.
     if sub["kept"] in calibrated:
         assert sub["kept"] == min(calibrated & set(c), key=c.get)  # those that competed
