@@ -1,8 +1,9 @@
 """Calibrate Subject: a modal operator over ``blender.calibrate`` (the engine's calibrate
 command on the imported sequence; the subject it writes fills the settings and rebuilds the
-rig, keys kept, unless the calibration warns about it: then a warning and nothing changed).  From the UI a timer polls the engine so Blender stays responsive; Esc
-stops it.  ``execute`` (scripts, ``blender --background``, where modal timers never fire)
-waits for the engine in the call."""
+rig, keys kept; a subject the calibration warns about is reported and not applied).  From
+the UI a timer polls the engine so Blender stays responsive; Esc stops it.  ``execute``
+(scripts, ``blender --background``, where modal timers never fire) waits for the engine in
+the call."""
 
 from __future__ import annotations
 
