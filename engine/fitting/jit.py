@@ -20,11 +20,9 @@ numba's sleeping threads costs more than a small batch saves (docs/benchmarks.md
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import re
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 
 JIT = dict(nogil=True, cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
@@ -175,28 +173,45 @@ _keep_linked_callees_private()
 # poses on a tracked swarm's 200 points.
 SERIAL_WORK = 64 * 200
 
-_threads = threading.local()  # .allowed: the threads set outside every threads_for block
+_threads = threading.local()  # .allowed: the threads set outside every threads_for block;
+# .current: numba's count inside the innermost block (set by it)
 
 
-@contextlib.contextmanager
-def threads_for(poses: int, points: int = 200) -> Iterator[None]:
+class threads_for:  # noqa: N801 - used as a function: ``with threads_for(poses, points):``
     """Within the block, numba's parallel kernels use one thread when a batch of ``poses``
     poses on ``points`` points holds fewer than ``SERIAL_WORK`` pose-point pairs, else the
     threads set outside every ``threads_for`` block (so a large batch inside a small one's
     block gets them back).  Every parallel loop of the engine runs over independent poses,
-    so the numbers do not depend on it."""
-    import numba
+    so the numbers do not depend on it.  A block that keeps the count it is entered with
+    calls nothing of numba's (a tracked frame enters one per kernel call)."""
 
-    before = numba.get_num_threads()
-    outer = getattr(_threads, "allowed", None)
-    allowed = before if outer is None else outer
-    _threads.allowed = allowed
-    numba.set_num_threads(allowed if poses * points >= SERIAL_WORK else 1)
-    try:
-        yield
-    finally:
-        numba.set_num_threads(before)
-        _threads.allowed = outer
+    __slots__ = ("_want", "_before", "_outer")
+
+    def __init__(self, poses: int, points: int = 200):
+        self._want = poses * points >= SERIAL_WORK
+
+    def __enter__(self) -> None:
+        outer = getattr(_threads, "allowed", None)
+        if outer is None:
+            import numba
+
+            before = allowed = numba.get_num_threads()
+        else:
+            before, allowed = _threads.current, outer
+        want = allowed if self._want else 1
+        self._before, self._outer = before, outer
+        _threads.allowed, _threads.current = allowed, want
+        if want != before:
+            import numba
+
+            numba.set_num_threads(want)
+
+    def __exit__(self, *exc) -> None:
+        if _threads.current != self._before:
+            import numba
+
+            numba.set_num_threads(self._before)
+        _threads.current, _threads.allowed = self._before, self._outer
 
 
 def threads_allowed() -> int:

@@ -102,7 +102,8 @@ class ParticleStreams:
 
     def normal(self) -> np.ndarray:
         """The next (P, dim) standard-normal row (inverse CDF of a uniform row)."""
-        return ndtri(np.clip(self.uniform(), 1e-12, 1.0 - 1e-12))
+        u = self.uniform()
+        return ndtri(np.minimum(np.maximum(u, 1e-12, out=u), 1.0 - 1e-12, out=u))  # np.clip's
 
     def pso(self) -> tuple[np.ndarray, np.ndarray]:
         """The next iteration's (r1, r2), each (P, dim)."""

@@ -173,11 +173,13 @@ class Tracker:
         self._scale = settings.track_spread * np.where(self.is_warm, 1.0,
                                                        settings.explore_scale)[:, None]
         self.phase_list = phases(settings.flat)
+        self._flat_phases = phases(flat=True)  # a tracked frame's (FitSettings.track_flat)
         self.last: np.ndarray | None = None
         self.prev: np.ndarray | None = None
         self.state: SwarmState | None = None
         self.limb_hist: deque = deque(maxlen=settings.lost_window)
         self.cost_hist: deque = deque(maxlen=settings.lost_window)
+        self._medians: tuple | None = None  # (limb_hist's, cost_hist's) median, or None
         self.evaluations = 0  # cost evaluations by this process (particles x calls)
         self.swarm_iterations = 0  # PSO iterations (each one global-best collective)
         # When a list: one (phase number, best cost, best pose) per PSO iteration, for
@@ -200,6 +202,7 @@ class Tracker:
         self.state = None
         self.limb_hist.clear()
         self.cost_hist.clear()
+        self._medians = None
 
     def set_pose(self, params: np.ndarray) -> None:
         """Warm-start the next frame from ``params`` (24,) instead of bootstrapping."""
@@ -263,6 +266,7 @@ class Tracker:
                     x, f, limb, mode = x2, f2, limb2, "recover"
         self.limb_hist.append(limb)
         self.cost_hist.append(f)
+        self._medians = None
         self.prev, self.last = self.last, x.copy()
         joints = fk_kernel.joints_one(x, self.subject.lengths)
         iters = int(sum(p["iterations"] for p in log))
@@ -321,6 +325,12 @@ class Tracker:
             return self._problem(self.cost_settings).evaluate_limbs(x[None])[0]
         return np.asarray(self.cost.evaluate_limbs(
             x[None], self.subject, self._fd, self.cost_settings), np.float64)[0]
+
+    def _hist_medians(self) -> tuple[np.ndarray, float]:
+        """The recent frames' median limb costs (L,) and median cost, once per frame."""
+        if self._medians is None:
+            self._medians = (_median(self.limb_hist), float(_median(self.cost_hist)))
+        return self._medians
 
     def _gbest(self, st: SwarmState) -> tuple[float, np.ndarray]:
         if st.n:
@@ -447,7 +457,7 @@ class Tracker:
 
     def _track(self, bounds: Bounds) -> tuple[np.ndarray, float, list]:
         self.streams.start(self._index, 0)
-        phase_list = phases(flat=True) if self.s.track_flat else self.phase_list
+        phase_list = self._flat_phases if self.s.track_flat else self.phase_list
         rule = self.s.track_flat_stop if self.s.track_flat else self.s.track_stop
         return self._run(bounds, phase_list, self.last, bootstrap=False, rule=rule)
 
@@ -465,10 +475,9 @@ class Tracker:
         self.evaluations += res.evaluations
         limb = self._limb_cost(res.x)
         g = self.s.track_gate
-        med = float(_median(self.cost_hist))
+        limb_med, med = self._hist_medians()
         floor = self.s.lost_floor * med
-        ok = res.f <= g * med and bool(
-            (limb <= g * _median(self.limb_hist) + floor).all())
+        ok = res.f <= g * med and bool((limb <= g * limb_med + floor).all())
         if not ok:
             return None, None, None, None
         log = [{"phase": 0, "iterations": 0, "cost": res.f, "lm": res.iterations}]
@@ -493,7 +502,11 @@ class Tracker:
             old = act & ~new
             x[:, old] += (0.3 * SPREAD * z)[:, old]
         else:
-            x[:, act] += (self._scale * SPREAD * z)[:, act]
+            step = self._scale * SPREAD * z
+            if act.all():  # a flat phase: the same numbers without the masks
+                x += step
+            else:
+                x[:, act] += step[:, act]
             if first and self.prev is not None:
                 x[self._row[1]] = self.last + (self.last - self.prev)
             if first and self.s.collar_swap > 0 and \
@@ -603,8 +616,7 @@ class Tracker:
         """Re-explore lost limbs (or re-bootstrap a lost trunk); empty log if none."""
         if len(self.limb_hist) < 3:
             return x, f, limb, []
-        med = _median(self.limb_hist)
-        med_total = float(_median(self.cost_hist))
+        med, med_total = self._hist_medians()
         floor = self.s.lost_floor * med_total
         lost = limb > self.s.lost_factor * med + floor
         log: list[dict] = []
@@ -661,7 +673,7 @@ class Tracker:
         if self.s.arm_check <= 0 or len(self.limb_hist) < 3:
             return x, f, limb, []
         trunk = _TRUNK_LIMB
-        if limb[trunk] <= self.s.arm_check * _median(self.limb_hist)[trunk]:
+        if limb[trunk] <= self.s.arm_check * self._hist_medians()[0][trunk]:
             return x, f, limb, []
         log: list[dict] = []
         for k, g in enumerate((_ARM["l"], _ARM["r"])):
