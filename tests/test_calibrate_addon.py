@@ -34,13 +34,14 @@ obj.pose.bones["clavicle"].location = (0.1, 0.0, 0.05)
 obj.pose.bones["clavicle"].keyframe_insert("location", frame=3)
 before = {b.name: b.length for b in obj.data.bones}
 subject = json.load(open(sys.argv[2]))
-summary, applied = calibrate.apply_result(ctx, sys.argv[2])
+status, summary, applied = calibrate.apply_result(ctx, sys.argv[2])
 after = {b.name: b.length for b in obj.data.bones}
 # A subject the calibration warns about is not applied: rig and subject field unchanged.
 warned = dict(subject, lengths={n: 1.3 * v for n, v in subject["lengths"].items()},
               notes=["column: ...", "warning: the calibrated subject fits its own frames worse"])
 open(sys.argv[2] + ".warned.json", "w").write(json.dumps(warned))
-warned_summary, warned_applied = calibrate.apply_result(ctx, sys.argv[2] + ".warned.json")
+warned_status, warned_summary, warned_applied = calibrate.apply_result(
+    ctx, sys.argv[2] + ".warned.json")
 after_warned = {b.name: b.length for b in obj.data.bones}
 pb.rotation_euler = (0.0, 0.0, 0.0)  # the keys must bring the values back
 obj.pose.bones["clavicle"].location = (0.0, 0.0, 0.0)
@@ -79,6 +80,7 @@ calibrate.ACTIVE["proc"] = calibrate.start_engine(
 stopping = calibrate.ACTIVE["proc"]
 calibrate.stop_active(grace=5.0)
 print("RESULT" + json.dumps({"before": before, "after": after, "summary": summary,
+      "status": status, "warned_status": warned_status,
       "applied": applied, "warned_summary": warned_summary, "warned_applied": warned_applied,
       "after_warned": after_warned,
       "keys": {f"{k[0]}[{k[1]}]": v for k, v in fc.items()}, "heads": heads,
@@ -122,6 +124,12 @@ def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
     assert r["warned_applied"] is False and r["after_warned"] == r["after"]
     assert r["warned_summary"].startswith("Calibration not applied: the calibrated subject "
                                           "fits its own frames worse"), r["warned_summary"]
+    # The panel's status line stays short; the full message goes to the report (Info log).
+    assert r["status"].startswith("Subject calibrated: ") and \
+        r["status"].endswith(" rebuilt, keys kept"), r["status"]
+    assert r["warned_status"].startswith("Calibration not applied") and "Info log" in \
+        r["warned_status"]
+    assert max(len(r["status"]), len(r["warned_status"])) <= 80
     assert "Import a point-cloud sequence first" in r["refused"]
     assert r["cmd"] == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
                         "--seed", "3", "--viewpoint=0.0,-2.0,0.5", "--threads", "1"]

@@ -101,9 +101,9 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
             self.report({"ERROR"}, said)
             return {"CANCELLED"}
         try:
-            s.status, applied = calibrate.apply_result(context, self.output)
+            s.status, message, applied = calibrate.apply_result(context, self.output)
         except ValueError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"} if applied else {"WARNING"}, s.status)
+        self.report({"INFO"} if applied else {"WARNING"}, message)
         return {"FINISHED"}
