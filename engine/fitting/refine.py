@@ -55,18 +55,11 @@ class Refined:
     evaluations: int  # poses evaluated (residual rows + cost candidates)
 
 
-_ONES = np.ones(0)  # read-only unit weights, as many as the most rows seen
-
-
 def _weights(r: np.ndarray, n_points: int, n_limbs: int) -> np.ndarray:
     """Row weights of the step's least squares: r (M,) is N point rows, then (with
     M2D_IN_STEP) the L limbs' model->data rows."""
     if WEIGHTING == "plain":
-        global _ONES
-        if _ONES.shape[0] < r.shape[0]:
-            _ONES = np.ones(r.shape[0])
-            _ONES.flags.writeable = False
-        return _ONES[:r.shape[0]]
+        return np.ones(r.shape[0])
     eps = np.full(r.shape[0], EPS / n_limbs)
     eps[:n_points] = EPS / n_points
     return 1.0 / np.maximum(r, eps)
