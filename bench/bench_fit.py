@@ -12,7 +12,8 @@ frames' own seconds (``FrameFit.seconds``, as in the fit's records; the bootstra
 apart), after the kernels are compiled.  The plain hierarchical PSO is the paper's
 algorithm on our cost: its five phases on every frame, warm-started from the last pose,
 100 particles, all points, no local refinement (``PLAIN``).  For the ratio the two
-alternate take by take over ``PASSES`` passes and each rate is over the summed seconds.
+alternate take by take over ``PASSES`` passes and each rate is over the summed seconds; the
+"best of the passes" rates take each frame's least time over the passes instead.
 A take's bootstrap time is the median over those passes' first frames and ``BOOT_REPEATS``
 more bootstraps of the same frame (the measured target is the mean of the takes' medians).
 """
@@ -49,7 +50,7 @@ SEQUENCES = [  # (name, BVH path under the shared folder, BVH frames)
 # particles, pure swarm on all the frame's points, no swap particles.
 PLAIN = FitSettings(particles=100, track_flat=False, refine=0, refine_bootstrap=0,
                     swarm_points=0, collar_swap=0.0)
-PASSES = 2  # passes of the default / plain comparison, alternating
+PASSES = 3  # passes of the default / plain comparison, alternating
 BOOT_REPEATS = 5  # extra bootstraps of each take's first frame, for the median
 
 
@@ -105,6 +106,7 @@ def track(data: Data, settings: FitSettings, n: int | None = None) -> dict:
         "track_fps": float(len(secs_t) / secs_t.sum()) if len(secs_t) else None,
         "track_iterations": float(np.mean(its[1:])) if len(its) > 1 else None,
         "recovered_frames": modes.count("recover"),
+        "frame_seconds": secs[1:],
     }
 
 
@@ -220,6 +222,11 @@ def main(argv: list[str] | None = None) -> int:
         secs = sum(x["track_seconds"] for x in rs)
         r["track_fps"] = sum(x["tracked"] for x in rs) / secs if secs > 0 else None
         r["passes"] = [x["track_fps"] for x in rs]
+        # each tracked frame's least disturbed time over the passes (the fits repeat to
+        # the bit, so frame k is the same work in every pass)
+        best = np.min([x.pop("frame_seconds") for x in rs], axis=0)
+        r["best_fps"] = float(best.size / best.sum()) if best.size else None
+        r.pop("frame_seconds", None)
         results["tracking"][key] = r
     for name, data in datas.items():  # one bootstrap a pass is too few to time it by
         r = results["tracking"][name]
@@ -248,8 +255,14 @@ def main(argv: list[str] | None = None) -> int:
     fps = np.mean([rows[k]["track_fps"] for k in datas])
     plain = np.mean([rows[k + " plain HPSO"]["track_fps"] for k in datas])
     boot = np.mean([rows[k]["bootstrap_s"] for k in datas])
+    best = np.mean([rows[k]["best_fps"] for k in datas])
+    best_plain = np.mean([rows[k + " plain HPSO"]["best_fps"] for k in datas])
     results["summary"] = {"mean_mm": allm, "track_fps": fps, "plain_fps": plain,
-                          "ratio": fps / plain, "bootstrap_s": boot}
+                          "ratio": fps / plain, "bootstrap_s": boot, "best_fps": best,
+                          "best_plain_fps": best_plain, "best_ratio": best / best_plain}
+    print(f"each frame's best of the {PASSES} passes: {best:.1f} frames/s against the plain "
+          f"PSO's {best_plain:.1f}, {best / best_plain:.1f}x (the cost of the work itself, "
+          "with the machine's slow spells left out)")
     print(f"measured: {allm:.1f} mm, {fps:.1f} frames/s (target >= 150), {fps / plain:.1f}x "
           f"the plain hierarchical PSO's {plain:.1f} frames/s (target >= 10x), bootstrap "
           f"{boot:.2f} s (target <= 0.3 s)")
