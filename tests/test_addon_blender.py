@@ -214,6 +214,11 @@ def test_panels_draw_and_their_operators_exist(session):
     assert {"hpso.import_cloud", "hpso.add_armature", "hpso.fit_sequence",
             "hpso.fit_current_frame"} <= set(session["panel_after"]["operators"])
     assert any("mean error" in label for label in session["panel_after"]["labels"])
+    # the rig's limbs, by the model table's labels in its order
+    labels = session["panel_after"]["labels"]
+    assert [x for x in labels if x in ("trunk", "left collar", "left upper arm",
+                                       "right forearm")] == [
+        "trunk", "left collar", "left upper arm", "right forearm"]
 
 
 def test_disable_unregisters_everything(session):

@@ -609,3 +609,21 @@ def test_scene_command_on_a_rendered_room(tmp_path):
     bad = commands.scene_command(sys.executable, tmp_path / "t" / "cloud.npz", tmp_path / "x.json")
     message = client.run_to_end(bad, timeout=120)
     assert message.startswith("error: ") and "--sensor-frame" in message
+
+
+def test_the_panel_lists_limbs_in_body_order_by_their_labels():
+    """The subject table follows the model table: trunk, neck, head, then each side's
+    collar, upper arm and forearm, by label (a subject file's lengths are keyed by bone
+    name, in any order)."""
+    subject = json.loads(json.dumps({"lengths": dict(sorted(sk.DEFAULT_LENGTHS.items())),
+                                     "radii": dict(sk.DEFAULT_RADII)}))
+    rows = rig.limb_table(subject)
+    assert [r[0] for r in rows] == [b["label"] for b in sk.BONES]
+    assert rows[0][0] == "trunk" and rows[4][0] == "left upper arm"
+    by_label = {b["label"]: b["name"] for b in sk.BONES}
+    for label, length, radius in rows:
+        assert length == sk.DEFAULT_LENGTHS[by_label[label]]
+        assert radius == sk.DEFAULT_RADII[by_label[label]]
+    # a radius the mapping lacks is 0; a name the table does not hold comes last, as written
+    odd = rig.limb_table({"lengths": {"extra": 0.1, "head": 0.2}})
+    assert odd == [("head", 0.2, 0.0), ("extra", 0.1, 0.0)]

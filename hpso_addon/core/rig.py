@@ -89,6 +89,18 @@ def subject_radii(subject: dict | None) -> dict[str, float]:
     return radii
 
 
+def limb_table(subject: dict) -> list[tuple[str, float, float]]:
+    """(label, length, radius) in metres per limb a subject mapping holds, in the model
+    table's order (trunk, neck, head, then each side's collar, upper arm and forearm) and
+    named by the table's labels ("left upper arm"), as the panel lists them; a radius the
+    mapping lacks is 0, a name the table does not hold comes last, as written."""
+    lengths, radii = subject.get("lengths") or {}, subject.get("radii") or {}
+    names = [b["name"] for b in sk.BONES if b["name"] in lengths]
+    names += [n for n in lengths if n not in names]
+    label = {b["name"]: b["label"] for b in sk.BONES}
+    return [(label.get(n, n), lengths[n], radii.get(n, 0.0)) for n in names]
+
+
 def bone_specs(subject: dict | None = None) -> list[BoneSpec]:
     """Every bone of the rig, parents first, with rest heads chained tail to head."""
     lengths = subject_lengths(subject)

@@ -63,6 +63,7 @@ class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
 
     def draw(self, context):
         from ..blender.armature import is_rig, subject_of
+        from ..core.rig import limb_table
 
         layout = self.layout
         s = context.scene.hpso
@@ -77,12 +78,11 @@ class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
             except ValueError as exc:  # edited by hand: say so where the lengths would be
                 layout.label(text=str(exc), icon="ERROR")
                 subject = {}
-            lengths, radii = subject.get("lengths", {}), subject.get("radii", {})
             grid = layout.grid_flow(row_major=True, columns=3, align=True)
-            for name in lengths:
-                grid.label(text=name)
-                grid.label(text=f"L {lengths[name] * 100:.1f} cm")
-                grid.label(text=f"r {radii.get(name, 0.0) * 100:.1f} cm")
+            for label, length, radius in limb_table(subject):
+                grid.label(text=label)
+                grid.label(text=f"L {length * 100:.1f} cm")
+                grid.label(text=f"r {radius * 100:.1f} cm")
 
 
 class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
