@@ -213,9 +213,12 @@ def test_panels_draw_and_their_operators_exist(session):
         assert panel["missing_operators"] == [] and panel["bad_props"] == []
     assert {"hpso.import_cloud", "hpso.add_armature", "hpso.fit_sequence",
             "hpso.fit_current_frame"} <= set(session["panel_after"]["operators"])
-    assert any("mean error" in label for label in session["panel_after"]["labels"])
-    # the rig's limbs, by the model table's labels in its order
     labels = session["panel_after"]["labels"]
+    keyed = [x for x in labels if x.endswith(" frames keyed")]
+    assert keyed and labels[labels.index(keyed[0]) + 1].startswith("mean error ")
+    # a sidebar cuts a long label in the middle: every label of the panel stays short
+    assert max(len(x) for x in labels) <= 40, max(labels, key=len)
+    # the rig's limbs, by the model table's labels in its order
     assert [x for x in labels if x in ("trunk", "left collar", "left upper arm",
                                        "right forearm")] == [
         "trunk", "left collar", "left upper arm", "right forearm"]

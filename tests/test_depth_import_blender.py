@@ -123,8 +123,7 @@ def test_show_removed_toggle_hides_the_removed_points(imported):
     scene.frame_set(0)
     drawn = _draw(panel.HPSO_PT_main, bpy.context)
     assert ("prop", "show_removed") in drawn
-    assert ("label", f"{depth.kept_points(imported, 0)} points kept as the person "
-                     "(frame 0)") in drawn
+    assert ("label", f"{depth.kept_points(imported, 0)} points kept (frame 0)") in drawn
 
 
 def cloud_shown() -> str:

@@ -43,7 +43,7 @@ class HPSO_PT_main(_MocapPanel, bpy.types.Panel):
                 frame = context.scene.frame_current
                 kept = depth.kept_points(s.cloud, frame)
                 if kept is not None:
-                    box.label(text=f"{kept} points kept as the person (frame {frame})")
+                    box.label(text=f"{kept} points kept (frame {frame})")
                 removed = depth.removed_objects(context.scene)
                 row = box.row()
                 row.prop(s, "show_removed")
@@ -132,17 +132,20 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
         if is_rig(s.armature):
             kept = s.armature.get(keying.KEPT_PROP)
             if kept is not None:
-                layout.label(text=f"{int(kept[1])} points kept as the person (frame {int(kept[0])})")
+                layout.label(text=f"person: {int(kept[1])} points (frame {int(kept[0])})")
             costs = keying.keyed_costs(s.armature)
             if costs:
                 box = layout.box()
                 values = [c for _, c in costs]
-                box.label(text=f"{len(costs)} frames keyed: mean error {sum(values) / len(values):.4g}, "
-                               f"worst {max(values):.4g}")
+                # one short line each: a sidebar label is cut in the middle where it is long
+                box.label(text=f"{len(costs)} frames keyed")
+                box.label(text=f"mean error {sum(values) / len(values):.3g}, "
+                               f"worst {max(values):.3g}")
                 current = dict(costs).get(context.scene.frame_current)
                 if current is not None:
                     box.label(text=f"frame {context.scene.frame_current}: error {current:.4g}")
                 worst = sorted(costs, key=lambda fc: -fc[1])[:5]
+                box.label(text="worst frames:")
                 flow = box.grid_flow(row_major=True, columns=2, align=True)
                 for frame, cost in worst:
                     flow.label(text=f"frame {frame}")
