@@ -125,11 +125,10 @@ def test_rebuild_keeps_keys_and_sets_lengths(tmp_path):
     assert r["warned_summary"].startswith("Calibration not applied: the calibrated subject "
                                           "fits its own frames worse"), r["warned_summary"]
     # The panel's status line stays short; the full message goes to the report (Info log).
-    assert r["status"].startswith("Subject calibrated: ") and \
-        r["status"].endswith(" rebuilt, keys kept"), r["status"]
+    assert r["status"] == "Subject calibrated, rig rebuilt", r["status"]
     assert r["warned_status"].startswith("Calibration not applied") and "Info log" in \
         r["warned_status"]
-    assert max(len(r["status"]), len(r["warned_status"])) <= 80
+    assert max(len(r["status"]), len(r["warned_status"])) <= 40  # a sidebar's width
     assert "Import a point-cloud sequence first" in r["refused"]
     assert r["cmd"] == ["/py", "-m", "engine", "calibrate", "in.npz", "--output", "out.json",
                         "--seed", "3", "--viewpoint=0.0,-2.0,0.5", "--threads", "1"]

@@ -80,23 +80,21 @@ def warning_of(subject: dict) -> str | None:
 
 def apply_result(context, path: str | Path) -> tuple[str, str, bool]:
     """Read the calibrated subject file, set it as the scene's subject, rebuild the rig
-    (if there is one); returns (a short status for the panel, the full message for the
-    report and the Info log, whether it was applied).  A subject the calibration itself
+    (if there is one); returns (a status short enough for the sidebar's one label, the
+    full message for the report and the Info log, whether it was applied).  A subject the calibration itself
     warns about is left unapplied: the file stays for the user to set by hand.  ValueError
     on a bad file."""
     subject = read_subject(str(path))
     warning = warning_of(subject)
     if warning is not None:
-        return ("Calibration not applied: it fits worse than the default proportions "
-                "(Info log)", f"Calibration not applied: {warning}. The subject is in {path}",
-                False)
+        return ("Calibration not applied: see Info log",
+                f"Calibration not applied: {warning}. The subject is in {path}", False)
     s = context.scene.hpso
     s.subject_path = str(path)
     lengths = subject.get("lengths", {})
     text = ", ".join(f"{n} {100 * v:.1f}" for n, v in lengths.items())
     if is_rig(s.armature):
         rebuild_rig(s.armature, subject)
-        done = f"{s.armature.name} rebuilt, keys kept"
-        return (f"Subject calibrated: {done}",
-                f"Calibrated subject (cm): {text}; {done}", True)
+        return ("Subject calibrated, rig rebuilt",
+                f"Calibrated subject (cm): {text}; {s.armature.name} rebuilt, keys kept", True)
     return "Subject calibrated", f"Calibrated subject (cm): {text}", True

@@ -11,6 +11,8 @@ import tempfile
 
 import bpy
 
+from .panel import redraw
+
 
 class HPSO_OT_calibrate_subject(bpy.types.Operator):
     """Estimate the subject's limb lengths and radii from the imported sequence (the
@@ -43,6 +45,7 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
             self.report({"ERROR"}, f"Cannot start the engine: {exc}")
             return False
         s.status = "Calibrating the subject..."
+        redraw(context)
         return True
 
     def invoke(self, context, event):
@@ -95,6 +98,7 @@ class HPSO_OT_calibrate_subject(bpy.types.Operator):
         lines = [ln for ln in self.log.read().splitlines() if ln.strip()]
         self.log.close()
         s = context.scene.hpso
+        redraw(context)  # the panel's status and subject table change below
         if code != 0:
             s.status = "Calibration failed"
             said = lines[-1].removeprefix("error: ") if lines else f"engine exited with {code}"

@@ -16,6 +16,8 @@ import time
 import bpy
 from bpy.props import StringProperty
 
+from .panel import redraw
+
 # The one running fit (Blender has one UI thread; a second fit waits for the first), and
 # the last one that ended (``last``: what it keyed, when Esc stopped it).
 ACTIVE: dict = {"session": None, "cancel": False, "last": None}
@@ -240,7 +242,7 @@ def _show(op, context, session, force: bool = False) -> None:
     if session.done != op.shown_done and session.frames and session.stopped_at is None:
         op.shown_done = session.done
         context.scene.frame_set(session.frames[-1]["frame"])  # the viewport shows it grow
-    _redraw(context)
+    redraw(context)
 
 
 def _end(op, context, session):
@@ -255,7 +257,7 @@ def _end(op, context, session):
         context.scene.frame_set(session.frames[-1]["frame"])  # the last frames keyed since
     result = op._finish(context, session)
     _cleanup(session)
-    _redraw(context)
+    redraw(context)
     return result
 
 
@@ -290,19 +292,6 @@ def _finish(op, context, session):
     else:
         op.report({"INFO"}, f"Keyed {session.done} frames{skipped}")
     return {"FINISHED"}
-
-
-def _redraw(context):
-    """Redraw the sidebars (the panel) and the status bar; a frame change redraws the
-    viewports by itself."""
-    for window in context.window_manager.windows:
-        for area in window.screen.areas:
-            if area.type == "STATUSBAR":
-                area.tag_redraw()
-            elif area.type == "VIEW_3D":
-                for region in area.regions:
-                    if region.type == "UI":
-                        region.tag_redraw()
 
 
 class HPSO_OT_fit_sequence(_FitBase, bpy.types.Operator):

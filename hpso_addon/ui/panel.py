@@ -57,6 +57,20 @@ class HPSO_PT_main(_MocapPanel, bpy.types.Panel):
                 box.prop(s, "background")
 
 
+def redraw(context) -> None:
+    """Redraw the sidebars (the panel) and the status bar: an operator's modal timer changes
+    what the panel shows, which Blender redraws only on an event over it otherwise (a frame
+    change redraws the viewports by itself)."""
+    for window in context.window_manager.windows:
+        for area in window.screen.areas:
+            if area.type == "STATUSBAR":
+                area.tag_redraw()
+            elif area.type == "VIEW_3D":
+                for region in area.regions:
+                    if region.type == "UI":
+                        region.tag_redraw()
+
+
 class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
     bl_label = "Subject"
     bl_parent_id = "HPSO_PT_main"
@@ -78,11 +92,17 @@ class HPSO_PT_subject(_MocapPanel, bpy.types.Panel):
             except ValueError as exc:  # edited by hand: say so where the lengths would be
                 layout.label(text=str(exc), icon="ERROR")
                 subject = {}
-            grid = layout.grid_flow(row_major=True, columns=3, align=True)
-            for label, length, radius in limb_table(subject):
-                grid.label(text=label)
-                grid.label(text=f"L {length * 100:.1f} cm")
-                grid.label(text=f"r {radius * 100:.1f} cm")
+            rows = limb_table(subject)
+            if rows:  # the names take most of the width: "right upper arm" stays whole
+                col = layout.column(align=True)
+                head = col.split(factor=0.6)
+                for text in ("", "L cm", "r cm"):
+                    head.label(text=text)
+                for label, length, radius in rows:
+                    row = col.split(factor=0.6)
+                    row.label(text=label)
+                    row.label(text=f"{length * 100:.1f}")
+                    row.label(text=f"{radius * 100:.1f}")
 
 
 class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
