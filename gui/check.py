@@ -20,6 +20,7 @@ from pathlib import Path
 
 JOINT_TOLERANCE = 1e-3  # metres: keyed armature vs the engine's reported joints
 MAX_TICK_GAP = 5.0  # seconds Blender may keep our timer waiting while a fit runs
+STATUS_CHARS = 40  # the panel's status is one label: a sidebar cuts a longer one in the middle
 ESC_SECONDS = 0.2  # no key may land later than this after Esc
 WINDOW_KEYS_PER_SECOND = 30.0  # Key Fit File in the window, redrawing as it goes
 
@@ -101,6 +102,8 @@ def main(out: Path) -> int:
         check_fit2(ok, out, res, fit2)
     if fit2:
         check_replay(ok, res.get("replay") or {})
+    if fit2:
+        check_calibrate(ok, out, res.get("calibrate") or {})
     check_screens(ok, out, res)
     check_cancel_drawn(ok, out)
     log = out / "blender.log"
@@ -207,6 +210,43 @@ def check_esc(ok: Checks, esc: dict, after: dict) -> None:
     ok(stopped is not None and stopped < MAX_TICK_GAP, "the window read the Esc promptly",
        f"the operator stopped {stopped} s after the key press (xdotool took "
        f"{esc.get('xdotool_seconds')} s)")
+
+
+def check_calibrate(ok: Checks, out: Path, cal: dict) -> None:
+    """Calibrate Subject from its button: the engine ran beside a responsive window, the
+    operator ended with its outcome on the panel in a few words, and the rig, its keys and
+    the subject field follow the outcome (rebuilt with the keys kept, or left as they were
+    when the calibration warns that it fits worse than the default proportions)."""
+    ok("RUNNING_MODAL" in cal.get("result", []) and cal.get("engines_seen", 0) > 0,
+       "Calibrate Subject ran the engine from a modal operator",
+       f"operator {cal.get('result')}, engine processes seen {cal.get('engines_seen')}")
+    ok(not cal.get("modal_operators") and not cal.get("engine_processes"),
+       "Calibrate Subject ended and left no engine",
+       f"{cal.get('seconds')} s; left {cal.get('modal_operators')} {cal.get('engine_processes')}")
+    gap = cal.get("max_gap", float("inf"))
+    ok(gap < MAX_TICK_GAP, "Blender stays responsive while the subject calibrates",
+       f"longest wait for a 0.2 s timer: {gap:.2f} s over {cal.get('ticks')} ticks")
+    status = str(cal.get("status", ""))
+    applied = status.startswith("Subject calibrated")
+    warned = status.startswith("Calibration not applied")
+    ok((applied or warned) and len(status) <= STATUS_CHARS,
+       f"the calibration's outcome on the panel, at most {STATUS_CHARS} characters", repr(status))
+    before, after = cal.get("before", {}), cal.get("after", {})
+    if applied:
+        ok(after.get("subject_path") != before.get("subject_path")
+           and after.get("lengths") != before.get("lengths")
+           and after.get("keys") == before.get("keys"),
+           "applied: the subject field set, the rig rebuilt, every key kept",
+           f"subject {before.get('subject_path')!r} -> {after.get('subject_path')!r}, keys "
+           f"{before.get('keys')} -> {after.get('keys')}")
+    elif warned:
+        ok(after == before, "not applied: the rig, its keys and the subject field unchanged",
+           f"keys {before.get('keys')} -> {after.get('keys')}")
+    f = out / "07b_calibrated.sidebar.ocr.txt"
+    text = f.read_text(errors="replace") if f.exists() else ""
+    line = next((ln.strip() for ln in text.splitlines()  # not the "Calibrate Subject" button
+                 if re.search(r"subject calibrated|calibration not", ln.lower())), "")
+    ok(bool(line), "07b_calibrated: the panel shows the outcome (OCR)", repr(line))
 
 
 def check_replay(ok: Checks, rep: dict) -> None:

@@ -22,7 +22,9 @@ The driver only *observes* and writes ``result.json`` (plus the screenshots it a
 6. run Fit Sequence again to the end; record every keyed frame's joint positions, evaluated from
    the armature in world space, for comparison with the engine's JSON Lines output;
 7. Key Fit File, modal, of a long file made of fit 2's records (keying in the window with a
-   backlog: frames keyed per second with the window redrawing).
+   backlog: frames keyed per second with the window redrawing);
+8. Calibrate Subject, modal, on the imported sample: the window's responsiveness while the
+   engine calibrates, the status it ends with, and the rig and the keys before and after.
 """
 
 from __future__ import annotations
@@ -51,12 +53,13 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--engine-python", default=None,
                    help="set the add-on's engine-Python preference (default: none set)")
     p.add_argument("--module", required=True, help="the extension's module, bl_ext.REPO.ID")
-    p.add_argument("--cancel-at", type=float, default=0.3,
+    p.add_argument("--cancel-at", type=float, default=0.25,
                    help="press Esc once this fraction of the frames is keyed")
-    # 2000 particles on one thread slow the fit to a few frames/s (the engine tracks the sample
-    # at ~6 ms a frame with its defaults), so the keys are seen streaming in and Esc lands
-    # while frames are still coming.
-    p.add_argument("--particles", type=int, default=2000, help="set in the panel; 0 = default")
+    # 5000 particles on one thread slow the tracking to a few frames/s (the engine tracks the
+    # sample at ~2 ms a frame with its defaults; with 2000 the 60 frames came in 4-5 s, keyed
+    # a second's burst at a time, and Esc once landed after the last), so the keys are seen
+    # streaming in and Esc lands while frames are still coming.
+    p.add_argument("--particles", type=int, default=5000, help="set in the panel; 0 = default")
     p.add_argument("--threads", type=int, default=1, help="set in the panel; 0 = default")
     p.add_argument("--replay-frames", type=int, default=600,
                    help="frames of the long file keyed by Key Fit File (step 7)")
@@ -197,8 +200,8 @@ def modal_running() -> list[str]:
 RUN_TAG = os.environ.get("HPSO_GUI_TAG", "")
 
 
-def engine_processes() -> list[dict]:
-    """Live engine processes (python ... -m engine fit ...) started from this Blender.
+def engine_processes(command: str = "fit") -> list[dict]:
+    """Live engine processes (python ... -m engine COMMAND ...) started from this Blender.
 
     /proc in the root is the host's, where other programs may run the engine too; ours carry the
     HPSO_GUI_TAG variable in_root.sh gave Blender (the add-on passes its environment on), which
@@ -216,7 +219,7 @@ def engine_processes() -> list[dict]:
         if not RUN_TAG or f"HPSO_GUI_TAG={RUN_TAG}".encode() not in env:
             continue
         argv = [a.decode(errors="replace") for a in raw.split(b"\0") if a]
-        if "engine" not in argv or "fit" not in argv:
+        if "engine" not in argv or command not in argv:
             continue
         state = stat.rsplit(")", 1)[1].split()[0]
         found.append({"pid": int(pid), "argv": argv, "state": state, "zombie": state == "Z"})
@@ -350,6 +353,9 @@ def script():
     # ---- Key Fit File of a long file: how fast the window keys a backlog while redrawing.
     RESULT["replay"] = yield from replay_long_file(ARGS.replay_frames)
 
+    # ---- Calibrate Subject on the imported sample, as its button does.
+    RESULT["calibrate"] = yield from run_calibrate()
+
     # A user deletes every key (the action stays assigned, now empty): the panel, which lists
     # the keyed frames' errors, must still draw.  check.py reads blender.log for tracebacks.
     action = armature().animation_data.action
@@ -418,6 +424,52 @@ def run_fit(tag: str, total: int, cancel_at: float | None):
     step(f"{tag}_ended", ticks=len(samples), keys=samples[-1]["keys"],
          seconds=samples[-1]["t"])
     return {"samples": samples, "esc": esc_sent, "total_frames": total}
+
+
+def run_calibrate():
+    """Invoke Calibrate Subject as the UI does, observe it tick by tick until it ends, and
+    record the rig's bone lengths, the keys and the subject field before and after."""
+    arm = armature()
+    hp = bpy.context.scene.hpso
+
+    def rig_state() -> dict:
+        a = armature()
+        return {"lengths": {b.name: round(b.length, 6) for b in a.data.bones},
+                "keys": len(keyed_frames(a)), "subject_path": hp.subject_path}
+
+    before = rig_state()
+    bpy.context.view_layer.objects.active = arm
+    with override():
+        r = op("calibrate_subject")("INVOKE_DEFAULT")
+    t_start = time.monotonic()
+    step("calibrate_invoked", result=sorted(r), modal=modal_running())
+    gaps, engines_seen, shot = [], 0, False
+    while True:
+        t_yield = time.monotonic()
+        yield TICK
+        now = time.monotonic()
+        gaps.append(round(now - t_yield, 3))
+        engines = len([p for p in engine_processes("calibrate") if not p.get("zombie")])
+        engines_seen = max(engines_seen, engines)
+        running = bool(modal_running()) or engines > 0
+        if running and not shot and now - t_start > 3.0:
+            yield 0.3
+            screenshot("07a_calibrating", wait=True)
+            shot = True
+        if not running and len(gaps) > 1:
+            break
+        if now - t_start > STEP_TIMEOUT:
+            step("calibrate_timeout")
+            break
+    seconds = round(time.monotonic() - t_start, 2)
+    yield 1.0
+    screenshot("07b_calibrated", wait=True)
+    res = {"result": sorted(r), "seconds": seconds, "ticks": len(gaps),
+           "max_gap": max(gaps, default=0.0), "engines_seen": engines_seen,
+           "status": hp.status, "before": before, "after": rig_state(),
+           "engine_processes": engine_processes("calibrate"), "modal_operators": modal_running()}
+    step("calibrated", **{k: v for k, v in res.items() if k not in ("before", "after")})
+    return res
 
 
 def fit_ops_module():

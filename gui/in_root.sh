@@ -84,7 +84,7 @@ for png in "$OUT"/*.png; do
     [ -e "$png" ] || continue
     base=${png%.png}
     convert "$png" -format '%[fx:standard_deviation]' info: >"$base.stddev" 2>/dev/null || true
-    case $base in *running*|*before_esc*|*cancelled*) ;; *) continue ;; esac  # the judged ones
+    case $base in *running*|*before_esc*|*cancelled*|*calibrat*) ;; *) continue ;; esac  # judged
     [ -e "$base.crops" ] || continue
     while read -r label geom; do
         # Light text on Blender's dark theme: enlarge and invert; the white-on-blue of a progress

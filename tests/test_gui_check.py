@@ -71,6 +71,12 @@ def _good() -> tuple[dict, dict]:
         "joints": {str(f): _frame(f)["joints"] for f in range(TOTAL)},
         "replay": {"result": ["RUNNING_MODAL"], "frames": 600, "keyed": 600, "seconds": 4.0,
                    "frames_per_second": 150.0, "key_seconds": 1.0, "status": "done: 600 frames"},
+        "calibrate": {"result": ["RUNNING_MODAL"], "seconds": 70.0, "ticks": 300,
+                      "max_gap": 0.4, "engines_seen": 1,
+                      "status": "Calibration not applied: see Info log",
+                      "before": {"lengths": {"clavicle": 0.5}, "keys": 600, "subject_path": ""},
+                      "after": {"lengths": {"clavicle": 0.5}, "keys": 600, "subject_path": ""},
+                      "engine_processes": [], "modal_operators": []},
         "screenshots": [f"/x/{n}.png" for n in shots],
         "screenshot_state": {n: {"keys": 4 if "fit1" in n else 7} for n in shots},
     }
@@ -83,6 +89,7 @@ def _good() -> tuple[dict, dict]:
         "04a_fit2_running.sidebar.ocr.txt": "7/10 frames\n",
         "04a_fit2_running.statusbar.ocr.txt": "HPSO fit: 6/10 frames\n",
         "03_cancelled.sidebar.ocr.txt": "Fit Sequence\nstopped: 5 of 10 frames keyed; 2 more\n",
+        "07b_calibrated.sidebar.ocr.txt": "Calibrate Subject\nCalibration not applied: see Info l\n",
     }
     for n in shots:
         files[f"{n}.png"] = _png(1920, 1200)
@@ -115,6 +122,15 @@ def test_a_good_run_passes(tmp_path, capsys):
     res, files = _good()
     assert check.main(_write(tmp_path, res, files)) == 0
     assert "FAIL" not in capsys.readouterr().out
+
+
+def test_an_applied_calibration_passes(tmp_path, capsys):
+    res, files = _good()
+    res["calibrate"].update(status="Subject calibrated, rig rebuilt",
+                            after={"lengths": {"clavicle": 0.47}, "keys": 600,
+                                   "subject_path": "/r/cloud_subject.json"})
+    files["07b_calibrated.sidebar.ocr.txt"] = "Subject calibrated, rig rebuilt\n"
+    assert check.main(_write(tmp_path, res, files)) == 0, capsys.readouterr().out
 
 
 def _bad_all_keys_at_once(res, files):
@@ -212,6 +228,33 @@ def _bad_driver_error(res, files):
     res["error"] = "Traceback ...\nAttributeError: 'Scene' object has no attribute 'hpso'"
 
 
+def _bad_calibration_froze_the_window(res, files):
+    res["calibrate"]["max_gap"] = 12.0
+
+
+def _bad_calibration_status_cut(res, files):
+    res["calibrate"]["status"] = ("Calibration not applied: the calibrated subject fits its "
+                                  "own frames worse than the default proportions")
+
+
+def _bad_warned_calibration_applied(res, files):
+    res["calibrate"]["after"] = dict(res["calibrate"]["after"], lengths={"clavicle": 0.6})
+
+
+def _bad_applied_calibration_lost_keys(res, files):
+    res["calibrate"].update(status="Subject calibrated, rig rebuilt",
+                            after={"lengths": {"clavicle": 0.6}, "keys": 0,
+                                   "subject_path": "/r/cloud_subject.json"})
+
+
+def _bad_calibration_never_ran(res, files):
+    res["calibrate"].update(result=["CANCELLED"], engines_seen=0)
+
+
+def _bad_calibration_outcome_not_drawn(res, files):
+    files["07b_calibrated.sidebar.ocr.txt"] = "Calibrate Subject\nAdd HPSO Armature\n"
+
+
 @pytest.mark.parametrize("spoil", [
     _bad_all_keys_at_once, _bad_joint_off, _bad_engine_left, _bad_keys_lost,
     _bad_fit_finished_before_esc, _bad_progress_not_drawn, _bad_progress_ahead_of_keys,
@@ -220,6 +263,9 @@ def _bad_driver_error(res, files):
     _bad_keyed_after_esc, _bad_keys_seen_growing_after_esc, _bad_esc_seen_late,
     _bad_rest_not_said, _bad_keys_not_the_first_frames, _bad_window_keys_slowly,
     _bad_replay_incomplete, _bad_cli_failed, _bad_cli_fitted_part, _bad_cli_no_bvh,
+    _bad_calibration_froze_the_window, _bad_calibration_status_cut,
+    _bad_warned_calibration_applied, _bad_applied_calibration_lost_keys,
+    _bad_calibration_never_ran, _bad_calibration_outcome_not_drawn,
 ])
 def test_each_bad_run_fails(tmp_path, capsys, spoil):
     res, files = _good()
