@@ -114,7 +114,7 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
         except EngineError as exc:
             failed += f"{name}: calibration failed ({exc}); "
         else:
-            if res.warning:  # worse than where it started on its own frames: lost a limb
+            if res.warning:  # worse than where it started on its own frames
                 failed += (f"{name}: fits its own frames worse than the default proportions "
                            f"({res.cost_calibrated:.4f} against {res.cost_initial:.4f}), "
                            "not a candidate; ")

@@ -116,9 +116,10 @@ class CalibrationResult:
             return None
         return (f"warning: the calibrated subject fits its own frames worse than the default "
                 f"proportions (mean cost {self.cost_calibrated:.4f} against "
-                f"{self.cost_initial:.4f}): a pose fit has probably lost a limb. Try another "
-                "seed or stretch of frames, or fit without a subject file, which keeps a "
-                "calibration only where it fits frames it did not use better")
+                f"{self.cost_initial:.4f}), so its lengths are not to be trusted (a pose fit "
+                "may have lost a limb, or the frames show too little). Try another seed or "
+                "stretch of frames, or fit without a subject file, which keeps a calibration "
+                "only where it fits frames it did not use better")
 
     def to_json(self) -> dict:
         """The subject file: ``model.Subject.from_mapping`` reads it back."""
