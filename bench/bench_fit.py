@@ -106,7 +106,7 @@ def track(data: Data, settings: FitSettings, n: int | None = None) -> dict:
         "track_fps": float(len(secs_t) / secs_t.sum()) if len(secs_t) else None,
         "track_iterations": float(np.mean(its[1:])) if len(its) > 1 else None,
         "recovered_frames": modes.count("recover"),
-        "frame_seconds": secs[1:],
+        "frame_seconds": secs[1:],  # for the best of the passes; not kept in the JSON
     }
 
 
@@ -224,9 +224,9 @@ def main(argv: list[str] | None = None) -> int:
         r["passes"] = [x["track_fps"] for x in rs]
         # each tracked frame's least disturbed time over the passes (the fits repeat to
         # the bit, so frame k is the same work in every pass)
-        best = np.min([x.pop("frame_seconds") for x in rs], axis=0)
+        best = np.min([x["frame_seconds"] for x in rs], axis=0)
         r["best_fps"] = float(best.size / best.sum()) if best.size else None
-        r.pop("frame_seconds", None)
+        del r["frame_seconds"]
         results["tracking"][key] = r
     for name, data in datas.items():  # one bootstrap a pass is too few to time it by
         r = results["tracking"][name]
@@ -328,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
         row = {}
         for name, data in datas.items():
             r = track(data, s, 40 if args.quick else 120)
+            del r["frame_seconds"]
             row[name] = r
         results["ablation"][label] = row
         cells = "  ".join(f"{nm} {r['mean_mm']:6.1f} mm {r['track_fps']:5.1f} f/s"

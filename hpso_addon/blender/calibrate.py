@@ -81,9 +81,9 @@ def warning_of(subject: dict) -> str | None:
 def apply_result(context, path: str | Path) -> tuple[str, str, bool]:
     """Read the calibrated subject file, set it as the scene's subject, rebuild the rig
     (if there is one); returns (a status short enough for the sidebar's one label, the
-    full message for the report and the Info log, whether it was applied).  A subject the calibration itself
-    warns about is left unapplied: the file stays for the user to set by hand.  ValueError
-    on a bad file."""
+    full message for the report and the Info log, whether it was applied).  A subject the
+    calibration itself warns about is left unapplied: the file stays for the user to set by
+    hand.  ValueError on a bad file."""
     subject = read_subject(str(path))
     warning = warning_of(subject)
     if warning is not None:
