@@ -39,53 +39,6 @@ def _closest(ax, ay, az, bx, by, bz, px, py, pz):
 
 
 @njit(**JIT)
-def _ell_gradient(p0, p1, p2, a, b, rot32, ell32, li, hb, hlen, hrad, g, nrm, cxn, i, inv_n):
-    """For point i on elliptic limb li: g[i] = 1 / N, nrm[:, i] = G (D's gradient in the
-    point, world) and cxn[:, i] = p x G; True.  False (nothing written) where the limb's
-    hand is the nearer surface: the capsule rule applies."""
-    h0, h1, h2 = np.float64(a[li, 0]), np.float64(a[li, 1]), np.float64(a[li, 2])
-    v0, v1, v2 = p0 - h0, p1 - h1, p2 - h2
-    rot = rot32[li]
-    lx = v0 * rot[0, 0] + v1 * rot[1, 0] + v2 * rot[2, 0]
-    ly = v0 * rot[0, 1] + v1 * rot[1, 1] + v2 * rot[2, 1]
-    lz = v0 * rot[0, 2] + v1 * rot[1, 2] + v2 * rot[2, 2]
-    dx, dy, dz = b[li, 0] - a[li, 0], b[li, 1] - a[li, 1], b[li, 2] - a[li, 2]
-    ln = np.float64(np.sqrt(dx * dx + dy * dy + dz * dz))
-    ly = ly - min(max(ly, 0.0), ln)  # 0 beside the axis: no derivative along it
-    rho = np.sqrt(lx * lx + ly * ly + lz * lz)
-    sa, sb, sc = np.float64(ell32[li, 0]), np.float64(ell32[li, 1]), np.float64(ell32[li, 2])
-    q = (lx / sa) ** 2 + (ly / sc) ** 2 + (lz / sb) ** 2
-    if q <= 1e-12 or rho <= 1e-12:  # on the axis: D is constant (sb)
-        return True
-    iq = 1.0 / np.sqrt(q)
-    f = rho - rho * iq
-    if hlen[li] > 0.0:
-        c0, c1, c2 = _closest(np.float64(b[li, 0]), np.float64(b[li, 1]),
-                              np.float64(b[li, 2]), np.float64(hb[li, 0]),
-                              np.float64(hb[li, 1]), np.float64(hb[li, 2]), p0, p1, p2)
-        dh = abs(np.sqrt((p0 - c0) ** 2 + (p1 - c1) ** 2 + (p2 - c2) ** 2)
-                 - np.float64(hrad[li]))
-        if dh < abs(f):
-            return False
-    # D = |f|, f = rho (1 - q^-1/2): df = (1 - q^-1/2) drho + rho q^-3/2 dq / 2
-    s = 1.0 if f >= 0.0 else -1.0
-    k1 = s * (1.0 - iq) / rho
-    k2 = s * rho * iq * iq * iq
-    gx = k1 * lx + k2 * lx / (sa * sa)
-    gy = k1 * ly + k2 * ly / (sc * sc)
-    gz = k1 * lz + k2 * lz / (sb * sb)
-    w0 = rot[0, 0] * gx + rot[0, 1] * gy + rot[0, 2] * gz
-    w1 = rot[1, 0] * gx + rot[1, 1] * gy + rot[1, 2] * gz
-    w2 = rot[2, 0] * gx + rot[2, 1] * gy + rot[2, 2] * gz
-    g[i] = inv_n
-    nrm[0, i], nrm[1, i], nrm[2, i] = w0, w1, w2
-    cxn[0, i] = p1 * w2 - p2 * w1
-    cxn[1, i] = p2 * w0 - p0 * w2
-    cxn[2, i] = p0 * w1 - p1 * w0
-    return True
-
-
-@njit(**JIT)
 def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order, trans_dof,
                        px, py, pz, tau, hlen, hrad, ell, r0, jt):
     """r0[i] = min(D_i, tau) / N at pose ``x`` (24,); jt[k, i] = d r_i / d x[idx[k]]
@@ -112,6 +65,15 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
     g = np.zeros(n)
     nrm = np.zeros((3, n))
     cxn = np.zeros((3, n))
+    # each elliptic limb's length and inverse semi-axes (X, Z, the caps along Y), once
+    eln = np.zeros(nl)
+    inv = np.zeros((nl, 3))
+    for li in range(nl):
+        if ell32[li, 0] > 0.0:
+            dx, dy, dz = b[li, 0] - a[li, 0], b[li, 1] - a[li, 1], b[li, 2] - a[li, 2]
+            eln[li] = np.float64(np.sqrt(dx * dx + dy * dy + dz * dz))
+            for c in range(3):
+                inv[li, c] = 1.0 / np.float64(ell32[li, c])
     for i in range(n):
         t = min(best[i], tau32)
         r0[i] = t * inv_n
@@ -119,9 +81,48 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
             continue
         li = arg[i]
         p0, p1, p2 = np.float64(px[i]), np.float64(py[i]), np.float64(pz[i])
-        if ell32[li, 0] > 0.0 and _ell_gradient(p0, p1, p2, a, b, rot32, ell32, li, hb,
-                                                hlen, hrad, g, nrm, cxn, i, inv_n):
-            continue
+        if ell32[li, 0] > 0.0:
+            # elliptic limb: D = |f|, f = rho (1 - q^-1/2) in the bone's frame, so
+            # df = (1 - q^-1/2) drho + rho q^-3/2 dq / 2 (the capsule rule where its hand
+            # is the nearer surface)
+            v0 = p0 - np.float64(a[li, 0])
+            v1 = p1 - np.float64(a[li, 1])
+            v2 = p2 - np.float64(a[li, 2])
+            lx = v0 * rot32[li, 0, 0] + v1 * rot32[li, 1, 0] + v2 * rot32[li, 2, 0]
+            ly = v0 * rot32[li, 0, 1] + v1 * rot32[li, 1, 1] + v2 * rot32[li, 2, 1]
+            lz = v0 * rot32[li, 0, 2] + v1 * rot32[li, 1, 2] + v2 * rot32[li, 2, 2]
+            ly = ly - min(max(ly, 0.0), eln[li])  # 0 beside the axis: no derivative along it
+            ia, ib, ic = inv[li, 0], inv[li, 1], inv[li, 2]
+            q = (lx * ia) ** 2 + (ly * ic) ** 2 + (lz * ib) ** 2
+            rho = np.sqrt(lx * lx + ly * ly + lz * lz)
+            if q <= 1e-12 or rho <= 1e-12:  # on the axis: D is constant (sb)
+                continue
+            iq = 1.0 / np.sqrt(q)
+            fe = rho - rho * iq
+            hand = False
+            if hlen[li] > 0.0:
+                c0, c1, c2 = _closest(np.float64(b[li, 0]), np.float64(b[li, 1]),
+                                      np.float64(b[li, 2]), np.float64(hb[li, 0]),
+                                      np.float64(hb[li, 1]), np.float64(hb[li, 2]), p0, p1, p2)
+                dh = abs(np.sqrt((p0 - c0) ** 2 + (p1 - c1) ** 2 + (p2 - c2) ** 2)
+                         - np.float64(hrad[li]))
+                hand = dh < abs(fe)
+            if not hand:
+                s = 1.0 if fe >= 0.0 else -1.0
+                k1 = s * (1.0 - iq) / rho
+                k2 = s * rho * iq * iq * iq
+                gx = (k1 + k2 * ia * ia) * lx
+                gy = (k1 + k2 * ic * ic) * ly
+                gz = (k1 + k2 * ib * ib) * lz
+                w0 = rot32[li, 0, 0] * gx + rot32[li, 0, 1] * gy + rot32[li, 0, 2] * gz
+                w1 = rot32[li, 1, 0] * gx + rot32[li, 1, 1] * gy + rot32[li, 1, 2] * gz
+                w2 = rot32[li, 2, 0] * gx + rot32[li, 2, 1] * gy + rot32[li, 2, 2] * gz
+                g[i] = inv_n
+                nrm[0, i], nrm[1, i], nrm[2, i] = w0, w1, w2
+                cxn[0, i] = p1 * w2 - p2 * w1
+                cxn[1, i] = p2 * w0 - p0 * w2
+                cxn[2, i] = p0 * w1 - p1 * w0
+                continue
         c0, c1, c2 = _closest(np.float64(a[li, 0]), np.float64(a[li, 1]), np.float64(a[li, 2]),
                               np.float64(b[li, 0]), np.float64(b[li, 1]), np.float64(b[li, 2]),
                               p0, p1, p2)
@@ -176,12 +177,13 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
                 u, w = f[i, i1], f[i, j1]
                 f[i, i1] = u * c + w * s
                 f[i, j1] = -u * s + w * c
-    # moves[bn, li]: limb li lies below bone bn (or is it)
-    moves = np.zeros((nl, nl), np.bool_)
-    for li in range(nl):
-        j = li
+    # gb[bn, i]: point i's g where bone bn moves its limb (li below bn, or bn itself), else
+    # 0, so each turn's column is one branch-free loop over the points
+    gb = np.zeros((nl, n))
+    for i in range(n):
+        j = arg[i]
         while j >= 0:
-            moves[j, li] = True
+            gb[j, i] = g[i]
             j = parent[j]
     for col in range(idx.shape[0]):
         d = idx[col]
@@ -202,8 +204,8 @@ def _analytic_jacobian(x, idx, lengths, radii, rest_rel, parent, axis_dof, order
         o0, o1, o2 = head[bn, 0], head[bn, 1], head[bn, 2]
         # n . (w x (c - o)) = w . (c x n) - (w x o) . n
         q0, q1, q2 = w1 * o2 - w2 * o1, w2 * o0 - w0 * o2, w0 * o1 - w1 * o0
-        mv = moves[bn]
+        gm = gb[bn]
         for i in range(n):
             val = (w0 * cxn[0, i] + w1 * cxn[1, i] + w2 * cxn[2, i]
                    - q0 * nrm[0, i] - q1 * nrm[1, i] - q2 * nrm[2, i])
-            jt[col, i] = -g[i] * val if mv[arg[i]] else 0.0
+            jt[col, i] = -gm[i] * val
