@@ -218,6 +218,14 @@ def test_panels_draw_and_their_operators_exist(session):
     assert keyed and labels[labels.index(keyed[0]) + 1].startswith("mean error ")
     # a sidebar cuts a long label in the middle: every label of the panel stays short
     assert max(len(x) for x in labels) <= 40, max(labels, key=len)
+    # while frames come in, the bar says what the status would: no status line repeats it
+    running = session["panel_running"]["labels"]
+    assert max(len(x) for x in running) <= 40, max(running, key=len)
+    assert not any("Esc to stop" in x for x in running), running
+    # a long status (a failure's message) is shown whole, on short lines
+    long = session["panel_long_status"]["labels"]
+    assert max(len(x) for x in long) <= 40, max(long, key=len)
+    assert session["long_status"] in " ".join(long), long
     # the rig's limbs, by the model table's labels in its order
     assert [x for x in labels if x in ("trunk", "left collar", "left upper arm",
                                        "right forearm")] == [

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import bpy
+
+# Characters a sidebar label of the default width shows: it cuts a longer one in the middle.
+LABEL_CHARS = 40
 
 # The export panel's buttons: each drawn only when its operator is registered.
 EXPORT_OPERATORS = (
@@ -55,6 +60,14 @@ class HPSO_PT_main(_MocapPanel, bpy.types.Panel):
                 if s.volume is not None:
                     box.prop(s, "use_volume")
                 box.prop(s, "background")
+
+
+def status_shown(s) -> bool:
+    """Whether the Fit panel shows the status line: not while frames come in, when the bar
+    and the line under it say the same (the window's status bar shows it whole)."""
+    if not s.status:
+        return False
+    return not (s.is_running and s.progress_done > 0 and not s.status.startswith("stopping"))
 
 
 def redraw(context) -> None:
@@ -146,8 +159,10 @@ class HPSO_PT_fit(_MocapPanel, bpy.types.Panel):
             if start is not None:  # a fit stopped short: carry on where its keys end
                 layout.operator("hpso.resume_fit", text=f"Resume from Frame {start}", icon="FF")
             layout.operator("hpso.key_jsonl", icon="FILE")
-        if s.status:
-            layout.label(text=s.status)
+        if status_shown(s):
+            col = layout.column(align=True)
+            for line in textwrap.wrap(s.status, LABEL_CHARS):
+                col.label(text=line)
 
         if is_rig(s.armature):
             kept = s.armature.get(keying.KEPT_PROP)

@@ -286,6 +286,12 @@ def main() -> None:
          costs_keyed=len(pkg.keying.keyed_costs(arm)), status=s.status,
          children_after_fit=engine_children())
     RESULT["panel_after"] = draw_panels(ctx)
+    done_status = s.status  # a failure's message, as long as they come, then put back
+    s.status = RESULT["long_status"] = (
+        "failed after 3 frames: error: take/frame_0004.ply: malformed or truncated PLY: "
+        "expected 1000 vertices, the file ends after 412")
+    RESULT["panel_long_status"] = draw_panels(ctx)
+    s.status = done_status
     default_on = sum(pb.constraints["HPSO limits"].enabled for pb in arm.pose.bones)
     s.enforce_limits = True  # the panel's "Limit Constraints" toggle
     toggled_on = sum(pb.constraints["HPSO limits"].enabled for pb in arm.pose.bones)
