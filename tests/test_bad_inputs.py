@@ -161,6 +161,31 @@ def test_cloud_in_kilometres_too_small(tmp_path):
     assert_says(ei.value, path, "too small for a person", "--scale", frame=0)
 
 
+def test_all_points_at_one_position(tmp_path):
+    """No unit advice for a frame of zeros: no scale turns it into a person."""
+    path = npz_of(tmp_path, [np.zeros((50, 3), np.float32)])
+    with pytest.raises(eio.UnitError) as ei:
+        eio.open_sequence(path)
+    assert_says(ei.value, path, "all 50 points are at one position (0, 0, 0)", frame=0)
+    assert "--scale" not in str(ei.value)
+
+
+def test_depth_image_npy_is_not_a_cloud(tmp_path):
+    """A depth frame saved as .npy (ITOP's are 240 x 320 uint16 millimetres) read as a cloud
+    would be 240 points from its first three columns; it says where depth frames go."""
+    depth = np.zeros((240, 320), np.uint16)
+    depth[60:200, 120:200] = 2156
+    path = tmp_path / "ITOP_train_000000000053.npy"
+    np.save(path, depth)
+    with pytest.raises(InputError) as ei:
+        eio.read_points(path)
+    assert_says(ei.value, path, "(240, 320)", "depth image", "intrinsics.json")
+    # a cloud with extra columns (colour, normals) is still one
+    wide = np.hstack([person(100), np.ones((100, 6), np.float32)])
+    np.save(tmp_path / "wide.npy", wide)
+    np.testing.assert_array_equal(eio.read_points(tmp_path / "wide.npy"), person(100))
+
+
 def test_one_absurd_frame_mid_sequence_is_skipped(tmp_path):
     clouds = [person(100, seed=k) for k in range(5)]
     clouds[3] = clouds[3] * 1000

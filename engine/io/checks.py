@@ -82,6 +82,10 @@ def check_units(pts: np.ndarray, source: str, number: int | None) -> None:
         else:
             hint = "far too large for a person: wrong unit or corrupt data"
         raise UnitError(source, f"coordinates span {_fmt(span)} m — {hint}", frame=number)
+    if len(pts) >= MIN_SPAN_POINTS and not (pts != pts[0]).any():
+        where = ", ".join(f"{float(v):.3g}" for v in pts[0])
+        raise UnitError(source, f"all {len(pts)} points are at one position ({where}): no "
+                        "cloud in these numbers", frame=number)
     if len(pts) >= MIN_SPAN_POINTS and span < MIN_SPAN:
         raise UnitError(
             source,

@@ -1,8 +1,10 @@
 """NPY reader and the ``.npy`` header check the npz reader shares.
 
 ``npy_header`` reads a stream's shape, order and dtype with ``numpy.lib.format`` and refuses
-object dtypes before anything is unpickled.  ``read_npy`` accepts (N,>=3) int/float arrays or
-structured arrays with ``x``/``y``/``z`` fields; truncation is a one-line ``InputError``.
+object dtypes before anything is unpickled.  ``read_npy`` accepts (N,3..MAX_COLUMNS) int/float
+arrays or structured arrays with ``x``/``y``/``z`` fields; a wider 2-D array is a depth image
+(ITOP's are 240 x 320), refused with where depth images go; truncation is a one-line
+``InputError``.
 """
 
 from __future__ import annotations
@@ -16,6 +18,10 @@ import numpy as np
 
 from ..errors import InputError
 from .common import one_line
+
+# A cloud's columns: x, y, z, then colours, normals, intensity and the like.  A 2-D array any
+# wider is an image (a depth frame), not points.
+MAX_COLUMNS = 16
 
 
 def npy_header(fh, src: str) -> tuple[tuple[int, ...], bool, np.dtype]:
@@ -53,6 +59,10 @@ def coords_from_array(arr: np.ndarray, src: str, what: str = "array") -> np.ndar
         raise InputError(src, f"{what} has dtype {arr.dtype}, expected integers or floats")
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise InputError(src, f"{what} has shape {arr.shape}, expected (N, 3)")
+    if arr.shape[1] > MAX_COLUMNS:
+        raise InputError(src, f"{what} has shape {arr.shape}: a depth image, not an (N, 3) "
+                         "cloud? depth frames go in a folder with an intrinsics.json "
+                         "(docs/inputs.md, \"Depth cameras in a room\")")
     return arr[:, :3]
 
 
