@@ -356,6 +356,26 @@ def test_an_arm_hanging_beside_the_hips_is_not_cut_as_a_leg():
     assert len(drop_legs(np.r_[pts, shin_hand], root=root, lateral=lateral)) == 50
 
 
+def test_a_leg_set_apart_is_cut_to_the_root():
+    """Legs apart (or a stride): one thigh 20 cm from the axis through the root, outside
+    its 10 cm core, reaches down to the floor; it goes up to the root like the other.  The
+    forearm hanging apart from both stays."""
+    rng = np.random.default_rng(5)
+    root = np.array([0.0, 3.0, 1.0], np.float32)
+    lateral = np.array([1.0, 0.0, 0.0])
+    near = _column(0.0, 0.95, 0.05, 150, rng)
+    apart = _column(0.2, 0.95, 0.05, 150, rng)
+    forearm = _column(-0.25, 0.95, 0.75, 50, rng)
+    pts = (np.r_[near, apart, forearm] + rng.normal(0, 0.002, (350, 3))).astype(np.float32)
+    kept = drop_legs(pts, root=root, lateral=lateral)
+    assert len(kept) == 50 and np.allclose(kept[:, 0], -0.25, atol=0.02)
+    # the same without a fit (the first frame's rule), the legs' axis from their median
+    trunk = _column(0.1, 1.6, 1.05, 80, rng, spread=0.15).astype(np.float32)
+    first = drop_legs(np.r_[pts, trunk], floor_z=0.0)
+    low = first[first[:, 2] < 0.9]
+    assert len(low) > 0 and np.allclose(low[:, 0], -0.25, atol=0.02)
+
+
 class _Clouds:
     """A world-frame sequence of clouds for ``PersonTake`` (its scene cut is ``_AsIs``)."""
 

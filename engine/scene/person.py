@@ -175,10 +175,11 @@ def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.6,
     direction ``lateral`` (a striding leg reaches far forward or back, a hand hanging beside
     the hips lies farther out sideways) and is joined to the legs: in the 26-connected
     ``voxel`` components (``kernels.voxel_labels``) of the points below the cut, its
-    component holds a point within ``core`` of the axis.  A hand or forearm hanging apart
-    from the thighs is its own component and stays; one touching a thigh goes with it.
-    Every point below ``shins`` of the cut goes (knees and feet: hands do not reach so
-    low).  The cut is ``above_root`` over the previous fit's ``root`` (3,) and the axis
+    component holds a point within ``core`` of the axis or below ``shins`` of the cut (a
+    leg set apart or striding lies outside the core but reaches the knees).  A hand or
+    forearm hanging apart from the thighs is its own component and stays; one touching a
+    thigh goes with it.  Every point below ``shins`` of the cut goes (knees and feet: hands
+    do not reach so low).  The cut is ``above_root`` over the previous fit's ``root`` (3,) and the axis
     passes through it; without a fit the cut is ``floor_z`` + ``fraction`` of the person's
     height (the top is the 99.5th percentile of z, so one stray point does not move it):
     at or a little above the root (the pelvis), as a few centimetres of trunk lost on the
@@ -206,7 +207,9 @@ def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.6,
     if len(below):
         lab, n = voxel_labels(pts[below], voxel)
         joined = np.zeros(n + 1, bool)
+        low = z[below] < floor_z + shins * (cut - floor_z)
         joined[lab[off[below] < core]] = True
+        joined[lab[low]] = True  # reaches the knees: a leg set apart or striding
         legs[below] = joined[lab] & (off[below] < half_width)
-        legs[below] |= z[below] < floor_z + shins * (cut - floor_z)
+        legs[below] |= low
     return np.ascontiguousarray(pts[~legs])
