@@ -110,7 +110,8 @@ def test_a_broken_link_in_a_folder_is_a_skipped_frame(tmp_path, capsys):
           "--quiet"], capsys)
     records = [wire.decode(line) for line in out.read_text().splitlines()]
     skips = [r for r in records if r["type"] == "skip"]
-    assert [r["frame"] for r in skips] == [3] and "no such file" in skips[0]["reason"]
+    assert [r["frame"] for r in skips] == [3]
+    assert skips[0]["reason"].startswith("f_3.npy: ") and "no such file" in skips[0]["reason"]
 
 
 @pytest.mark.parametrize("key, value", [("fx", 1e-9), ("width", 10**6)])

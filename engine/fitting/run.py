@@ -12,6 +12,7 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import IO
 
 import numpy as np
@@ -134,13 +135,22 @@ def _fault(comm: SerialComm, index: int) -> None:
                                f"at frame index {index}")
 
 
+def skip_reason(seq, exc: InputError) -> str:
+    """A skipped frame's reason: the problem, after the file's name where the frame is a
+    file of its own (a folder of frames), so the skip record says which file."""
+    own = getattr(seq, "source", None)
+    if own is not None and exc.source != str(own):
+        return f"{Path(exc.source).name}: {exc.problem}"
+    return exc.problem
+
+
 def _load(seq, i: int):
     """Position ``i``'s stateless part of a read: ``seq.load`` where the sequence splits
     its reads (a scene take: decode ahead, cut after the last fit), else the whole read."""
     try:
         return ("ok", seq.load(i) if hasattr(seq, "load") else seq.read(i))
     except InputError as exc:
-        return ("skip", exc.problem)
+        return ("skip", skip_reason(seq, exc))
 
 
 def _finish(seq, i: int, got: tuple) -> tuple:
@@ -150,7 +160,7 @@ def _finish(seq, i: int, got: tuple) -> tuple:
     try:
         fr = seq.finish(i, got[1]) if hasattr(seq, "load") else got[1]
     except InputError as exc:
-        return ("skip", exc.problem, None, None)
+        return ("skip", skip_reason(seq, exc), None, None)
     return ("ok", fr.notes, fr.kept, fr.points)
 
 
