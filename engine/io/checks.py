@@ -3,7 +3,8 @@
 ``validate_points`` scales a raw (N,3) array, drops non-finite rows (with a note) and checks
 units; ``check_units`` raises ``UnitError`` when the robust extent (1st..99th percentile per
 axis) exceeds ``MAX_SPAN`` m, is under ``MIN_SPAN`` m for ``MIN_SPAN_POINTS`` or more points,
-or the centre lies beyond ``MAX_CENTRE`` m.  ``check_fps`` / ``check_viewpoints`` validate the
+or the centre lies beyond ``MAX_CENTRE`` m (points all at one position say that instead of
+a unit).  ``check_fps`` / ``check_viewpoints`` validate the
 sequence metadata of an npz or a ``sequence.json``.  All errors are one-line ``InputError``.
 """
 

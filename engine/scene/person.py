@@ -179,13 +179,13 @@ def drop_legs(pts: np.ndarray, *, floor_z: float = 0.0, fraction: float = 0.6,
     leg set apart or striding lies outside the core but reaches the knees).  A hand or
     forearm hanging apart from the thighs is its own component and stays; one touching a
     thigh goes with it.  Every point below ``shins`` of the cut goes (knees and feet: hands
-    do not reach so low).  The cut is ``above_root`` over the previous fit's ``root`` (3,) and the axis
-    passes through it; without a fit the cut is ``floor_z`` + ``fraction`` of the person's
-    height (the top is the 99.5th percentile of z, so one stray point does not move it):
-    at or a little above the root (the pelvis), as a few centimetres of trunk lost on the
-    first frame cost less than thigh tops left to pull the root and the arms down; the
-    axis through the median of the points below it, and ``lateral`` the world X (a
-    person facing the sensor).  The rule uses only this frame's points and the fit's root
+    do not reach so low).  The cut is ``above_root`` over the previous fit's ``root`` (3,)
+    and the axis passes through it; without a fit the cut is ``floor_z`` + ``fraction`` of
+    the person's height (the top is the 99.5th percentile of z, so one stray point does not
+    move it): at or a little above the root (the pelvis), as a few centimetres of trunk
+    lost on the first frame cost less than thigh tops left to pull the root and the arms
+    down; the axis through the median of the points below it, and ``lateral`` the world X
+    (a person facing the sensor).  The rule uses only this frame's points and the fit's root
     and shoulders, never where the fit put the arms, so a wrong arm cannot hold a leg."""
     if not len(pts):
         return pts
