@@ -443,6 +443,15 @@ def test_unsupported_extension(tmp_path):
     with pytest.raises(InputError) as ei:
         eio.open_sequence(path)
     assert_says(ei.value, path, "unsupported input '.las'")
+    assert "intrinsics.json" not in str(ei.value)
+
+
+def test_a_matlab_depth_frame_says_how_to_convert_it(tmp_path):
+    path = tmp_path / "depth_02_000000005014.mat"
+    path.write_bytes(b"MATLAB 5.0 MAT-file")
+    with pytest.raises(InputError) as ei:
+        eio.open_sequence(path)
+    assert_says(ei.value, path, "unsupported input '.mat'", "2-D .npy", "intrinsics.json")
 
 
 def test_bad_scale_is_a_value_error(tmp_path):

@@ -43,8 +43,12 @@ def open_sequence(path: str | os.PathLike, *, scale: float = 1.0) -> Sequence:
             scale=scale, sources=[str(p)], kind="file",
         )
     else:
+        hint = (" (a depth frame, such as CMU Panoptic's? save the image as a 2-D .npy in a "
+                "folder with an intrinsics.json: docs/inputs.md, \"Depth cameras in a room\")"
+                if p.suffix.lower() == ".mat" else "")
         raise InputError(
-            str(p), f"unsupported input {p.suffix!r}: expected .npz, a folder, or one of {CLOUD_EXTS}"
+            str(p), f"unsupported input {p.suffix!r}: expected .npz, a folder, or one of "
+            f"{CLOUD_EXTS}{hint}"
         )
     check_first_frame(seq)
     return seq
