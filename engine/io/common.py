@@ -1,5 +1,6 @@
 """Helpers the per-frame readers share: reading a file's bytes, one-line exception text,
-spotting byte-swapped float data, and parsing numeric text columns with line-exact errors."""
+spotting byte-swapped float data, parsing numeric text columns with line-exact errors, and
+the hint a depth image given as a cloud gets (``DEPTH_FOLDER``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+
+# Where a depth frame goes instead of a cloud input: the hint of every message that finds one.
+DEPTH_FOLDER = ("a depth frame goes, as a 16-bit PNG or a 2-D .npy, in a folder with an "
+                "intrinsics.json: docs/inputs.md, \"Depth cameras in a room\"")
 
 
 def read_bytes(path: Path) -> bytes:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .common import one_line
+from .common import DEPTH_FOLDER, one_line
 
 # A cloud's columns: x, y, z, then colours, normals, intensity and the like.  A 2-D array any
 # wider is an image (a depth frame), not points.
@@ -61,8 +61,7 @@ def coords_from_array(arr: np.ndarray, src: str, what: str = "array") -> np.ndar
         raise InputError(src, f"{what} has shape {arr.shape}, expected (N, 3)")
     if arr.shape[1] > MAX_COLUMNS:
         raise InputError(src, f"{what} has shape {arr.shape}: a depth image, not an (N, 3) "
-                         "cloud? depth frames go in a folder with an intrinsics.json "
-                         "(docs/inputs.md, \"Depth cameras in a room\")")
+                         f"cloud? {DEPTH_FOLDER}")
     return arr[:, :3]
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .common import DEPTH_FOLDER
 from .folder import numbers_in, open_folder
 from .formats import CLOUD_EXTS, read_raw
 from .npz import open_npz
@@ -43,8 +44,7 @@ def open_sequence(path: str | os.PathLike, *, scale: float = 1.0) -> Sequence:
             scale=scale, sources=[str(p)], kind="file",
         )
     else:
-        hint = (" (a depth frame, such as CMU Panoptic's? save the image as a 2-D .npy in a "
-                "folder with an intrinsics.json: docs/inputs.md, \"Depth cameras in a room\")"
+        hint = (f" (CMU Panoptic's depth frames are .mat: {DEPTH_FOLDER})"
                 if p.suffix.lower() == ".mat" else "")
         raise InputError(
             str(p), f"unsupported input {p.suffix!r}: expected .npz, a folder, or one of "
