@@ -478,6 +478,29 @@ def test_subject_json_from_engine_round_trips(tmp_path):
     assert [s.length for s in specs] == [sk.DEFAULT_LENGTHS[s.name] for s in specs]
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="process groups are POSIX")
+def test_stop_waits_for_the_group_not_only_its_leader(tmp_path):
+    """A launcher (as mpiexec) that exits at once on SIGTERM while its child (a rank) takes
+    a second to end: stop_process returns only when the child is gone too."""
+    child = ("import signal, sys, time\n"
+             "signal.signal(signal.SIGTERM, lambda *a: (time.sleep(1.0), sys.exit(0)))\n"
+             "print('up', flush=True)\n"
+             "time.sleep(60)\n")
+    leader = textwrap.dedent(f"""
+        import subprocess, sys, time
+        c = subprocess.Popen([sys.executable, "-c", {child!r}], stdout=subprocess.PIPE)
+        c.stdout.readline()
+        print(c.pid, flush=True)
+        time.sleep(60)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", leader], stdout=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    rank = psutil.Process(int(proc.stdout.readline()))
+    client.stop_process(proc, grace=5.0, group=True)
+    assert proc.poll() is not None
+    assert not rank.is_running() or rank.status() == psutil.STATUS_ZOMBIE
+
+
 # -- the real engine under mpiexec: cancel reaches every rank ------------------------------
 @pytest.mark.mpi
 def test_cancel_under_mpiexec_leaves_no_rank_behind(tmp_path):

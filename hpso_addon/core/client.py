@@ -461,15 +461,33 @@ class EngineRun:
 
 def stop_process(proc: subprocess.Popen, grace: float = 3.0, group: bool = False) -> None:
     """End ``proc`` if it still runs: SIGTERM, then SIGKILL after ``grace`` seconds; with
-    ``group`` (POSIX) to its whole process group, which it must lead (start_new_session)."""
-    if proc.poll() is not None:
+    ``group`` (POSIX) to its whole process group, which it must lead (start_new_session),
+    and until the group is gone: mpiexec can exit before its ranks do."""
+    if proc.poll() is not None and not (group and _group_alive(proc)):
         return
     _signal(proc, signal.SIGTERM, group)
+    deadline = time.monotonic() + grace
     try:
         proc.wait(timeout=grace)
     except subprocess.TimeoutExpired:
+        pass
+    while group and _group_alive(proc) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    if proc.poll() is None or (group and _group_alive(proc)):
         _signal(proc, signal.SIGKILL if os.name == "posix" else signal.SIGTERM, group)
         proc.wait(timeout=grace)
+
+
+def _group_alive(proc: subprocess.Popen) -> bool:
+    """Whether a process of the group ``proc`` leads still runs (POSIX; a zombie counts
+    until its parent reaps it)."""
+    if os.name != "posix":
+        return False
+    try:
+        os.killpg(proc.pid, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    return True
 
 
 def _signal(proc: subprocess.Popen, sig: int, group: bool) -> None:
