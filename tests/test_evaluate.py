@@ -102,11 +102,15 @@ def test_depth_frames_make_plausible_clouds(shared_mocap, tmp_path, capsys):
         assert pts[:, 1].min() >= 0.5 - 1e-6 and pts[:, 1].max() <= 4.5 + 1e-6
         assert 0.5 < np.ptp(pts[:, 0]) < 8 and 0.5 < np.ptp(pts[:, 2]) < 6
         assert np.asarray(seq.viewpoints)[0] == pytest.approx([0.0, 0.0, 1.0])
+        # the whole room: the summary says how to fit the person instead
+        said = capsys.readouterr().out
+        assert "whole view, room and all" in said and "intrinsics.json" in said
     # A box around the ITOP subject (standing ~2.5-3 m away) keeps the person, not the room.
     out = tmp_path / "person.npz"
     assert evaluate.main(["depth", str(d / cases[0][0]), "--config", str(d / cases[0][1]),
                           "--out", str(out), "--box=-0.6,0.6,2.6,3.3,-0.25,1.8"]) == 0
     person = io.open_sequence(out).read(0).points
+    assert "whole view" not in capsys.readouterr().out
     assert 2000 < len(person) < 0.5 * 73480
     assert 1.3 < np.ptp(person[:, 2]) < 2.3          # about a person's height
     # The unit matters: reading the ITOP millimetres as metres leaves nothing in range.

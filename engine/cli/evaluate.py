@@ -280,6 +280,11 @@ def _cmd_depth(args) -> int:
     print(f"{args.out}: {len(pts)} points from {info['valid']} valid pixels of "
           f"{info['shape'][1]}x{info['shape'][0]}; bounds x {lo[0]:.2f}..{hi[0]:.2f} "
           f"y {lo[1]:.2f}..{hi[1]:.2f} z {lo[2]:.2f}..{hi[2]:.2f} m")
+    if box is None:
+        from ..io.common import DEPTH_FOLDER
+
+        print(f"note: {args.out} is the whole view, room and all (no --box); to fit the "
+              f"person, {DEPTH_FOLDER}, and fit finds the floor and cuts the person out")
     return 0
 
 
