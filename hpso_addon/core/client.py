@@ -462,8 +462,9 @@ class EngineRun:
 def stop_process(proc: subprocess.Popen, grace: float = 3.0, group: bool = False) -> None:
     """End ``proc`` if it still runs: SIGTERM, then SIGKILL after ``grace`` seconds; with
     ``group`` (POSIX) to its whole process group, which it must lead (start_new_session),
-    and until the group is gone: mpiexec can exit before its ranks do."""
-    if proc.poll() is not None and not (group and _group_alive(proc)):
+    and until the group is gone: mpiexec can exit before its ranks do.  A leader already
+    gone is left alone (its group id may since name another group)."""
+    if proc.poll() is not None:
         return
     _signal(proc, signal.SIGTERM, group)
     deadline = time.monotonic() + grace
