@@ -128,13 +128,14 @@ cloud = Path(sys.argv[1]); out = sys.argv[sys.argv.index("--output") + 1]
 particles = int(sys.argv[sys.argv.index("--particles") + 1])
 seed = int(sys.argv[sys.argv.index("--seed") + 1])
 t = np.load(cloud.parent / "truth.npz")
+slow = 2 if Path(out).name.startswith("timing") else 1  # the speed table's timing passes
 with open(out, "w") as fh:
     fh.write(json.dumps({"type": "header", "version": 1, "dofs": [], "joints": [],
                          "limbs": [], "lengths": {}, "radii": {}}) + "\\n")
     for k, (f, j) in enumerate(zip(t["frames"], t["joints"])):
         rec = {"type": "frame", "frame": int(f), "index": k, "params": [0.0] * 24,
                "joints": {str(n): (j[i] + [0.02 + 0.001 * seed, 0, 0]).tolist() for i, n in enumerate(t["names"])},
-               "cost": 0.01, "iterations": particles, "seconds": 0.01 * particles,
+               "cost": 0.01, "iterations": particles, "seconds": 0.01 * particles * slow,
                "mode": "bootstrap" if k == 0 else "track",
                "phases": [{"phase": 1, "iterations": particles, "cost": 0.01, "start": 0}]}
         fh.write(json.dumps(rec) + "\\n")
@@ -170,14 +171,42 @@ def test_report_plumbing_with_a_standin_fitter(tmp_path):
     assert "Over the 4 rows: median ± 1.5 mm" in md and "4/4 rows within ± 3 mm" in md
     # the mapping section names each file's joints
     assert "| humanoid.bvh | cm | mixamorig:Hips | mixamorig:Neck | mixamorig:Head |" in md
-    # speed table: particles 20/40/100, one fit each (the stand-in takes 0.01 s x particles)
+    # speed table: particles 20/40/100, one fit each for the errors; its frames/s from the
+    # timing passes (the stand-in takes 0.01 s x particles a frame, 0.02 in a timing pass)
     speed = [ln for ln in md.splitlines() if ln.startswith("| swarm")]
     assert [ln.split("|")[2].strip() for ln in speed] == \
         ["20", "40", "100"] * (len(speed) // 3) and len(speed) in (3, 6)
     assert all(ln.split("|")[3].strip() == "20.0" for ln in speed)
-    assert [float(ln.split("|")[7]) for ln in speed[:3]] == [5.0, 2.5, 1.0]
+    assert [float(ln.split("|")[7]) for ln in speed[:3]] == [2.5, 1.2, 0.5]  # 1.25 printed .1f
+    assert "3 more timing passes" in md and "every pass gave the cell's joints)" in md
+    cell = out / "runs" / "humanoid" / "noisy-1s-p40"
+    if not cell.exists():
+        cell = next((out / "runs" / "humanoid").glob("noisy-1s-p40*"))
+    assert sorted(f.name for f in cell.glob("timing-*.jsonl")) == [
+        "timing-0.jsonl", "timing-1.jsonl", "timing-2.jsonl"]
     assert (out / "speed_accuracy.png").exists()
     results = json.loads((out / "results.json").read_text())["results"]
     assert [s["mean_mm"] for s in results[0]["seeds"]] == pytest.approx([20, 21, 22, 23])
     assert {r["tag"] for r in results} == {"clean-1s", "noisy-1s", "clean-2s", "noisy-2s"}
     assert (out / "runs" / "humanoid" / "noisy-2s" / "score" / "errors.png").exists()
+
+
+def test_speed_table_says_when_a_timing_pass_disagrees(tmp_path):
+    """The speed cells' frames/s come from their timing passes; a pass that gave other
+    joints than the cell's fit, or failed, is a note under the table, not a silent number."""
+    from engine.evaluation import report
+
+    def cell(same, failed=None):
+        return {"mode": "swarm + refine 2", "particles": 20,
+                "result": {"summary": {"mean_mm": 20.0, "median_mm": 19.0, "pck100": 1.0,
+                                       "fps": 5.0, "iterations_mean": 3},
+                           "seconds": [0.1, 0.1], "modes": ["bootstrap", "track"]},
+                "timed": {"passes": 3, "same": same, "failed": failed, "frames": 6,
+                          "seconds": 0.6, "tracked": 3, "tracked_seconds": 0.3}}
+
+    text = "\n".join(report._speed_lines(tmp_path, {"runs": [cell(True)], "passes": 3}, "x"))
+    assert "| 20 | 20.0 | 19.0 | 1.00 | 10.0 | 10.0 | 3 |" in text and "Note:" not in text
+    text = "\n".join(report._speed_lines(
+        tmp_path, {"runs": [cell(False, "fit timed out after 600 s")], "passes": 3}, "x"))
+    assert "gave other joints than the cell's fit" in text and "but see the notes" in text
+    assert "a timing pass failed (fit timed out after 600 s)" in text

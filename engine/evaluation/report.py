@@ -15,7 +15,9 @@ output only.  Steps:
    tracker's API (``engine.fitting.tracker.Tracker``'s ``on_phase_end`` hook), on the
    same cloud and settings; the JSONL totals of the subprocess fits are tabulated beside;
 4. accuracy against particles (from 2) and against the noise level (all faults scaled);
-5. speed against accuracy: particles x local refinement on/off, one fit each.
+5. speed against accuracy: particles x local refinement on/off, one fit each, its
+   speed timed again over ``SPEED_PASSES`` passes that alternate the cells (the same
+   seed: the same joints, checked), so a slow spell of the machine falls on all.
 
 Every accuracy run is fitted with ``--seeds`` fit seeds on the same cloud (default 4): the
 table gives the report's seed and the mean over seeds +- half the range.
@@ -55,6 +57,7 @@ REPO = Path(__file__).resolve().parents[2]
 CONDITIONS = (("clean", 1), ("noisy", 1), ("clean", 2), ("noisy", 2))
 PARTICLES = (25, 50, 100, 200)
 SPEED_PARTICLES = (20, 40, 100)
+SPEED_PASSES = 3       # timing passes over the speed table's cells, alternating
 REFINE_ON = 8          # LM iterations per frame when the fit's default has none
 NOISE_LEVELS = (0.0, 0.5, 1.0, 2.0, 4.0)
 
@@ -271,24 +274,37 @@ def _mapping_lines(out: Path, results: list[dict]) -> list[str]:
 
 
 def _speed_lines(out: Path, speed: dict, first: str) -> list[str]:
-    rows, series = [], {}
+    rows, series, notes = [], {}, []
     for run in speed["runs"]:
         r, label, p = run["result"], run["mode"], run["particles"]
         if "error" in r:
             rows.append([label, p, "-", "-", "-", "-", "-", f"failed: {r['error'][:60]}"])
             continue
         s = r["summary"]
-        tracked = _tracked_fps(r)
+        fps, tracked = _timed_fps(run)
+        t = run.get("timed") or {}
+        if t.get("failed"):
+            notes.append(f"{label}, {p} particles: a timing pass failed ({t['failed'][:80]})")
+        if t.get("passes") and not t.get("same"):
+            notes.append(f"{label}, {p} particles: a timing pass gave other joints than the "
+                         "cell's fit")
         rows.append([label, p, f"{s['mean_mm']:.1f}", f"{s['median_mm']:.1f}",
-                     f"{s['pck100']:.2f}", f"{s['fps']:.1f}",
+                     f"{s['pck100']:.2f}", f"{fps:.1f}" if fps else "-",
                      f"{tracked:.1f}" if tracked else "-", f"{s['iterations_mean']:.0f}"])
         if tracked:
             series.setdefault(label, []).append((p, tracked, s["mean_mm"]))
+    passes = speed.get("passes")
+    timing = (f"frames/s from {passes} more timing passes of every cell, the cells taken in "
+              "turn in each pass, by the frame records' own seconds summed over the passes "
+              "(the same seed: every pass gave the cell's joints"
+              + (", but see the notes" if notes else "") + "), " if passes else
+              "frames/s by the frame records' own seconds, ")
     lines = [f"## Speed and accuracy: particles x local refinement ({first}, noisy, 1 sensor)",
-             "", "One fit per cell (the report's seed); frames/s by the frame records' own "
-             "seconds, over all frames and over the tracked frames only (the bootstrap frame "
-             "left out). Other processes share the machine's cores, so speeds are noisy."
-             + (f" Note: {speed['note']}." if speed.get("note") else ""), "",
+             "", "Errors from one fit per cell (the report's seed); " + timing
+             + "over all frames and over the tracked frames only (the bootstrap frame left "
+             "out). Other processes share the machine's cores, so speeds are noisy."
+             + (f" Note: {speed['note']}." if speed.get("note") else "")
+             + "".join(f" Note: {n}." for n in notes), "",
              _md_table(["search", "particles", "mean mm", "median mm", "PCK@100",
                         "frames/s", "tracked frames/s", "iterations/frame"], rows), ""]
     if series:
@@ -359,7 +375,53 @@ def speed_table(runner: Runner, bvh: Path, faults, settings_for: Callable) -> di
             runs.append({"mode": label, "particles": p, "result": r})
     note = None if opts is not None else \
         "this fit command has no local refinement (--refine): swarm only"
-    return {"runs": runs, "note": note}
+    time_cells(runner, runs)
+    return {"runs": runs, "note": note, "passes": SPEED_PASSES}
+
+
+def time_cells(runner: Runner, runs: list[dict], passes: int = SPEED_PASSES) -> None:
+    """Fit every cell of ``runs`` again ``passes`` times, cell after cell in each pass, and
+    set each run's ``timed``: frames/s over all frames and over the tracked ones by the
+    passes' summed seconds, the passes done, and whether every pass gave the cell's joints
+    (the same seed: it must).  A failed pass is left out and named."""
+    for run in runs:
+        run["timed"] = {"seconds": 0.0, "frames": 0, "tracked_seconds": 0.0, "tracked": 0,
+                        "passes": 0, "same": True, "failed": None}
+    for k in range(passes):
+        for run in runs:
+            r, t = run["result"], run["timed"]
+            if "error" in r:
+                continue
+            where = runner.out / r["dir"]
+            out = where / f"timing-{k}.jsonl"
+            error = runner.fit(where / "cloud.npz", where / "subject.json", out,
+                               run["particles"], extra=r["extra"])
+            try:
+                if error is not None:
+                    raise InputError(str(out), error)
+                fit = score.load_fit(out)
+                ref = score.load_fit(where / "fit.jsonl")
+            except InputError as exc:
+                t["failed"] = str(exc)
+                continue
+            t["passes"] += 1
+            t["same"] &= bool(np.array_equal(fit.joints, ref.joints))
+            modes = [rec.get("mode") for rec in fit.records]
+            t["seconds"] += float(fit.seconds.sum())
+            t["frames"] += len(fit.seconds)
+            tracked = [sec for sec, m in zip(fit.seconds, modes) if m != "bootstrap"]
+            t["tracked_seconds"] += float(sum(tracked))
+            t["tracked"] += len(tracked)
+
+
+def _timed_fps(run: dict) -> tuple[float | None, float | None]:
+    """(frames/s, tracked frames/s) over a cell's timing passes, else its one fit's."""
+    t = run.get("timed") or {}
+    if t.get("passes"):
+        fps = t["frames"] / t["seconds"] if t["seconds"] > 0 else None
+        tracked = t["tracked"] / t["tracked_seconds"] if t["tracked_seconds"] > 0 else None
+        return fps, tracked
+    return run["result"]["summary"]["fps"], _tracked_fps(run["result"])
 
 
 def _tracked_fps(r: dict) -> float | None:
