@@ -16,6 +16,7 @@ alternate take by take over ``PASSES`` passes and each rate is over the summed s
 "best of the passes" rates take each frame's least time over the passes instead.
 A take's bootstrap time is the median over those passes' first frames and ``BOOT_REPEATS``
 more bootstraps of the same frame (the measured target is the mean of the takes' medians).
+The particles x refinement cells are timed the same way: ``PASSES`` passes, the cells in turn.
 """
 
 from __future__ import annotations
@@ -108,6 +109,33 @@ def track(data: Data, settings: FitSettings, n: int | None = None) -> dict:
         "recovered_frames": modes.count("recover"),
         "frame_seconds": secs[1:],  # for the best of the passes; not kept in the JSON
     }
+
+
+def sweep(datas: dict, default: FitSettings, n: int) -> list[dict]:
+    """Particles x refinement: every cell tracks the first ``n`` frames of each sequence in
+    each of ``PASSES`` passes, the cells in turn in each pass (a slow spell of the machine
+    falls on all of them).  Error: the first pass's mean over the sequences (a seed gives
+    the same fit every pass; ``same`` says whether it did); frames/s: tracked frames over
+    the summed seconds; bootstrap: the median of the passes' first frames."""
+    cells = [(p, ref) for p in (15, 20, 30, 50, 100) for ref in (default.refine, 0)]
+    acc = {c: {"frames": 0, "seconds": 0.0, "boot": [], "mm": [], "same": True}
+           for c in cells}
+    for _ in range(PASSES):
+        for p, ref in cells:
+            s = dataclasses.replace(default, particles=p, refine=ref,
+                                    refine_bootstrap=default.refine_bootstrap if ref else 0)
+            rs = [track(data, s, n) for data in datas.values()]
+            a = acc[(p, ref)]
+            a["frames"] += sum(r["tracked"] for r in rs)
+            a["seconds"] += sum(r["track_seconds"] for r in rs)
+            a["boot"] += [r["bootstrap_s"] for r in rs]
+            mm = float(np.mean([r["mean_mm"] for r in rs]))
+            a["same"] &= not a["mm"] or mm == a["mm"][0]
+            a["mm"].append(mm)
+    return [{"particles": p, "refine": ref, "mean_mm": a["mm"][0],
+             "track_fps": a["frames"] / a["seconds"] if a["seconds"] > 0 else None,
+             "bootstrap_s": float(np.median(a["boot"])), "same": a["same"]}
+            for (p, ref), a in acc.items()]
 
 
 def table3(data: Data, picks: list[int]) -> list[dict]:
@@ -267,21 +295,14 @@ def main(argv: list[str] | None = None) -> int:
           f"the plain hierarchical PSO's {plain:.1f} frames/s (target >= 10x), bootstrap "
           f"{boot:.2f} s (target <= 0.3 s)")
 
-    print("\n== Particles x refinement (tracking; mean over the sequences) ==")
-    results["sweep"] = []
+    print(f"\n== Particles x refinement (tracking; {PASSES} passes, the cells in turn in "
+          "each; error: mean over the sequences; frames/s over the passes' summed seconds) ==")
+    results["sweep"] = sweep(datas, default, 40 if args.quick else 120)
     print(f"{'particles':>9} {'refine':>6} {'error mm':>9} {'frames/s':>9} {'bootstrap s':>11}")
-    for p in (15, 20, 30, 50, 100):
-        for ref in (default.refine, 0):
-            s = dataclasses.replace(default, particles=p, refine=ref,
-                                    refine_bootstrap=default.refine_bootstrap if ref else 0)
-            rs = [track(data, s, 40 if args.quick else 120) for data in datas.values()]
-            row = {"particles": p, "refine": ref,
-                   "mean_mm": float(np.mean([r["mean_mm"] for r in rs])),
-                   "track_fps": float(np.mean([r["track_fps"] for r in rs])),
-                   "bootstrap_s": float(np.mean([r["bootstrap_s"] for r in rs]))}
-            results["sweep"].append(row)
-            print(f"{p:9d} {ref:6d} {row['mean_mm']:9.1f} {row['track_fps']:9.1f} "
-                  f"{row['bootstrap_s']:11.2f}")
+    for row in results["sweep"]:
+        same = "" if row["same"] else "  (the passes' errors differ)"
+        print(f"{row['particles']:9d} {row['refine']:6d} {row['mean_mm']:9.1f} "
+              f"{row['track_fps']:9.1f} {row['bootstrap_s']:11.2f}{same}")
 
     print("\n== Table 3: particles vs iterations and seconds to converge (1 HPSO run) ==")
     picks = [0, len(first.frames) // 3, 2 * len(first.frames) // 3]
