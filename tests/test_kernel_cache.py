@@ -157,16 +157,19 @@ def test_a_fit_gives_the_same_numbers_compiling_as_loading_its_kernels(tmp_path)
     from the first frame on (1e-13, growing to 1e-4 over the demo)."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
     scene = ROOT / "sample_scenes" / "wave"
-    runs = []
+    runs, said = [], []
     for name in ("compiling", "cached"):
         out = tmp_path / f"{name}.jsonl"
-        subprocess.run(
+        proc = subprocess.run(
             [sys.executable, "-m", "engine", "fit", str(scene / "cloud.npz"),
              "--subject", str(scene / "subject.json"), "--frames", "0:3", "--threads", "1",
-             "--quiet", "--output", str(out)],
+             "--output", str(out)],
             cwd=ROOT, env=env, check=True, capture_output=True, text=True,
         )
         records = [json.loads(line) for line in out.read_text().splitlines()]
         runs.append([r["params"] for r in records if r.get("type") == "frame"])
+        said.append("compiling the engine's kernels" in proc.stderr)
     assert len(runs[0]) == 3
     assert runs[0] == runs[1]
+    # the terminal hears of the first run's wait; the next run's starts at once
+    assert said == [True, False]

@@ -338,6 +338,9 @@ def fit(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
         if compiling():
             wire.write(out, {"type": "status", "state": "compiling",
                              "message": "compiling the engine, first run only"})
+            if not args.quiet:  # the first frame waits for it: say so, not a silent wait
+                say("fit: compiling the engine's kernels, first run only (half a minute to a "
+                    "minute)")
     progress = fitrun.Progress(len(todo), args.quiet or comm.rank != 0)
     t0 = out_holder[1]
     if args.chunks > 1:
