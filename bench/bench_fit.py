@@ -118,8 +118,7 @@ def sweep(datas: dict, default: FitSettings, n: int) -> list[dict]:
     the same fit every pass; ``same`` says whether it did); frames/s: tracked frames over
     the summed seconds; bootstrap: the median of the passes' first frames."""
     cells = [(p, ref) for p in (15, 20, 30, 50, 100) for ref in (default.refine, 0)]
-    acc = {c: {"frames": 0, "seconds": 0.0, "boot": [], "mm": [], "same": True}
-           for c in cells}
+    acc = {c: {"frames": 0, "seconds": 0.0, "boot": [], "mm": []} for c in cells}
     for _ in range(PASSES):
         for p, ref in cells:
             s = dataclasses.replace(default, particles=p, refine=ref,
@@ -129,12 +128,10 @@ def sweep(datas: dict, default: FitSettings, n: int) -> list[dict]:
             a["frames"] += sum(r["tracked"] for r in rs)
             a["seconds"] += sum(r["track_seconds"] for r in rs)
             a["boot"] += [r["bootstrap_s"] for r in rs]
-            mm = float(np.mean([r["mean_mm"] for r in rs]))
-            a["same"] &= not a["mm"] or mm == a["mm"][0]
-            a["mm"].append(mm)
+            a["mm"].append(float(np.mean([r["mean_mm"] for r in rs])))
     return [{"particles": p, "refine": ref, "mean_mm": a["mm"][0],
              "track_fps": a["frames"] / a["seconds"] if a["seconds"] > 0 else None,
-             "bootstrap_s": float(np.median(a["boot"])), "same": a["same"]}
+             "bootstrap_s": float(np.median(a["boot"])), "same": len(set(a["mm"])) == 1}
             for (p, ref), a in acc.items()]
 
 

@@ -201,8 +201,8 @@ def test_speed_table_says_when_a_timing_pass_disagrees(tmp_path):
                 "result": {"summary": {"mean_mm": 20.0, "median_mm": 19.0, "pck100": 1.0,
                                        "fps": 5.0, "iterations_mean": 3},
                            "seconds": [0.1, 0.1], "modes": ["bootstrap", "track"]},
-                "timed": {"passes": 3, "same": same, "failed": failed, "frames": 6,
-                          "seconds": 0.6, "tracked": 3, "tracked_seconds": 0.3}}
+                "timed": {"passes": 2, "same": same, "failed": failed, "seconds": [0.1] * 6,
+                          "modes": ["bootstrap", "track", "track"] * 2}}
 
     text = "\n".join(report._speed_lines(tmp_path, {"runs": [cell(True)], "passes": 3}, "x"))
     assert "| 20 | 20.0 | 19.0 | 1.00 | 10.0 | 10.0 | 3 |" in text and "Note:" not in text

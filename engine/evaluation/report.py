@@ -381,46 +381,40 @@ def speed_table(runner: Runner, bvh: Path, faults, settings_for: Callable) -> di
 
 def time_cells(runner: Runner, runs: list[dict], passes: int = SPEED_PASSES) -> None:
     """Fit every cell of ``runs`` again ``passes`` times, cell after cell in each pass, and
-    set each run's ``timed``: frames/s over all frames and over the tracked ones by the
-    passes' summed seconds, the passes done, and whether every pass gave the cell's joints
-    (the same seed: it must).  A failed pass is left out and named."""
+    set each run's ``timed``: the passes' frame seconds and modes, one after another, the
+    passes done, and whether every pass gave the cell's joints (the same seed: it must).
+    A failed pass is left out and named."""
+    cells = []
     for run in runs:
-        run["timed"] = {"seconds": 0.0, "frames": 0, "tracked_seconds": 0.0, "tracked": 0,
-                        "passes": 0, "same": True, "failed": None}
+        run["timed"] = {"seconds": [], "modes": [], "passes": 0, "same": True, "failed": None}
+        if "error" not in run["result"]:
+            where = runner.out / run["result"]["dir"]
+            cells.append((run, where, score.load_fit(where / "fit.jsonl").joints))
     for k in range(passes):
-        for run in runs:
-            r, t = run["result"], run["timed"]
-            if "error" in r:
-                continue
-            where = runner.out / r["dir"]
+        for run, where, joints in cells:
+            t = run["timed"]
             out = where / f"timing-{k}.jsonl"
             error = runner.fit(where / "cloud.npz", where / "subject.json", out,
-                               run["particles"], extra=r["extra"])
+                               run["particles"], extra=run["result"]["extra"])
             try:
                 if error is not None:
                     raise InputError(str(out), error)
                 fit = score.load_fit(out)
-                ref = score.load_fit(where / "fit.jsonl")
             except InputError as exc:
                 t["failed"] = str(exc)
                 continue
             t["passes"] += 1
-            t["same"] &= bool(np.array_equal(fit.joints, ref.joints))
-            modes = [rec.get("mode") for rec in fit.records]
-            t["seconds"] += float(fit.seconds.sum())
-            t["frames"] += len(fit.seconds)
-            tracked = [sec for sec, m in zip(fit.seconds, modes) if m != "bootstrap"]
-            t["tracked_seconds"] += float(sum(tracked))
-            t["tracked"] += len(tracked)
+            t["same"] &= bool(np.array_equal(fit.joints, joints))
+            t["seconds"] += fit.seconds.tolist()
+            t["modes"] += [rec.get("mode") for rec in fit.records]
 
 
 def _timed_fps(run: dict) -> tuple[float | None, float | None]:
     """(frames/s, tracked frames/s) over a cell's timing passes, else its one fit's."""
     t = run.get("timed") or {}
     if t.get("passes"):
-        fps = t["frames"] / t["seconds"] if t["seconds"] > 0 else None
-        tracked = t["tracked"] / t["tracked_seconds"] if t["tracked_seconds"] > 0 else None
-        return fps, tracked
+        total = sum(t["seconds"])
+        return (len(t["seconds"]) / total if total > 0 else None), _tracked_fps(t)
     return run["result"]["summary"]["fps"], _tracked_fps(run["result"])
 
 
