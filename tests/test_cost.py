@@ -324,7 +324,8 @@ def test_depth_buffer_holds_every_point():
     assert (zb > 0).all() and (zb <= z + 1e-4).all()
 
 
-@pytest.mark.parametrize("case", ["body", "plane", "line", "duplicates", "clusters"])
+@pytest.mark.parametrize("case", ["body", "plane", "line", "duplicates", "clusters", "lattice",
+                                  "lone", "volume", "two"])
 def test_nn_distances_kernel_matches_numpy(case):
     rng = np.random.default_rng(11)
     if case == "body":
@@ -336,13 +337,29 @@ def test_nn_distances_kernel_matches_numpy(case):
     elif case == "duplicates":
         pts = rng.normal(size=(200, 3))
         pts = np.vstack([pts, pts[:50]])
-    else:  # two far clusters: the sweep must cross the gap between them
+    elif case == "clusters":  # two far clusters: the search must cross the gap between them
         pts = np.vstack([rng.normal(0, 0.01, (100, 3)), rng.normal(5, 0.01, (3, 3))])
+    elif case == "lattice":  # ties everywhere, points on the grid's cell walls
+        g = np.arange(12) * 0.25
+        pts = np.stack(np.meshgrid(g, g[:7], [0.0, 0.5]), axis=-1).reshape(-1, 3)
+        pts = rng.permutation(np.vstack([pts, pts[::5] + [0.0, 0.0, 0.25]]))
+    elif case == "lone":  # one point far from a dense patch: its search spans the grid
+        pts = np.vstack([rng.uniform(0, 0.1, (400, 3)) * [1, 1, 0], [[3.0, 2.0, 0.01]]])
+    elif case == "volume":  # a filled box rather than a surface
+        pts = rng.uniform(-1, 1, (800, 3))
+    else:
+        pts = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 2.0]])
     out = np.empty(pts.shape[0])
     frame_data._nn_distances(np.ascontiguousarray(pts), out)
     want = naive.nn_distances(pts)
     np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-15)
     assert frame_data.spacing_of(pts) == pytest.approx(np.median(want), rel=1e-12)
+
+
+def test_nn_distances_of_one_point_is_inf():
+    out = np.zeros(1)
+    frame_data._nn_distances(np.zeros((1, 3)), out)
+    assert out[0] == np.inf
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])

@@ -5,7 +5,7 @@ per sensor, a pinhole depth buffer looking at the centroid: pixels of twice the 
 median point spacing, each holding the nearest point's depth, empty pixels filled from
 their 3x3 neighbours (``EMPTY`` where still empty).  The model->data term reads these.
 Kernels (exact: no fastmath): ``_columns`` (the cloud's arrays and bounds),
-``_nn_distances`` (every point's nearest other point, by a sweep), ``_depth_image``
+``_nn_distances`` (every point's nearest other point, on a grid), ``_depth_image``
 (projection) and ``_splat`` (the buffer's min-scatter and fill); references in
 ``tests/support/naive.py`` (``columns``, ``nn_distances``, ``splat``).
 Sensors are ``viewpoints`` (C,3) when given, else one virtual sensor
@@ -26,6 +26,7 @@ from .jit import EXACT
 EMPTY = np.float32(-1.0)  # an empty depth-buffer pixel (real depths are > 0)
 VIRTUAL_DISTANCE = 2.5  # metres from the centroid to the virtual sensor
 MAX_IMAGE = 256  # depth buffers are at most this many pixels a side
+NN_CELL = 0.7  # ``_nn_distances``' cell, in mean spacings (speed only: the same distances)
 
 
 @dataclass
@@ -132,39 +133,95 @@ def _columns(points):
 
 @njit(**EXACT)
 def _nn_distances(pts, out):
-    """out[i] = distance from point i to its nearest other point (0 for a duplicate);
-    pts (N,3) float64.  A sweep along the axis of largest extent: from each point in
-    sorted order, outwards both ways until the gap along that axis alone exceeds the best
-    distance found."""
+    """out[i] = distance from point i to its nearest other point (0 for a duplicate, inf
+    for a lone point); pts (N,3) float64.  A grid over the two largest extents, cells of
+    about ``NN_CELL`` times the mean spacing of N points over that rectangle (at most
+    8N + 64 cells); each point scans the block of cells around its own, one ring wider at
+    a time, until no point outside the block can be nearer than the best found (the
+    distance to the block's nearest wall).  Squared distances are summed along the axis
+    of largest extent first, then the next two in turn."""
     n = pts.shape[0]
-    ax = 0
-    big = -1.0
+    if n < 2:
+        out[:] = np.inf
+        return
+    lo = np.empty(3)
+    ext = np.empty(3)
     for c in range(3):
-        e = pts[:, c].max() - pts[:, c].min()
-        if e > big:
-            big = e
+        lo[c] = pts[:, c].min()
+        ext[c] = pts[:, c].max() - lo[c]
+    ax = 0
+    for c in range(1, 3):
+        if ext[c] > ext[ax]:
             ax = c
     o1 = (ax + 1) % 3
     o2 = (ax + 2) % 3
-    order = np.argsort(pts[:, ax])
-    s = np.empty((n, 3))
+    ga, gb = (ax, o1) if ext[o1] >= ext[o2] else (ax, o2)  # the grid's axes
+    if ext[ga] == 0.0:  # every point the same
+        out[:] = 0.0
+        return
+    h = max(NN_CELL * np.sqrt(ext[ga] * ext[gb] / n), ext[ga] / n)
+    while True:
+        na = int(ext[ga] / h) + 1
+        nb = int(ext[gb] / h) + 1
+        if na * nb <= 8 * n + 64:
+            break
+        h *= 1.25
+    ca = np.empty(n, np.int64)
+    cb = np.empty(n, np.int64)
+    start = np.zeros(na * nb + 1, np.int64)  # cell k's points: start[k]:start[k + 1]
+    for i in range(n):
+        ca[i] = min(int((pts[i, ga] - lo[ga]) / h), na - 1)
+        cb[i] = min(int((pts[i, gb] - lo[gb]) / h), nb - 1)
+        start[cb[i] * na + ca[i] + 1] += 1
+    for k in range(na * nb):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    idx = np.empty(n, np.int64)
+    s = np.empty((n, 3))  # by cell, row by row: a row of a block is one run of points
+    for i in range(n):
+        k = cb[i] * na + ca[i]
+        m = fill[k]
+        fill[k] += 1
+        idx[m] = i
+        s[m, 0] = pts[i, ax]
+        s[m, 1] = pts[i, o1]
+        s[m, 2] = pts[i, o2]
+    # far above the rounding of a point's cell, far below any spacing that matters
+    margin = 1e-9 * (h + ext[ga] + abs(lo[ga]) + abs(lo[gb]))
     for m in range(n):
-        s[m, 0] = pts[order[m], ax]
-        s[m, 1] = pts[order[m], o1]
-        s[m, 2] = pts[order[m], o2]
-    for m in range(n):
+        i = idx[m]
+        a = ca[i]
+        b = cb[i]
         best = np.inf
-        for step in (1, -1):
-            j = m + step
-            while 0 <= j < n:
-                dx = s[j, 0] - s[m, 0]
-                if dx * dx >= best:
-                    break
-                dy = s[j, 1] - s[m, 1]
-                dz = s[j, 2] - s[m, 2]
-                best = min(best, dx * dx + dy * dy + dz * dz)
-                j += step
-        out[order[m]] = np.sqrt(best)
+        x0, y0, z0 = s[m, 0], s[m, 1], s[m, 2]
+        s[m, 0] = np.inf  # the point itself scores inf: no test in the scan
+        r = 1
+        while True:
+            a0 = max(a - r, 0)
+            a1 = min(a + r, na - 1)
+            for row in range(max(b - r, 0), min(b + r, nb - 1) + 1):
+                for j in range(start[row * na + a0], start[row * na + a1 + 1]):
+                    dx = s[j, 0] - x0
+                    dy = s[j, 1] - y0
+                    dz = s[j, 2] - z0
+                    best = min(best, dx * dx + dy * dy + dz * dz)
+            gap = np.inf  # to the block's nearest wall with cells beyond it
+            if a - r > 0:
+                gap = min(gap, pts[i, ga] - (lo[ga] + (a - r) * h))
+            if a + r < na - 1:
+                gap = min(gap, lo[ga] + (a + r + 1) * h - pts[i, ga])
+            if b - r > 0:
+                gap = min(gap, pts[i, gb] - (lo[gb] + (b - r) * h))
+            if b + r < nb - 1:
+                gap = min(gap, lo[gb] + (b + r + 1) * h - pts[i, gb])
+            if gap == np.inf:
+                break
+            gap -= margin
+            if gap > 0.0 and best <= gap * gap:
+                break
+            r += 1
+        s[m, 0] = x0
+        out[i] = np.sqrt(best)
 
 
 def spacing_of(pts: np.ndarray) -> float:
