@@ -194,3 +194,31 @@ def test_calibrate_raises_the_default_candidates_to_a_larger_count():
 
     args = calibrate.build_parser().parse_args(["x.npz", "-o", "s.json", "--count", "20"])
     assert calibrate.settings_from(args).candidates == 20
+
+
+@pytest.mark.parametrize("cold, quiet", [(True, False), (True, True), (False, False)])
+def test_calibrate_says_when_its_first_run_compiles(tmp_path, capsys, monkeypatch, cold, quiet):
+    """The first calibration of an install sat silent for ~20 s after its first line while
+    numba compiled; it now says why, as fit does (never with --quiet)."""
+    from engine.cli import calibrate
+    from engine.errors import InputError
+
+    asked = []
+
+    def compiling(*more):
+        asked.append(more)
+        return cold
+
+    def stop(seq, **_):  # the calibration itself is not what is tested here
+        raise InputError(str(WAVE / "cloud.npz"), "stopped by the test")
+
+    monkeypatch.setattr(calibrate, "compiling", compiling)
+    monkeypatch.setattr(calibrate, "calibrate", stop)
+    argv = [str(WAVE / "cloud.npz"), "-o", str(tmp_path / "s.json"), "--threads", "1"]
+    code = calibrate.main(argv + (["--quiet"] if quiet else []))
+    err = capsys.readouterr().err
+    assert code == 1 and "stopped by the test" in err, err
+    said = "calibrate: compiling the engine's kernels, first run only" in err
+    assert said == (cold and not quiet), err
+    if not quiet:  # the calibration's own kernel is asked about beside the fit's
+        assert [k.__name__ for k in asked[0]] == ["_kernel"]

@@ -23,6 +23,7 @@ from .common import (
     check_scale,
     check_writable,
     command,
+    compiling,
     parse_frames,
     parse_viewpoint,
     refuse_overwrite,
@@ -121,6 +122,12 @@ def _calibrate(args) -> int:
         if not args.quiet:
             print(line, file=sys.stderr, flush=True)
 
+    if not args.quiet:
+        from ..calibration import kernel
+
+        if compiling(kernel._kernel):  # the first frames wait for it: say so
+            say("calibrate: compiling the engine's kernels, first run only (half a minute "
+                "to a minute)")
     result = calibrate(seq, frames=frames, viewpoints=None if vp is None else [vp],
                        settings=s, report=say)
     print(result.table(), file=sys.stderr, flush=True)

@@ -1,5 +1,6 @@
 """What every command line shares: the one-line-error parser, the ``--frames`` and
-``--viewpoint`` grammars, ``--threads``, ``--parent-watch``, the output file, and ONE
+``--viewpoint`` grammars, ``--threads``, ``--parent-watch``, the output file, whether the
+kernels compile now (``compiling``), and ONE
 mapping of errors to exit codes (``run``): a usage error 2, an ``EngineError`` 1
 ("error: ..."), an interrupt 130, anything else one "internal error: ..." line (a
 traceback only with HPSO_DEBUG set).
@@ -321,3 +322,13 @@ def run(body: Callable[[], int],
         if os.environ.get("HPSO_DEBUG"):
             raise
         return report(f"internal error: {type(exc).__name__}: {exc}", 1)
+
+
+def compiling(*more) -> bool:
+    """Whether the fit's kernels (and the numba dispatchers ``more``) compile now: numba's
+    cache is cold for one of them."""
+    from ..fitting import cost, data_term, fk_kernel, model_term
+    from ..fitting.jit import cache_is_cold
+
+    return cache_is_cold((fk_kernel.fk_one, data_term.d2m_one, model_term.m2d_one,
+                          cost._evaluate_batch, *more))

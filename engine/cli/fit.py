@@ -38,6 +38,7 @@ from .common import (
     check_writable,
     close_output,
     command,
+    compiling,
     open_output,
     parse_frames,
     parse_viewpoint,
@@ -426,15 +427,6 @@ def fit_calibrating(args, seq, todo, tracker, bg, interim: str, reopen, settings
     n_fit, n_skip = fitrun.fit_frames(seq2, todo, tracker, comm, out,
                                       fitrun.Progress(len(todo), args.quiet or comm.rank != 0))
     return n_fit, n_skip, tracker, extra
-
-
-def compiling() -> bool:
-    """Whether the fit's kernels compile now (numba's cache is cold for them)."""
-    from ..fitting import cost, data_term, fk_kernel, model_term
-    from ..fitting.jit import cache_is_cold
-
-    return cache_is_cold((fk_kernel.fk_one, data_term.d2m_one, model_term.m2d_one,
-                          cost._evaluate_batch))
 
 
 def reopen_sequence(opener: functools.partial):
