@@ -126,3 +126,19 @@ def test_esc_stops_keying_and_leaves_the_rest_in_the_file(addon, tmp_path, monke
     assert [f for f, _ in keying.keyed_costs(arm)] == list(range(1, N + 1))
     got = np.array([keying.params_at_frame(arm, f) for f in range(1, N + 1)])
     assert np.abs(got - PARAMS).max() < 1e-4
+
+
+def test_the_progress_says_what_the_engine_waits_for_after_its_frames(addon):
+    """A fit without a subject file waits for its calibration after the last frame: the
+    progress shows the engine's latest status instead of a frames/s that only falls."""
+    from types import SimpleNamespace
+
+    from hpso_addon.blender import fit
+
+    session = object.__new__(fit.FitSession)
+    session._keyed, session.total, session.last_cost = {0, 1, 2}, 3, 0.01
+    session.run = SimpleNamespace(status=None, started_at=0.0)
+    assert "frames/s" in session.progress_text()
+    session.run.status = "calibrated: joint fit 1/2"
+    assert session.progress_text() == ("HPSO fit: 3/3 frames keyed; calibrated: joint fit "
+                                       "1/2  (Esc to stop)")

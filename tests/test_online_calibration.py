@@ -8,6 +8,7 @@ import argparse
 import functools
 import io as stdio
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -39,6 +40,15 @@ class FakeBackground:
     def result(self) -> dict:
         return self.decision
 
+    def lines(self) -> list[str]:
+        return [f"progress {self.polls}"]
+
+    def idle(self) -> None:
+        self.idled = self.polls
+
+    def wait(self, timeout) -> bool:
+        return self.ready()
+
     def close(self) -> None:
         pass
 
@@ -63,6 +73,11 @@ def _run(after: int, kept: str, tmp_path: Path) -> tuple[list[dict], int, int]:
         args, seq, todo, tracker, FakeBackground(after, decision), "interim", reopen,
         settings, None, out, lambda done, text: None)
     recs = [wire.decode(line) for line in out.getvalue().splitlines()]
+    # the background's progress, relayed after every frame as a status record
+    said = [r for r in recs if r["type"] == "status"]
+    assert said and all(r["state"] == "calibrating" for r in said)
+    assert [r["message"] for r in said[:2]] == ["progress 1", "progress 2"]
+    recs = [r for r in recs if r["type"] != "status"]
     return recs, n_fit + n_skip, extra["interim_frames"]
 
 
@@ -192,3 +207,45 @@ def test_smooth_keeps_only_the_refit(tmp_path):
     assert kinds == ["header"] + ["frame"] * 6 and "subject" not in kinds
     subject = next(r for r in recs if r["type"] == "subject")
     assert out[0]["lengths"] == subject["lengths"]
+
+
+class SlowBackground(online.Background):
+    from tests.support.slow_parts import calibrate_one, compare
+
+    calibrate_one = staticmethod(calibrate_one)
+    compare = staticmethod(compare)
+
+
+def _spans(note: str) -> list[tuple[float, float]]:
+    return [tuple(map(float, part.split()[1:])) for part in note.split(";") if part.strip()]
+
+
+def test_background_calibrates_one_at_a_time_then_side_by_side_once_idle():
+    """While the fit runs the calibrations take turns (the fit keeps its core); once the
+    fit only waits they run at once; the comparison gets every outcome in seed order,
+    and each part's progress is relayed."""
+    args = (None, [0], None, None, 0, FitSettings())
+    bg = SlowBackground(*args, 1)
+    try:
+        decision = bg.result()  # never idle: one after the other
+        lines = bg.lines()
+    finally:
+        bg.close()
+    (a0, a1), (b0, b1) = _spans(decision["note"])
+    assert b0 >= a1  # the second started after the first ended
+    assert decision["names"] == [online.calibrated_name(e) for e in online.SEEDS]
+    assert lines == ["calibration 0 started", "calibration 1 started", "comparing"]
+    assert decision["seconds"] >= 2 * 1.5
+
+    bg = SlowBackground(*args, 1)
+    try:
+        bg.idle()
+        decision = bg.result()
+    finally:
+        bg.close()
+    (a0, a1), (b0, b1) = _spans(decision["note"])
+    if (os.cpu_count() or 1) >= 2:
+        assert b0 < a1 and a0 < b1  # side by side
+    else:  # one core: still one at a time
+        assert b0 >= a1
+    assert decision["names"] == [online.calibrated_name(e) for e in online.SEEDS]

@@ -8,8 +8,9 @@
   a second after it); one is kept instead of the default only if its mean cost over the
   window's frames that no calibration used (held out) is lower by ``MARGIN``.  A pure
   function of its inputs and seeds: returns a plain dict.
-* ``Background``: ``decide`` in a spawned process (numba threads given), polled between
-  frames; killed with its parent.
+* ``Background``: the same decision in spawned processes (numba threads given), polled
+  between frames: the calibrations one after the other while the fit runs, side by side
+  once it only waits (``idle``), their progress relayed; killed with their parent.
 
 The caller fits every frame again from the first when the decision keeps another subject,
 so the final records never depend on when the decision came.
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing
+import multiprocessing.connection
 import os
 import threading
 import time
@@ -77,26 +79,43 @@ def calibrated_name(extra: int) -> str:
     return "calibrated" if extra == 0 else f"calibrated (seed + {extra})"
 
 
-def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
-           seed: int, settings: FitSettings, threads: int | None = None) -> dict:
-    """Calibrate (seed + each of ``SEEDS``), then compare the calibrated subjects and the
-    default proportions at each of ``CalibrationSettings.scales`` on held-out frames (those
-    no calibration used; if there are none, only the first calibration competes).  ``opener()`` gives
-    ``(sequence, facts)`` afresh (``engine.scene.take``); ``frames`` is the calibration
-    stretch (frame numbers, B exclusive).  The fit started with the unscaled default
-    ("header"); another candidate is kept only if its held-out mean cost is lower by
-    ``MARGIN``.  Returns {"kept": "header" | a candidate's name, "subject": its json,
-    "source": str, "costs": {name: mean cost} (the candidates that fitted a held-out frame;
-    the header kept if it fitted none), "held_out": n, "calibration": the subject
-    json of the calibration of the lowest held-out cost (the first if none was compared) or
-    None, "note": str, "seconds": float}."""
+def calibrate_one(opener, frames: tuple[int, int] | None, viewpoints, seed: int, extra: int,
+                  report=None) -> tuple[str, object, str]:
+    """The calibration of seed + ``extra`` (one of ``SEEDS``) on the stretch ``frames``:
+    (its candidate name, its ``CalibrationResult`` or None, why it is no candidate: "" if
+    it is one).  ``report(line)`` hears its progress, each line led by the name."""
     from .calibrate import calibrate  # scipy: only when used
 
-    if threads:
-        import numba
+    name = calibrated_name(extra)
 
-        numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
-    t0 = time.perf_counter()
+    def say(line: str) -> None:
+        if report is not None:
+            report(f"{name}: {line.removeprefix('calibrate: ')}")
+
+    try:
+        res = calibrate(opener()[0], frames=frames, viewpoints=viewpoints, seed=seed + extra,
+                        report=say)
+    except EngineError as exc:
+        return name, None, f"{name}: calibration failed ({exc}); "
+    if res.warning:  # worse than where it started on its own frames
+        return name, None, (f"{name}: fits its own frames worse than the default proportions "
+                            f"({res.cost_calibrated:.4f} against {res.cost_initial:.4f}), "
+                            "not a candidate; ")
+    return name, res, ""
+
+
+def compare(opener, todo: list[int], outcomes: list[tuple], seed: int, settings: FitSettings,
+            report=None) -> dict:
+    """The decision from ``calibrate_one``'s ``outcomes`` (in ``SEEDS`` order): the
+    calibrated subjects and the default proportions at each of
+    ``CalibrationSettings.scales`` tracked over the validation window and compared on its
+    held-out frames (those no calibration used; if there are none, only the first
+    calibration competes).  The fit started with the unscaled default ("header"); another
+    candidate is kept only if its held-out mean cost is lower by ``MARGIN``.  Returns
+    {"kept": "header" | a candidate's name, "subject": its json, "source": str, "costs":
+    {name: mean cost} (the candidates that fitted a held-out frame; the header kept if it
+    fitted none), "held_out": n, "calibration": the subject json of the calibration of the
+    lowest held-out cost (the first if none was compared) or None, "note": str}."""
     cs = CalibrationSettings(seed=seed)
     header = name_of(1.0)
     out = {"kept": "header", "subject": scaled(1.0).to_json(), "costs": {}, "held_out": 0,
@@ -106,19 +125,9 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
     used: set[int] = set()
     results = {}
     failed = ""
-    for extra in SEEDS:
-        name = calibrated_name(extra)
-        try:
-            res = calibrate(opener()[0], frames=frames, viewpoints=viewpoints,
-                            seed=seed + extra, report=lambda line: None)
-        except EngineError as exc:
-            failed += f"{name}: calibration failed ({exc}); "
-        else:
-            if res.warning:  # worse than where it started on its own frames
-                failed += (f"{name}: fits its own frames worse than the default proportions "
-                           f"({res.cost_calibrated:.4f} against {res.cost_initial:.4f}), "
-                           "not a candidate; ")
-                continue
+    for name, res, why in outcomes:
+        failed += why
+        if res is not None:
             results[name] = res
             used |= {int(n) for n in res.frames}
             subjects[name] = res.subject
@@ -133,9 +142,11 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
         used = {int(n) for n in results[first].frames}
         held = {i for i in positions if int(seq.frames[i]) not in used}
     if not held:
-        out.update(note=f"{failed}no held-out frame to compare on: {header} kept",
-                   seconds=time.perf_counter() - t0)
+        out.update(note=f"{failed}no held-out frame to compare on: {header} kept")
         return out
+    if report is not None:
+        report(f"comparing {len(subjects)} candidates' lengths on {len(held)} frames no "
+               "calibration used")
     vs = dataclasses.replace(settings, seed=seed)
     costs, n, unfitted = {}, 0, []
     for name, subject in subjects.items():
@@ -147,7 +158,7 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
     if unfitted:
         failed += f"no held-out frame fitted with {', '.join(unfitted)}; "
     if header not in costs:  # nothing to beat: the lengths the fit started with stay
-        out.update(note=f"{failed}{header} kept", seconds=time.perf_counter() - t0)
+        out.update(note=f"{failed}{header} kept")
         return out
     out["costs"], out["held_out"] = costs, n
     best = min(costs, key=costs.get)
@@ -162,13 +173,37 @@ def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
         verdict = f"{header} kept"
     listed = ", ".join(f"{v:.4f} ({k})" for k, v in costs.items())
     out["note"] = f"{failed}held-out mean cost over {n} frames: {listed}: {verdict}"
+    return out
+
+
+def decide(opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
+           seed: int, settings: FitSettings, threads: int | None = None,
+           report=None) -> dict:
+    """Calibrate (seed + each of ``SEEDS``, one after the other), then ``compare``; its
+    dict with "seconds" added.  ``opener()`` gives ``(sequence, facts)`` afresh
+    (``engine.scene.take``); ``frames`` is the calibration stretch (frame numbers, B
+    exclusive); ``report(line)`` hears the progress.  ``Background`` makes the same
+    decision in spawned processes."""
+    _set_threads(threads)
+    t0 = time.perf_counter()
+    outcomes = [calibrate_one(opener, frames, viewpoints, seed, extra, report)
+                for extra in SEEDS]
+    out = compare(opener, todo, outcomes, seed, settings, report)
     out["seconds"] = time.perf_counter() - t0
     return out
 
 
+def _set_threads(threads: int | None) -> None:
+    if threads:
+        import numba
+
+        numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+
+
 # ---------------------------------------------------------------------------- background
-def _child(conn, parent: int, args: tuple) -> None:
-    """The spawned process: ``decide(*args)``, its dict (or an error line) sent back."""
+def _child(conn, parent: int, threads: int | None, fn, args: tuple) -> None:
+    """A spawned process: ``fn(*args, report=...)``, its progress lines ("say", line) and
+    then its value ("ok", value) or an error line ("error", text) sent back."""
     def watch() -> None:  # ends with its parent, however the parent ended
         while os.getppid() == parent:
             time.sleep(0.5)
@@ -176,48 +211,132 @@ def _child(conn, parent: int, args: tuple) -> None:
 
     threading.Thread(target=watch, daemon=True).start()
     try:
-        conn.send(("ok", decide(*args)))
+        _set_threads(threads)
+        conn.send(("ok", fn(*args, report=lambda line: conn.send(("say", line)))))
     except Exception as exc:  # noqa: BLE001 -- any failure becomes the parent's one line
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
     finally:
         conn.close()
 
 
-class Background:
-    """``decide`` in a spawned process; ``ready()`` polls, ``result()`` waits."""
+class _Task:
+    """One function in a spawned process; ``poll`` collects what it sent."""
 
-    def __init__(self, *args):
-        ctx = multiprocessing.get_context("spawn")
-        self._conn, child = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_child, args=(child, os.getpid(), args), daemon=True,
-                                 name="hpso-calibrate")
-        self._proc.start()
+    def __init__(self, ctx, threads: int | None, fn, args: tuple):
+        self.conn, child = ctx.Pipe(duplex=False)
+        self.proc = ctx.Process(target=_child, args=(child, os.getpid(), threads, fn, args),
+                                daemon=True, name="hpso-calibrate")
+        self.proc.start()
         child.close()
+        self.got: tuple | None = None  # ("ok", value) or ("error", text)
+
+    def poll(self) -> list[str]:
+        """The progress lines sent since the last call (and the end, if it came)."""
+        lines = []
+        while self.got is None and self.conn.poll():
+            try:
+                kind, value = self.conn.recv()
+            except EOFError:
+                kind, value = "error", (f"the calibration process ended (exit "
+                                        f"{self.proc.exitcode})")
+            if kind == "say":
+                lines.append(value)
+            else:
+                self.got = (kind, value)
+                self.proc.join(5)
+        return lines
+
+    def close(self) -> None:
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(5)
+        self.conn.close()
+
+
+class Background:
+    """``decide`` in spawned processes, polled between frames: the first calibration at
+    once, each next one when the one before it ends, or at once, side by side, when the
+    caller says it is ``idle`` (the fit is done and only waits); then ``compare``.  The
+    same decision as ``decide``'s, whenever each part ran.  ``ready()`` polls,
+    ``lines()`` gives the progress heard, ``wait`` blocks a while, ``result()`` until
+    the end."""
+
+    calibrate_one = staticmethod(calibrate_one)  # the parts each process runs
+    compare = staticmethod(compare)
+
+    def __init__(self, opener, todo: list[int], frames: tuple[int, int] | None, viewpoints,
+                 seed: int, settings: FitSettings, threads: int | None = None):
+        self._ctx = multiprocessing.get_context("spawn")
+        self._calib = (opener, frames, viewpoints, seed)
+        self._compare_args = (opener, todo, seed, settings)
+        self._threads = threads
+        self._t0 = time.perf_counter()
+        self._tasks: dict[int, _Task] = {}  # extra -> its calibration
+        self._compare: _Task | None = None
+        self._width = 1  # calibrations at once
+        self._lines: list[str] = []
         self._got: tuple | None = None
+        self._step()
+
+    def idle(self) -> None:
+        """The caller only waits from now on: run the calibrations left side by side."""
+        self._width = max(1, min(len(SEEDS), os.cpu_count() or 1))
+        self._step()
+
+    def _step(self) -> None:
+        for task in (*self._tasks.values(), self._compare):
+            if task is not None:
+                self._lines += task.poll()
+        if self._got is not None:
+            return
+        ended = [t.got for t in self._tasks.values() if t.got is not None]
+        for kind, value in ended:
+            if kind != "ok":
+                self._got = (kind, value)
+                return
+        running = sum(t.got is None for t in self._tasks.values())
+        for extra in SEEDS:
+            if extra not in self._tasks and running < self._width:
+                self._tasks[extra] = _Task(self._ctx, self._threads, self.calibrate_one,
+                                           (*self._calib, extra))
+                running += 1
+        if self._compare is None and len(ended) == len(SEEDS):
+            opener, todo, seed, settings = self._compare_args
+            outcomes = [self._tasks[extra].got[1] for extra in SEEDS]
+            self._compare = _Task(self._ctx, self._threads, self.compare,
+                                  (opener, todo, outcomes, seed, settings))
+        if self._compare is not None and self._compare.got is not None:
+            self._got = self._compare.got
 
     def ready(self) -> bool:
-        if self._got is None and self._conn.poll():
-            self._receive()
+        if self._got is None:
+            self._step()
         return self._got is not None
 
-    def result(self) -> dict:
-        """The decision dict; raises ``RuntimeError`` with the worker's one line."""
+    def lines(self) -> list[str]:
+        """The progress lines heard since the last call."""
+        out, self._lines = self._lines, []
+        return out
+
+    def wait(self, timeout: float | None) -> bool:
+        """Block until a part sends something or ``timeout`` seconds pass; ``ready()``."""
         if self._got is None:
-            self._receive()
+            conns = [t.conn for t in (*self._tasks.values(), self._compare)
+                     if t is not None and t.got is None]
+            if conns:
+                multiprocessing.connection.wait(conns, timeout)
+        return self.ready()
+
+    def result(self) -> dict:
+        """The decision dict; raises ``RuntimeError`` with a part's one line."""
+        while not self.wait(None):
+            pass
         kind, value = self._got
         if kind != "ok":
             raise RuntimeError(value)
-        return value
-
-    def _receive(self) -> None:
-        try:
-            self._got = self._conn.recv()
-        except EOFError:
-            self._got = ("error", f"the calibration process ended (exit {self._proc.exitcode})")
-        self._proc.join(5)
+        return dict(value, seconds=time.perf_counter() - self._t0)
 
     def close(self) -> None:
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(5)
-        self._conn.close()
+        for task in (*self._tasks.values(), self._compare):
+            if task is not None:
+                task.close()

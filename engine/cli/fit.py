@@ -257,7 +257,8 @@ def start_subject(args, seq, todo: list[int], settings: FitSettings, reopen, com
     if not args.quiet and comm.rank == 0:
         say("fit: no --subject given: calibrating the subject from the recording first "
             "(--no-calibrate for the default lengths)")
-    decision = online.decide(*job) if comm.rank == 0 else None
+    report = None if args.quiet else (lambda line: say(f"fit: {line}"))
+    decision = online.decide(*job, report=report) if comm.rank == 0 else None
     decision = comm.bcast(decision)
     if not args.quiet and comm.rank == 0:
         say(f"fit: {decision['note']}")
@@ -282,11 +283,26 @@ def subject_record(decision: dict) -> dict:
             "seconds": round(float(decision.get("seconds", 0.0)), 3)}
 
 
-def decision_of(bg, args, interim: str) -> dict:
-    """Wait for the background calibration; a failure keeps the interim lengths."""
-    if not bg.ready() and not args.quiet:
-        say("fit: every frame fitted; waiting for the calibration to finish")
+def relay(bg, args, out) -> None:
+    """The background calibration's progress since the last call: on stderr (unless
+    --quiet) and as ``status`` records (what the add-on shows while the fit waits)."""
+    for line in bg.lines():
+        wire.write(out, {"type": "status", "state": "calibrating", "message": line})
+        if not args.quiet:
+            say(f"fit: {line}")
+
+
+def decision_of(bg, args, interim: str, out) -> dict:
+    """Wait for the background calibration, relaying its progress (the calibrations left
+    now side by side); a failure keeps the interim lengths."""
+    if not bg.ready():
+        if not args.quiet:
+            say("fit: every frame fitted; waiting for the calibration to finish")
+        bg.idle()
     try:
+        while not bg.wait(0.5):
+            relay(bg, args, out)
+        relay(bg, args, out)
         decision = bg.result()
     except RuntimeError as exc:
         decision = {"kept": "header", "costs": {}, "held_out": 0, "calibration": None,
@@ -397,6 +413,8 @@ def fit_calibrating(args, seq, todo, tracker, bg, interim: str, reopen, settings
                 flag = bg.result()["kept"] != "header"
             except RuntimeError:
                 flag = False
+        if comm.rank == 0:
+            relay(bg, args, out)
         return bool(comm.bcast(flag)) if comm.size > 1 else flag
 
     records = fitrun.iter_records(seq, todo, tracker, comm)
@@ -409,7 +427,7 @@ def fit_calibrating(args, seq, todo, tracker, bg, interim: str, reopen, settings
         return n_fit, n_skip, tracker, extra
     decision = None
     if comm.rank == 0:
-        decision = decision_of(bg, args, interim)
+        decision = decision_of(bg, args, interim, out)
         if decision["subject"] is None:
             decision["subject"] = tracker.subject.to_json()
         wire.write(out, subject_record(decision))

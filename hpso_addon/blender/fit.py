@@ -274,6 +274,9 @@ class FitSession:
             said = getattr(self.run, "status", None)
             return f"HPSO fit: {said or 'engine starting'}  (Esc to stop)"
         total = "?" if self.total is None else str(self.total)
+        said = getattr(self.run, "status", None)
+        if said:  # e.g. the subject's calibration, which the fit waits for after its frames
+            return f"HPSO fit: {self.done}/{total} frames keyed; {said}  (Esc to stop)"
         cost = "-" if self.last_cost is None else f"{self.last_cost:.4g}"
         return (f"HPSO fit: {self.done}/{total} frames keyed, {self.frames_per_second:.2f} "
                 f"frames/s, error {cost}  (Esc to stop)")
