@@ -490,3 +490,46 @@ def test_the_addon_client_does_not_mistake_a_progress_line_for_the_error(long_se
     assert "fit: " in run.stderr_text  # it did print progress
     assert run.error_message() == "engine exited with status 3"
     assert len([r for r in run.poll() if r["type"] == "frame"]) == 40
+
+
+# ---------------------------------------------------------------------------- Ctrl-C
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def test_ctrl_c_while_the_calibration_runs_is_one_line_and_ends_every_part(tmp_path):
+    """Ctrl-C in a terminal reaches the whole process group, the calibration's spawned
+    parts too: each of them printed its own KeyboardInterrupt traceback.  Now the fit says
+    "interrupted" alone (exit 130) and no part outlives it."""
+    out = tmp_path / "nosubject.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "engine", "fit", str(WAVE), "--output",
+                             str(out), "--threads", "1"], cwd=ROOT, env=_env(),
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_default_sigint)
+    said = []
+    try:
+        deadline = time.monotonic() + TIMEOUT
+        while time.monotonic() < deadline:  # both calibrations running, past their start
+            line = proc.stderr.readline()
+            said.append(line)
+            if sum("candidate frames" in s for s in said) == 2 or not line:
+                break
+        assert sum("candidate frames" in s for s in said) == 2, "".join(said)
+        os.killpg(proc.pid, signal.SIGINT)
+        err = proc.stderr.read()
+        proc.wait(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.stderr.close()
+    assert proc.returncode == 130, (proc.returncode, err)
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "interrupted", err
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:  # the parts end with their parent (their watch)
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        raise AssertionError("a calibration part outlived the interrupted fit")

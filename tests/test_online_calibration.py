@@ -22,6 +22,7 @@ from engine.fitting import model
 from engine.fitting.settings import FitSettings
 from engine.fitting.tracker import Tracker
 from engine.scene.take import open_take
+from tests.support import slow_parts
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "sample_scenes" / "tiny" / "cloud.npz"
@@ -210,10 +211,8 @@ def test_smooth_keeps_only_the_refit(tmp_path):
 
 
 class SlowBackground(online.Background):
-    from tests.support.slow_parts import calibrate_one, compare
-
-    calibrate_one = staticmethod(calibrate_one)
-    compare = staticmethod(compare)
+    calibrate_one = staticmethod(slow_parts.calibrate_one)
+    compare = staticmethod(slow_parts.compare)
 
 
 def _spans(note: str) -> list[tuple[float, float]]:
@@ -235,7 +234,7 @@ def test_background_calibrates_one_at_a_time_then_side_by_side_once_idle():
     assert b0 >= a1  # the second started after the first ended
     assert decision["names"] == [online.calibrated_name(e) for e in online.SEEDS]
     assert lines == ["calibration 0 started", "calibration 1 started", "comparing"]
-    assert decision["seconds"] >= 2 * 1.5
+    assert decision["seconds"] >= 2 * slow_parts.SECONDS
 
     bg = SlowBackground(*args, 1)
     try:

@@ -22,6 +22,7 @@ import dataclasses
 import multiprocessing
 import multiprocessing.connection
 import os
+import signal
 import threading
 import time
 
@@ -203,7 +204,11 @@ def _set_threads(threads: int | None) -> None:
 # ---------------------------------------------------------------------------- background
 def _child(conn, parent: int, threads: int | None, fn, args: tuple) -> None:
     """A spawned process: ``fn(*args, report=...)``, its progress lines ("say", line) and
-    then its value ("ok", value) or an error line ("error", text) sent back."""
+    then its value ("ok", value) or an error line ("error", text) sent back.  Ctrl-C in a
+    terminal reaches the whole process group: the parent says "interrupted" and ends its
+    parts, so a part ignores it (no traceback of its own)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
     def watch() -> None:  # ends with its parent, however the parent ended
         while os.getppid() == parent:
             time.sleep(0.5)
@@ -276,6 +281,7 @@ class Background:
         self._width = 1  # calibrations at once
         self._lines: list[str] = []
         self._got: tuple | None = None
+        self._seconds = 0.0  # from the start to the decision (or the failure)
         self._step()
 
     def idle(self) -> None:
@@ -293,20 +299,27 @@ class Background:
         for kind, value in ended:
             if kind != "ok":
                 self._got = (kind, value)
-                return
+                break
+        if self._got is None:
+            self._start_parts(len(ended))
+        if self._compare is not None and self._compare.got is not None:
+            self._got = self._compare.got
+        if self._got is not None:
+            self._seconds = time.perf_counter() - self._t0
+
+    def _start_parts(self, ended: int) -> None:
+        """The calibrations the width allows, then the comparison once all have ended."""
         running = sum(t.got is None for t in self._tasks.values())
         for extra in SEEDS:
             if extra not in self._tasks and running < self._width:
                 self._tasks[extra] = _Task(self._ctx, self._threads, self.calibrate_one,
                                            (*self._calib, extra))
                 running += 1
-        if self._compare is None and len(ended) == len(SEEDS):
+        if self._compare is None and ended == len(SEEDS):
             opener, todo, seed, settings = self._compare_args
             outcomes = [self._tasks[extra].got[1] for extra in SEEDS]
             self._compare = _Task(self._ctx, self._threads, self.compare,
                                   (opener, todo, outcomes, seed, settings))
-        if self._compare is not None and self._compare.got is not None:
-            self._got = self._compare.got
 
     def ready(self) -> bool:
         if self._got is None:
@@ -334,7 +347,7 @@ class Background:
         kind, value = self._got
         if kind != "ok":
             raise RuntimeError(value)
-        return dict(value, seconds=time.perf_counter() - self._t0)
+        return dict(value, seconds=self._seconds)
 
     def close(self) -> None:
         for task in (*self._tasks.values(), self._compare):

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import time
 
-SECONDS = 1.5
+SECONDS = 4.0  # well above the spread of two processes' start-up
 
 
 def calibrate_one(opener, frames, viewpoints, seed, extra, report=None):
