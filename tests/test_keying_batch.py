@@ -139,6 +139,6 @@ def test_the_progress_says_what_the_engine_waits_for_after_its_frames(addon):
     session._keyed, session.total, session.last_cost = {0, 1, 2}, 3, 0.01
     session.run = SimpleNamespace(status=None, started_at=0.0)
     assert "frames/s" in session.progress_text()
-    session.run.status = "calibrated: joint fit 1/2"
+    session.run.status = "calibrated: joint fit 1/2: cost 119.2, 30 steps; lengths (mm) 588 109"
     assert session.progress_text() == ("HPSO fit: 3/3 frames keyed; calibrated: joint fit "
-                                       "1/2  (Esc to stop)")
+                                       "1/2: cost 119.2, 30 steps  (Esc to stop)")

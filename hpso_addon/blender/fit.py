@@ -276,6 +276,7 @@ class FitSession:
         total = "?" if self.total is None else str(self.total)
         said = getattr(self.run, "status", None)
         if said:  # e.g. the subject's calibration, which the fit waits for after its frames
+            said = said.split(";")[0]  # its step, without the figures after it
             return f"HPSO fit: {self.done}/{total} frames keyed; {said}  (Esc to stop)"
         cost = "-" if self.last_cost is None else f"{self.last_cost:.4g}"
         return (f"HPSO fit: {self.done}/{total} frames keyed, {self.frames_per_second:.2f} "
