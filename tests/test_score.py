@@ -56,6 +56,21 @@ def test_known_offset_10mm(tmp_path):
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["pck50"] == 1.0
 
 
+def test_the_speed_is_also_given_without_the_first_frame(tmp_path):
+    """An install's first fit compiles the kernels inside its first frame (28 s on 2
+    cores): the whole take's rate alone read 2.12 frames/s for a 200 frames/s tracker."""
+    tpath, joints, frames = _truth(tmp_path)
+    fpath = _fit(tmp_path, joints, frames, np.zeros(3), seconds=0.005)
+    lines = fpath.read_text().splitlines()
+    first = json.loads(lines[1])
+    lines[1] = json.dumps(dict(first, seconds=28.0))
+    fpath.write_text("\n".join(lines) + "\n")
+    summ = score.run(fpath, tpath, None)
+    assert summ["fps"] == pytest.approx(20 / 28.095)
+    assert summ["fps_after_first"] == pytest.approx(19 / 0.095)
+    assert "fit speed 0.71 frames/s (200.00 after the first frame)" in score.table(summ)
+
+
 def test_pck_thresholds_and_worst_frame(tmp_path):
     tpath, joints, frames = _truth(tmp_path)
     fit = joints.copy()

@@ -132,6 +132,10 @@ class Score:
         secs = self.fit.seconds[np.isin(self.fit.frames, self.frames)]
         out["seconds_total"] = float(secs.sum())
         out["fps"] = float(len(secs) / secs.sum()) if secs.sum() > 0 else None
+        # The first frame bootstraps (and on an install's first run compiles the kernels):
+        # the rate of the frames after it is the tracking's own.
+        rest = secs[1:]
+        out["fps_after_first"] = float(len(rest) / rest.sum()) if rest.sum() > 0 else None
         out["iterations_mean"] = float(
             self.fit.iterations[np.isin(self.fit.frames, self.frames)].mean()
         )
@@ -172,9 +176,12 @@ def table(summary: dict) -> str:
     s = summary
     rows.append(f"{'all':<11} {s['mean_mm']:7.1f} {s['median_mm']:7.1f} {s['max_mm']:7.1f} "
                 f"{s['worst_frame']:6d} {s['pck50']:6.2f} {s['pck100']:6.2f}")
-    fps = "n/a" if s["fps"] is None else f"{s['fps']:.2f}"
+    fps = "n/a" if s["fps"] is None else f"{s['fps']:.2f} frames/s"
+    after = s.get("fps_after_first")
+    if after is not None:  # the first frame's bootstrap (or compiling) apart
+        fps += f" ({after:.2f} after the first frame)"
     rows.append(f"frames scored {s['frames_scored']}, missing {len(s['frames_missing'])}, "
-                f"fit speed {fps} frames/s, {s['iterations_mean']:.0f} iterations/frame")
+                f"fit speed {fps}, {s['iterations_mean']:.0f} iterations/frame")
     return "\n".join(rows)
 
 
