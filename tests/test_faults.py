@@ -533,3 +533,29 @@ def test_ctrl_c_while_the_calibration_runs_is_one_line_and_ends_every_part(tmp_p
         time.sleep(0.2)
     else:
         raise AssertionError("a calibration part outlived the interrupted fit")
+
+
+def test_an_interrupt_a_ctypes_callback_swallowed_is_delivered_again(capsys):
+    """numba's LLVM hooks are ctypes callbacks: an interrupt landing in one was printed as
+    "Exception ignored ... Traceback" and lost, so calibrate --parent-watch ran on after its
+    parent had gone (until the watch's hard exit) and said so with a traceback."""
+    import ctypes
+
+    @ctypes.CFUNCTYPE(None)
+    def hook():
+        raise KeyboardInterrupt
+
+    def body() -> int:
+        hook()  # swallowed inside the callback, as in llvmlite's object-cache notify
+        for _ in range(200):  # the interrupt is due at the next bytecode boundary
+            time.sleep(0.01)
+        return 0
+
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        code = common.run(body)
+    finally:
+        signal.signal(signal.SIGINT, old)
+    err = capsys.readouterr().err
+    assert code == 130 and err.strip() == "interrupted" and "Traceback" not in err, err
+    assert sys.unraisablehook is not common._redeliver_interrupts  # the caller's again

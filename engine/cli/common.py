@@ -296,6 +296,20 @@ def _interrupted(exc: BaseException) -> bool:
     return False
 
 
+def _redeliver_interrupts(unraisable) -> None:
+    """``sys.unraisablehook``: an interrupt (Ctrl-C, or ``--parent-watch``'s) that landed in
+    a ctypes callback -- numba's LLVM hooks while it compiles or loads a kernel -- is
+    swallowed there with an "Exception ignored ... Traceback" on stderr; deliver it to the
+    main thread again instead, so it stops the command as any other does."""
+    if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+        # a moment later, from another thread: now it would be raised inside this hook
+        timer = threading.Timer(0.05, _thread.interrupt_main)
+        timer.daemon = True
+        timer.start()
+        return
+    sys.__unraisablehook__(unraisable)
+
+
 def run(body: Callable[[], int],
         fail: Callable[[str, int], int] | None = None) -> int:
     """``body()``'s exit status, every error mapped to one line and a status; ``fail``
@@ -306,6 +320,14 @@ def run(body: Callable[[], int],
         say(message)
         return code
 
+    hook, sys.unraisablehook = sys.unraisablehook, _redeliver_interrupts
+    try:
+        return _run(body, report)
+    finally:
+        sys.unraisablehook = hook
+
+
+def _run(body: Callable[[], int], report: Callable[[str, int], int]) -> int:
     try:
         return body()
     except UsageError as exc:
