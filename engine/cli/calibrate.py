@@ -18,6 +18,7 @@ from ..calibration.calibrate import CalibrationResult, CalibrationSettings, cali
 from ..errors import InputError
 from ..fitting.settings import MAX_PARTICLES
 from .common import (
+    COMPILING_NOTE,
     Parser,
     UsageError,
     check_scale,
@@ -126,8 +127,7 @@ def _calibrate(args) -> int:
         from ..calibration import kernel
 
         if compiling(kernel._kernel):  # the first frames wait for it: say so
-            say("calibrate: compiling the engine's kernels, first run only (half a minute "
-                "to a minute)")
+            say(f"calibrate: {COMPILING_NOTE}")
     result = calibrate(seq, frames=frames, viewpoints=None if vp is None else [vp],
                        settings=s, report=say)
     print(result.table(), file=sys.stderr, flush=True)

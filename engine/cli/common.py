@@ -346,6 +346,9 @@ def _run(body: Callable[[], int], report: Callable[[str, int], int]) -> int:
         return report(f"internal error: {type(exc).__name__}: {exc}", 1)
 
 
+COMPILING_NOTE = "compiling the engine's kernels, first run only (half a minute to a minute)"
+
+
 def compiling(*more) -> bool:
     """Whether the fit's kernels (and the numba dispatchers ``more``) compile now: numba's
     cache is cold for one of them."""

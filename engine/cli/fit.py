@@ -31,6 +31,7 @@ from ..fitting.settings import FitSettings, OptionError, from_options, with_cost
 from ..fitting.tracker import Tracker
 from ..io.sequence import leading_count
 from .common import (
+    COMPILING_NOTE,
     Parser,
     UsageError,
     at_least,
@@ -356,8 +357,7 @@ def fit(args: argparse.Namespace, comm: SerialComm, out_holder: list) -> int:
             wire.write(out, {"type": "status", "state": "compiling",
                              "message": "compiling the engine, first run only"})
             if not args.quiet:  # the first frame waits for it: say so, not a silent wait
-                say("fit: compiling the engine's kernels, first run only (half a minute to a "
-                    "minute)")
+                say(f"fit: {COMPILING_NOTE}")
     progress = fitrun.Progress(len(todo), args.quiet or comm.rank != 0)
     t0 = out_holder[1]
     if args.chunks > 1:

@@ -269,12 +269,11 @@ class FitSession:
         return self.done / elapsed if elapsed > 0 else 0.0
 
     def progress_text(self) -> str:
+        # What the engine says it is doing (e.g. compiling its kernels on a first run).
+        said = getattr(self.run, "status", None)
         if self.done == 0:
-            # What the engine says it is doing (e.g. compiling its kernels on a first run).
-            said = getattr(self.run, "status", None)
             return f"HPSO fit: {said or 'engine starting'}  (Esc to stop)"
         total = "?" if self.total is None else str(self.total)
-        said = getattr(self.run, "status", None)
         if said:  # e.g. the subject's calibration, which the fit waits for after its frames
             said = said.split(";")[0]  # its step, without the figures after it
             return f"HPSO fit: {self.done}/{total} frames keyed; {said}  (Esc to stop)"
